@@ -1,0 +1,1 @@
+"""experiments: worlds, missions, Monte Carlo runs, sweeps and the command line."""

@@ -1,0 +1,53 @@
+"""The ``jaxslam`` command line (also ``python -m experiments``).
+
+Each sub-command lives in its own module ``experiments/cmd_<name>.py`` exposing
+``register(subparsers)``, which adds its parser and sets ``func`` to a callable taking the
+parsed arguments. Any :class:`~experiments.errors.UserError` (and ``ValueError`` raised while
+reading user input) becomes a one-line message and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from experiments.errors import UserError
+
+COMMANDS = ["scenarios", "simulate", "map", "explore", "mc", "sweep", "calibrate"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxslam",
+        description="Autonomous exploration and mapping with RFS occupancy-grid SLAM (JAX).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"experiments.cmd_{name}")
+        except ModuleNotFoundError as exc:  # a command not built yet in this checkout
+            if exc.name != f"experiments.cmd_{name}":
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except UserError as exc:
+        print(f"jaxslam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"jaxslam {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

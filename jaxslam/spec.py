@@ -1,0 +1,303 @@
+"""Static specifications, traced parameters and the shape glossary.
+
+Shape glossary (used in every docstring of the library):
+
+    S   particles
+    B   sensor beams (450 by default)
+    M   padded returns per scan (B plus a clutter allowance); a mask marks the real ones
+    H,W cells of the occupancy grid (rows along +y, columns along +x)
+    J   hypothetical scans (measurement draws) per evaluated step
+    K   candidate actions (paths)
+    L   controls per candidate path
+    T   time steps of a log
+
+Conventions:
+
+* A pose is ``[x, y, phi]`` (``(..., 3)``), phi in radians.
+* A control is ``u = [d, dphi]`` (``(..., 2)``): turn ``dphi / 2``, move ``d``, turn ``dphi / 2``.
+* A grid array has shape ``(H, W)``; cell ``[i, j]`` has its centre at
+  ``x = origin_x + (j + 0.5) * resolution``, ``y = origin_y + (i + 0.5) * resolution``.
+  Row 0 is the lowest ``y`` (images are flipped on input/output only).
+* A scan is a :class:`Scan` of padded ``(M,)`` arrays: range, bearing (relative to the
+  robot heading, in (-pi, pi]) and a validity mask.
+
+Static specs (shapes, counts, geometry) are frozen dataclasses registered as pytrees with no
+leaves, so they can be closed over or passed to ``jit`` without recompiling for equal values.
+Tunable numbers live in :class:`Params`, a NamedTuple of arrays: changing them never
+recompiles, ``vmap`` can sweep them and gradients reach them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "GridSpec",
+    "SensorSpec",
+    "FilterSpec",
+    "Params",
+    "Scan",
+    "default_params",
+    "MOTION_NOISE_DEFAULT",
+]
+
+
+def _static_pytree(cls):
+    """Register a frozen dataclass as a pytree with no leaves (all fields static)."""
+    jax.tree_util.register_pytree_node(
+        cls,
+        lambda obj: ((), obj),
+        lambda aux, _: aux,
+    )
+    return cls
+
+
+@_static_pytree
+@dataclasses.dataclass(frozen=True)
+class GridSpec:
+    """Geometry of an occupancy grid.
+
+    Attributes:
+        height: H, number of rows (along +y).
+        width: W, number of columns (along +x).
+        resolution: cell side length in a.u. (the note: 0.02).
+        origin_x: x of the grid's lower-left corner.
+        origin_y: y of the grid's lower-left corner.
+    """
+
+    height: int
+    width: int
+    resolution: float = 0.02
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+
+    def __post_init__(self):
+        if self.height <= 0 or self.width <= 0:
+            raise ValueError(f"grid shape must be positive, got {self.height} x {self.width}")
+        if not (self.resolution > 0 and math.isfinite(self.resolution)):
+            raise ValueError(f"grid resolution must be > 0, got {self.resolution}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.height, self.width)
+
+    @property
+    def n_cells(self) -> int:
+        return self.height * self.width
+
+    def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-centre coordinates ``(xs (W,), ys (H,))`` as float64 NumPy arrays."""
+        xs = self.origin_x + (np.arange(self.width) + 0.5) * self.resolution
+        ys = self.origin_y + (np.arange(self.height) + 0.5) * self.resolution
+        return xs, ys
+
+    def world_to_cell(self, x, y):
+        """Continuous cell coordinates ``(col, row)`` of a point (cell centres at integers)."""
+        col = (x - self.origin_x) / self.resolution - 0.5
+        row = (y - self.origin_y) / self.resolution - 0.5
+        return col, row
+
+    @staticmethod
+    def centred(extent_x: tuple[float, float], extent_y: tuple[float, float],
+                resolution: float = 0.02, margin: float = 0.2) -> "GridSpec":
+        """Smallest grid covering ``[x0, x1] x [y0, y1]`` plus a margin, on cell boundaries."""
+        x0, x1 = extent_x
+        y0, y1 = extent_y
+        ox = math.floor((x0 - margin) / resolution) * resolution
+        oy = math.floor((y0 - margin) / resolution) * resolution
+        w = int(math.ceil((x1 + margin - ox) / resolution))
+        h = int(math.ceil((y1 + margin - oy) / resolution))
+        return GridSpec(height=h, width=w, resolution=resolution, origin_x=ox, origin_y=oy)
+
+
+@_static_pytree
+@dataclasses.dataclass(frozen=True)
+class SensorSpec:
+    """Static geometry of the ranging sensor (the note's section 4).
+
+    Attributes:
+        n_beams: B, beams over the field of view (450 = one every 0.8 deg).
+        r_max: maximum range R_max in a.u. (2.5).
+        fov: field of view in radians (2 pi).
+        max_clutter: clutter returns kept per scan; the padded scan has
+            ``M = n_beams + max_clutter`` slots. P(Poisson(8) > 40) is below 1e-14.
+        n_vis_bins: bearing bins of the polar depth buffer used for visibility (finer than
+            the beams; 1024 pseudo-angle bins are at most 0.45 deg wide).
+        ray_step: sample spacing along a visibility ray, as a fraction of a cell.
+    """
+
+    n_beams: int = 450
+    r_max: float = 2.5
+    fov: float = 2.0 * math.pi
+    max_clutter: int = 40
+    n_vis_bins: int = 1024
+    ray_step: float = 1.0
+
+    def __post_init__(self):
+        if self.n_beams <= 0:
+            raise ValueError(f"n_beams must be positive, got {self.n_beams}")
+        if not (self.r_max > 0 and math.isfinite(self.r_max)):
+            raise ValueError(f"r_max must be > 0, got {self.r_max}")
+        if self.max_clutter < 0:
+            raise ValueError(f"max_clutter must be >= 0, got {self.max_clutter}")
+
+    @property
+    def max_returns(self) -> int:
+        """M, the padded number of returns of a scan."""
+        return self.n_beams + self.max_clutter
+
+    def beam_bearings(self) -> np.ndarray:
+        """Bearings of the B beams relative to the heading, ``(B,)`` float64 in (-pi, pi]."""
+        if abs(self.fov - 2.0 * math.pi) < 1e-12:
+            b = -math.pi + (np.arange(self.n_beams) + 1) * (2.0 * math.pi / self.n_beams)
+        else:
+            b = np.linspace(-self.fov / 2, self.fov / 2, self.n_beams)
+        return b
+
+
+@_static_pytree
+@dataclasses.dataclass(frozen=True)
+class FilterSpec:
+    """Everything static about a filter: shapes and structural options.
+
+    Attributes:
+        grid: the map grid (in the map frame, i.e. the robot's start frame).
+        sensor: the sensor geometry.
+        n_particles: S.
+        likelihood: ``"nearest"`` (the note: the cell nearest the return) or ``"bilinear"``
+            (occupancy interpolated at the return's end point, smooth in the pose).
+        map_estimate: ``"mean"`` (the note: the particles' plain average) or ``"weighted"``.
+        gate_cells: half-width of the stencil of cells around each return that receive its
+            ``g_n / (lambda c)`` contribution in eq. 3 (2 -> 5 x 5 cells, 4 sigma_r).
+        opaque_from_scan: visibility treats a cell as opaque when the current scan puts a
+            return on it: ``"ratio"`` (MODEL.md: ``S_n > 1``) or ``"endpoint"`` (only the cell
+            nearest each return), or ``"none"``.
+    """
+
+    grid: GridSpec
+    sensor: SensorSpec = SensorSpec()
+    n_particles: int = 40
+    likelihood: str = "nearest"
+    map_estimate: str = "mean"
+    gate_cells: int = 2
+    opaque_from_scan: str = "ratio"
+
+    def __post_init__(self):
+        if self.n_particles <= 0:
+            raise ValueError(f"n_particles must be positive, got {self.n_particles}")
+        if self.likelihood not in ("nearest", "bilinear"):
+            raise ValueError(f"likelihood must be 'nearest' or 'bilinear', got {self.likelihood!r}")
+        if self.map_estimate not in ("mean", "weighted"):
+            raise ValueError(f"map_estimate must be 'mean' or 'weighted', got {self.map_estimate!r}")
+        if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
+            raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "
+                             f"got {self.opaque_from_scan!r}")
+
+
+# Motion-noise coefficients [a_dd, a_dphi_to_d, a_d_to_phi, a_phiphi]:
+#   sigma_d    = a_dd * |d| + a_dphi_to_d * |dphi|      (a.u.)
+#   sigma_dphi = a_d_to_phi * |d| + a_phiphi * |dphi|   (rad)
+# 5 % of the distance, 0.01 a.u. per radian turned, 2.9 deg per a.u. travelled, 5 % of the
+# turn: ordinary wheel odometry. Dead reckoning drifts by several tenths of an a.u. around the
+# `loop` scenario.
+MOTION_NOISE_DEFAULT = (0.05, 0.01, 0.05, 0.05)
+
+
+class Params(NamedTuple):
+    """Tunable model parameters, all float32 arrays (traced, never static).
+
+    Attributes:
+        p_d: detection probability P_d of a visible occupied cell.              shape=()
+        clutter_rate: lambda, mean clutter count per scan.                      shape=()
+        sigma_r: range noise standard deviation (a.u.).                         shape=()
+        sigma_b: bearing noise standard deviation (rad).                        shape=()
+        motion_noise: ``[a_dd, a_dphi_to_d, a_d_to_phi, a_phiphi]``.            shape=(4,)
+        logodds_clamp: bound on |log-odds| of a cell, so a wrong cell can recover. shape=()
+        opaque_logodds: a cell is opaque for visibility when its prior log-odds exceed
+            this (0 <=> occupancy 0.5).                                          shape=()
+        resample_threshold: resample when ESS < threshold * S (0.5 -> S/2; 1.0 or more
+            resamples every step; 0 never).                                     shape=()
+        alpha: the Renyi divergence order (reward only; alpha >= 0).             shape=()
+    """
+
+    p_d: jax.Array
+    clutter_rate: jax.Array
+    sigma_r: jax.Array
+    sigma_b: jax.Array
+    motion_noise: jax.Array
+    logodds_clamp: jax.Array
+    opaque_logodds: jax.Array
+    resample_threshold: jax.Array
+    alpha: jax.Array
+
+
+def default_params(**overrides) -> Params:
+    """The note's values (section 4) and MODEL.md's defaults, as float32 arrays.
+
+    Args:
+        **overrides: any :class:`Params` field, e.g. ``clutter_rate=2.0``.
+
+    Raises:
+        ValueError: on an unknown field or a value outside its domain.
+    """
+    values = dict(
+        p_d=0.8,
+        clutter_rate=8.0,
+        sigma_r=0.01,
+        sigma_b=math.radians(0.3),
+        motion_noise=MOTION_NOISE_DEFAULT,
+        logodds_clamp=7.0,
+        opaque_logodds=0.0,
+        resample_threshold=0.5,
+        alpha=0.5,
+    )
+    unknown = set(overrides) - set(values)
+    if unknown:
+        raise ValueError(f"unknown parameter(s): {sorted(unknown)}; known: {sorted(values)}")
+    values.update(overrides)
+    params = Params(**{k: jnp.asarray(v, dtype=jnp.float32) for k, v in values.items()})
+    validate_params(params)
+    return params
+
+
+def validate_params(params: Params) -> None:
+    """Check a concrete :class:`Params` on the host; raise ``ValueError`` naming the problem."""
+    p = {k: np.asarray(v, dtype=np.float64) for k, v in params._asdict().items()}
+    for k, v in p.items():
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"parameter {k} must be finite, got {v}")
+    if p["motion_noise"].shape != (4,):
+        raise ValueError(f"motion_noise must have shape (4,), got {p['motion_noise'].shape}")
+    checks = [
+        ("p_d", np.all((p["p_d"] > 0) & (p["p_d"] < 1)), "in (0, 1)"),
+        ("clutter_rate", np.all(p["clutter_rate"] > 0), "> 0"),
+        ("sigma_r", np.all(p["sigma_r"] > 0), "> 0"),
+        ("sigma_b", np.all(p["sigma_b"] > 0), "> 0"),
+        ("motion_noise", np.all(p["motion_noise"] >= 0), ">= 0"),
+        ("logodds_clamp", np.all(p["logodds_clamp"] > 0), "> 0"),
+        ("resample_threshold", np.all(p["resample_threshold"] >= 0), ">= 0"),
+        ("alpha", np.all(p["alpha"] >= 0), ">= 0"),
+    ]
+    for name, ok, what in checks:
+        if not ok:
+            raise ValueError(f"parameter {name} must be {what}, got {p[name]}")
+
+
+class Scan(NamedTuple):
+    """A padded scan: a set of (range, bearing) returns in fixed-size arrays.
+
+    Attributes:
+        ranges: range of each return (a.u.).             shape=(..., M), float32
+        bearings: bearing relative to heading (rad).      shape=(..., M), float32
+        mask: True for a real return, False for padding.  shape=(..., M), bool
+    """
+
+    ranges: jax.Array
+    bearings: jax.Array
+    mask: jax.Array

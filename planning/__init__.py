@@ -1,0 +1,1 @@
+"""planning: frontiers, candidate actions and the Renyi reward."""
