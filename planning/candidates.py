@@ -1,0 +1,379 @@
+"""Candidate actions at a decision (the note's section 3.1), as one padded batch.
+
+From a map estimate and the estimated pose this module builds
+
+* **exploration actions**: a shortest path on the thinned free space to the destination of
+  each frontier cluster that survives the size filter, and
+* **place re-visiting actions**: paths back to earlier, well-mapped places of the estimated
+  trajectory, spread out and away from the robot,
+
+turns each path into controls of at most one step length (:func:`planning.paths.controls_toward`)
+and packs them into fixed-size arrays ``controls (K, L, 2)`` float32 and ``mask (K, L)`` bool
+(``K = k_max``, ``L = l_max``), so the jitted reward sees the same shapes at every decision.
+
+Destination of a cluster: its cells are taken in order of distance to the cluster's centre,
+and the first one that the robot can reach is the cluster's *target*. The thinned space keeps
+the robot's radius away from unknown cells, so no frontier cell is itself on it; a frontier
+cell counts as reachable when a cell reachable from the robot on the thinned space lies within
+``robot_radius + reach_margin`` of it, and the path's end (the *destination*) is the nearest
+such cell. (With ``robot_radius = 0`` and ``reach_margin = 0`` the destination is the target.)
+
+Exploration candidates are ranked by path length (nearest first); when more clusters survive
+than slots are left after the re-visiting candidates, the farthest are dropped and reported.
+A path longer than ``l_max`` controls is cut to its first ``l_max`` (the robot follows those
+and decides again) and flagged in ``truncated``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from jaxslam.spec import GridSpec
+from planning.cells import UNKNOWN, check_map, pose_cell
+from planning.frontiers import FrontierResult, Termination, find_frontiers, termination
+from planning.paths import (
+    PathField,
+    cells_to_points,
+    controls_toward,
+    extract_path,
+    shortest_paths,
+    simplify_path,
+    traversable_space,
+)
+from planning.settings import PlannerSettings
+
+__all__ = ["Blacklist", "Skipped", "Candidates", "plan_candidates", "revisit_targets"]
+
+
+class Blacklist:
+    """Targets the robot failed to reach, each banned near its position for a while.
+
+    The mission loop keeps one and calls :meth:`add` when it gives up on a candidate (e.g. no
+    progress for some steps); :func:`plan_candidates` then skips clusters and re-visit places
+    whose target or destination lies within ``radius`` of an active entry.
+
+    Args:
+        radius: a.u.
+        duration: how long an entry stays active, in the caller's clock (the mission step).
+    """
+
+    def __init__(self, radius: float, duration: int):
+        if not (radius >= 0 and math.isfinite(radius)):
+            raise ValueError(f"blacklist radius must be >= 0, got {radius}")
+        if duration < 0:
+            raise ValueError(f"blacklist duration must be >= 0, got {duration}")
+        self.radius = float(radius)
+        self.duration = int(duration)
+        self._points: list[tuple[float, float, int]] = []  # (x, y, expires at)
+
+    @classmethod
+    def from_settings(cls, settings: PlannerSettings) -> "Blacklist":
+        return cls(settings.blacklist_radius, settings.blacklist_duration)
+
+    def add(self, point, now: int) -> None:
+        """Ban the neighbourhood of a map-frame point ``(2,)`` from ``now`` on."""
+        p = np.asarray(point, dtype=np.float64).reshape(-1)[:2]
+        if p.shape != (2,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"blacklist point must be a finite (x, y), got {point!r}")
+        self._points.append((float(p[0]), float(p[1]), int(now) + self.duration))
+
+    def active(self, now: int) -> np.ndarray:
+        """``(n, 2)`` the points still banned at ``now`` (expired ones are forgotten)."""
+        self._points = [e for e in self._points if e[2] > now]
+        return np.array([e[:2] for e in self._points], dtype=np.float64).reshape(-1, 2)
+
+    def contains(self, point, now: int) -> bool:
+        """True when a map-frame point lies within ``radius`` of an active entry."""
+        pts = self.active(now)
+        if len(pts) == 0:
+            return False
+        p = np.asarray(point, dtype=np.float64).reshape(-1)[:2]
+        return bool(np.min(np.hypot(*(pts - p).T)) <= self.radius)
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+
+@dataclasses.dataclass(frozen=True)
+class Skipped:
+    """A cluster or place that got no candidate, and why.
+
+    Attributes:
+        kind: ``'explore'`` or ``'revisit'``.
+        label: frontier cluster label (0 for a re-visit place).
+        size: cluster cell count (0 for a re-visit place).
+        point: ``(2,)`` map-frame point of the cluster's centre or the place.
+        reason: ``'unreachable'``, ``'blacklisted'``, ``'no_motion'`` (the destination is the
+            robot's own cell) or ``'over_k_max'``.
+    """
+
+    kind: str
+    label: int
+    size: int
+    point: np.ndarray
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidates:
+    """The padded candidate batch of one decision and what it was built from.
+
+    The first ``n = valid.sum()`` slots are the candidates, in the order of the lists below;
+    the rest are padding (mask all False).
+
+    Attributes:
+        controls: ``[d, dphi]`` per step, zero in padding.        shape=(K, L, 2), float32
+        mask: True for a real control.                             shape=(K, L), bool
+        valid: True for a real candidate.                          shape=(K,), bool
+        kinds: ``'explore'`` / ``'revisit'``, length n.
+        paths: full 8-connected cell paths as map-frame cell centres, n arrays ``(m, 2)``.
+        waypoints: simplified paths (string pulled), n arrays ``(m', 2)``; the first point is
+            the robot's cell centre; the controls follow ``waypoints[1:]``.
+        targets: the frontier cell (explore) or trajectory position (revisit).   shape=(n, 2)
+        destinations: the cells the paths end at, map frame.                     shape=(n, 2)
+        cluster_labels: frontier cluster label, 0 for revisit.                    shape=(n,)
+        cluster_sizes: cluster cell count, 0 for revisit.                         shape=(n,)
+        path_lengths: shortest-path cost in a.u. (8-connected, Euclidean steps).  shape=(n,)
+        n_controls: controls of the full path before cutting to L.                shape=(n,)
+        truncated: True where ``n_controls > L``.                                 shape=(n,)
+        skipped: clusters and places left out, with reasons.
+        frontiers: the :class:`planning.frontiers.FrontierResult` of this map.
+        termination: the termination test, counting only plannable clusters.
+        field: the shortest-path field from the robot (for plots and diagnostics).
+        traversable: ``(H, W)`` bool, the space the paths were searched on.
+    """
+
+    controls: np.ndarray
+    mask: np.ndarray
+    valid: np.ndarray
+    kinds: list
+    paths: list
+    waypoints: list
+    targets: np.ndarray
+    destinations: np.ndarray
+    cluster_labels: np.ndarray
+    cluster_sizes: np.ndarray
+    path_lengths: np.ndarray
+    n_controls: np.ndarray
+    truncated: np.ndarray
+    skipped: list
+    frontiers: FrontierResult
+    termination: Termination
+    field: PathField
+    traversable: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.valid.sum())
+
+
+def _nearest_reachable(reachable: np.ndarray):
+    """Distance (cells) to and index of the nearest reachable cell, for every cell."""
+    dist, idx = ndimage.distance_transform_edt(~reachable, return_indices=True)
+    return dist, idx
+
+
+def revisit_targets(trajectory, classes: np.ndarray, spec: GridSpec, pose,
+                    settings: PlannerSettings = PlannerSettings()) -> np.ndarray:
+    """Indices of trajectory poses to go back to: earlier, well mapped, spread out.
+
+    A pose qualifies when it is at least ``revisit_min_age`` steps old, at least
+    ``revisit_min_distance`` from the robot, inside the grid, and at least
+    ``revisit_known_fraction`` of the cells in the square of half-side ``revisit_window``
+    around it are known (free or occupied). Among those, up to ``n_revisit`` are picked by
+    farthest-point sampling (each next pick maximises its distance to the robot and to the
+    earlier picks), stopping when no pose is ``revisit_min_distance`` from all of them.
+
+    Args:
+        trajectory: ``(T, 3)`` estimated poses so far, oldest first.
+        classes: ``(H, W)`` int8 classes.
+        spec: the grid.
+        pose: ``(3,)`` the current estimated pose.
+        settings: the planner settings.
+
+    Returns:
+        ``(k,)`` int64 indices into the trajectory, ``k <= n_revisit``.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 3 or not np.all(np.isfinite(traj)):
+        raise ValueError(f"trajectory must be a finite (T, 3) array, got shape {traj.shape}")
+    t = len(traj)
+    n_old = t - settings.revisit_min_age
+    if n_old <= 0 or settings.n_revisit == 0:
+        return np.zeros(0, dtype=np.int64)
+    cand = np.arange(n_old)
+    xy = traj[:n_old, :2]
+    col = np.floor((xy[:, 0] - spec.origin_x) / spec.resolution).astype(np.int64)
+    row = np.floor((xy[:, 1] - spec.origin_y) / spec.resolution).astype(np.int64)
+    inside = (row >= 0) & (row < spec.height) & (col >= 0) & (col < spec.width)
+    robot = np.asarray(pose, dtype=np.float64)[:2]
+    far = np.hypot(*(xy - robot).T) >= settings.revisit_min_distance
+    ok = inside & far
+    if not ok.any():
+        return np.zeros(0, dtype=np.int64)
+    known = cv2.integral((classes != UNKNOWN).astype(np.uint8))  # (H+1, W+1)
+    half = int(round(settings.revisit_window / spec.resolution))
+    r0 = np.clip(row - half, 0, spec.height)
+    r1 = np.clip(row + half + 1, 0, spec.height)
+    c0 = np.clip(col - half, 0, spec.width)
+    c1 = np.clip(col + half + 1, 0, spec.width)
+    total = (half * 2 + 1) ** 2  # cells outside the grid count as not known
+    count = known[r1, c1] - known[r0, c1] - known[r1, c0] + known[r0, c0]
+    ok &= count >= settings.revisit_known_fraction * total
+    cand, xy = cand[ok], xy[ok]
+    if len(cand) == 0:
+        return np.zeros(0, dtype=np.int64)
+    dmin = np.hypot(*(xy - robot).T)
+    picks = []
+    for _ in range(settings.n_revisit):
+        k = int(np.argmax(dmin))
+        if dmin[k] < settings.revisit_min_distance:
+            break
+        picks.append(cand[k])
+        dmin = np.minimum(dmin, np.hypot(*(xy - xy[k]).T))
+    return np.array(picks, dtype=np.int64)
+
+
+def plan_candidates(prob, spec: GridSpec, pose, trajectory=None,
+                    settings: PlannerSettings = PlannerSettings(),
+                    blacklist: Blacklist | None = None, now: int = 0) -> Candidates:
+    """All candidate actions at one decision, padded to ``(k_max, l_max)``.
+
+    Args:
+        prob: ``(H, W)`` map estimate (occupancy probability, 0.5 unknown) in the map frame.
+        spec: its :class:`jaxslam.spec.GridSpec`.
+        pose: ``(3,)`` the estimated robot pose in the map frame.
+        trajectory: ``(T, 3)`` the estimated trajectory so far (for re-visiting), or None.
+        settings: the planner settings.
+        blacklist: failed targets to avoid, or None.
+        now: the caller's clock for the blacklist.
+
+    Returns:
+        :class:`Candidates`.
+
+    Raises:
+        ValueError: on a malformed map, pose or trajectory, or a pose outside the grid.
+    """
+    p = check_map(prob, spec)
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pose must be a finite (3,) [x, y, phi] array, got {pose!r}")
+    start = pose_cell(pose, spec)
+    res = spec.resolution
+    fr = find_frontiers(p, settings)
+    trav, _ = traversable_space(fr.classes, start, settings.robot_radius, res)
+    field = shortest_paths(trav, start)
+    reachable = np.isfinite(field.cost)
+    near_dist, near_idx = _nearest_reachable(reachable)
+    tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
+
+    def to_point(cell):
+        return cells_to_points(np.asarray(cell)[None], spec)[0]
+
+    def banned(*points):
+        return blacklist is not None and any(blacklist.contains(q, now) for q in points)
+
+    skipped: list[Skipped] = []
+    # --- exploration: one target per kept cluster
+    explore = []  # (cost, label, size, target_cell, dest_cell)
+    if fr.kept.size:
+        fcells = np.argwhere(fr.frontier)
+        flabels = fr.labels[fcells[:, 0], fcells[:, 1]]
+        for lab in fr.kept:
+            cells = fcells[flabels == lab]
+            size = int(fr.sizes[lab - 1])
+            centre = fr.centres[lab - 1]
+            order = np.argsort(np.hypot(*(cells - centre).T), kind="stable")
+            cells = cells[order]
+            ok = near_dist[cells[:, 0], cells[:, 1]] <= tol
+            if not ok.any():
+                skipped.append(Skipped("explore", int(lab), size, to_point(centre), "unreachable"))
+                continue
+            target = cells[int(np.argmax(ok))]
+            dest = near_idx[:, target[0], target[1]]
+            if banned(to_point(target), to_point(dest)):
+                skipped.append(Skipped("explore", int(lab), size, to_point(centre), "blacklisted"))
+                continue
+            if tuple(dest) == start:
+                skipped.append(Skipped("explore", int(lab), size, to_point(centre), "no_motion"))
+                continue
+            explore.append((float(field.cost[dest[0], dest[1]]), int(lab), size, target, dest))
+    explore.sort(key=lambda e: e[0])
+    # --- place re-visiting
+    revisit = []  # (cost, 0, 0, target_point, dest_cell)
+    if trajectory is not None:
+        traj = np.asarray(trajectory, dtype=np.float64)
+        for k in revisit_targets(traj, fr.classes, spec, pose, settings):
+            cell = pose_cell(traj[k], spec)
+            point = traj[k, :2].copy()
+            if near_dist[cell] > tol:
+                skipped.append(Skipped("revisit", 0, 0, point, "unreachable"))
+                continue
+            dest = near_idx[:, cell[0], cell[1]]
+            if banned(point, to_point(dest)):
+                skipped.append(Skipped("revisit", 0, 0, point, "blacklisted"))
+                continue
+            if tuple(dest) == start:
+                skipped.append(Skipped("revisit", 0, 0, point, "no_motion"))
+                continue
+            revisit.append((float(field.cost[dest[0], dest[1]]), 0, 0, point, dest))
+    n_explore = min(len(explore), settings.k_max - min(len(revisit), settings.n_revisit))
+    for e in explore[n_explore:]:
+        skipped.append(Skipped("explore", e[1], e[2], to_point(fr.centres[e[1] - 1]),
+                               "over_k_max"))
+    chosen = [("explore", e) for e in explore[:n_explore]]
+    chosen += [("revisit", e) for e in revisit[: settings.k_max - n_explore]]
+
+    k_max, l_max = settings.k_max, settings.l_max
+    controls = np.zeros((k_max, l_max, 2), dtype=np.float32)
+    mask = np.zeros((k_max, l_max), dtype=bool)
+    valid = np.zeros(k_max, dtype=bool)
+    kinds, paths, wps, targets, dests = [], [], [], [], []
+    labels, sizes, lengths, n_ctrl = [], [], [], []
+    for slot, (kind, (cost, lab, size, target, dest)) in enumerate(chosen):
+        cells = extract_path(field, dest)
+        way = simplify_path(cells, trav)
+        way_pts = cells_to_points(way, spec)
+        u = controls_toward(pose, way_pts[1:], settings.step_length,
+                            turn_in_place_above=settings.turn_in_place_above)
+        n = min(len(u), l_max)
+        controls[slot, :n] = u[:n]
+        mask[slot, :n] = True
+        valid[slot] = True
+        kinds.append(kind)
+        paths.append(cells_to_points(cells, spec))
+        wps.append(way_pts)
+        targets.append(to_point(target) if kind == "explore" else target)
+        dests.append(to_point(dest))
+        labels.append(lab)
+        sizes.append(size)
+        lengths.append(cost * res)
+        n_ctrl.append(len(u))
+    n_ctrl = np.array(n_ctrl, dtype=np.int64)
+    term = termination(fr, settings, n_reachable=sum(1 for k in kinds if k == "explore")
+                       + sum(1 for s in skipped if s.reason == "over_k_max"))
+    return Candidates(
+        controls=controls,
+        mask=mask,
+        valid=valid,
+        kinds=kinds,
+        paths=paths,
+        waypoints=wps,
+        targets=np.array(targets, dtype=np.float64).reshape(-1, 2),
+        destinations=np.array(dests, dtype=np.float64).reshape(-1, 2),
+        cluster_labels=np.array(labels, dtype=np.int64),
+        cluster_sizes=np.array(sizes, dtype=np.int64),
+        path_lengths=np.array(lengths, dtype=np.float64),
+        n_controls=n_ctrl,
+        truncated=n_ctrl > l_max,
+        skipped=skipped,
+        frontiers=fr,
+        termination=term,
+        field=field,
+        traversable=trav,
+    )

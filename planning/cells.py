@@ -1,0 +1,152 @@
+"""Cell classes and thinned free space on a map estimate (the note's section 3.1).
+
+Host-side NumPy/OpenCV; never called under ``jit``. A map estimate is a ``(H, W)`` float array
+of occupancy probabilities in the filter's map frame (0.5 = unknown), laid out as
+:class:`jaxslam.spec.GridSpec` says (row i along +y, column j along +x).
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from jaxslam.spec import GridSpec
+from planning.settings import PlannerSettings
+
+__all__ = [
+    "FREE",
+    "UNKNOWN",
+    "OCCUPIED",
+    "check_map",
+    "classify",
+    "class_image",
+    "disc_kernel",
+    "thin_free_space",
+    "pose_cell",
+]
+
+FREE = np.int8(0)
+UNKNOWN = np.int8(1)
+OCCUPIED = np.int8(2)
+
+
+def check_map(prob, spec: GridSpec | None = None) -> np.ndarray:
+    """Validate a map estimate and return it as float64.
+
+    Args:
+        prob: ``(H, W)`` occupancy probabilities in [0, 1].
+        spec: if given, ``prob`` must have ``spec.shape``.
+
+    Raises:
+        ValueError: naming the problem (dimension, shape, non-finite or out-of-range values).
+    """
+    p = np.asarray(prob, dtype=np.float64)
+    if p.ndim != 2:
+        raise ValueError(f"map estimate must be a 2-D (H, W) array, got shape {p.shape}")
+    if spec is not None and p.shape != spec.shape:
+        raise ValueError(f"map estimate has shape {p.shape} but the GridSpec says {spec.shape}")
+    if p.size == 0:
+        raise ValueError("map estimate is empty")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("map estimate has non-finite values")
+    if p.min() < 0.0 or p.max() > 1.0:
+        raise ValueError(
+            f"map estimate must hold probabilities in [0, 1], got range [{p.min()}, {p.max()}]"
+        )
+    return p
+
+
+def classify(prob, settings: PlannerSettings = PlannerSettings()) -> np.ndarray:
+    """Free / unknown / occupied class of every cell, with the explicit thresholds.
+
+    ``FREE`` where ``p < settings.free_below``, ``OCCUPIED`` where
+    ``p > settings.occupied_above``, ``UNKNOWN`` otherwise (see :mod:`planning.settings` for
+    why 0.3 / 0.7).
+
+    Args:
+        prob: ``(H, W)`` occupancy probabilities.
+        settings: the planner settings.
+
+    Returns:
+        ``(H, W)`` int8 classes.
+    """
+    p = check_map(prob)
+    classes = np.full(p.shape, UNKNOWN, dtype=np.int8)
+    classes[p < settings.free_below] = FREE
+    classes[p > settings.occupied_above] = OCCUPIED
+    return classes
+
+
+def class_image(classes: np.ndarray) -> np.ndarray:
+    """The uint8 image fed to the edge detector: free 255, unknown 128, occupied 0.
+
+    Args:
+        classes: ``(H, W)`` int8 classes.
+
+    Returns:
+        ``(H, W)`` uint8.
+    """
+    lut = np.array([255, 128, 0], dtype=np.uint8)
+    return lut[classes]
+
+
+def disc_kernel(radius_cells: float) -> np.ndarray:
+    """Structuring element of the cells whose centre offset has norm ``<= radius_cells``.
+
+    Args:
+        radius_cells: the radius in cells (>= 0); below 1 the disc is the single centre cell.
+
+    Returns:
+        ``(2r+1, 2r+1)`` uint8 with ``r = floor(radius_cells)``.
+    """
+    if not (radius_cells >= 0 and math.isfinite(radius_cells)):
+        raise ValueError(f"disc radius must be finite and >= 0, got {radius_cells}")
+    r = int(math.floor(radius_cells + 1e-9))
+    o = np.arange(-r, r + 1)
+    return ((o[:, None] ** 2 + o[None, :] ** 2) <= radius_cells**2 + 1e-9).astype(np.uint8)
+
+
+def thin_free_space(classes: np.ndarray, robot_radius: float, resolution: float) -> np.ndarray:
+    """Free space eroded by the robot's disc (the note: "thinned accordingly").
+
+    A cell is kept when every cell whose centre lies within ``robot_radius`` of its centre is
+    free; unknown and occupied cells, and everything outside the grid, are not traversable.
+
+    Args:
+        classes: ``(H, W)`` int8 classes.
+        robot_radius: the robot's radius in a.u. (>= 0).
+        resolution: the cell size in a.u.
+
+    Returns:
+        ``(H, W)`` bool, the thinned free space.
+    """
+    free = (classes == FREE).astype(np.uint8)
+    kernel = disc_kernel(robot_radius / resolution)
+    thinned = cv2.erode(free, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return thinned.astype(bool)
+
+
+def pose_cell(pose, spec: GridSpec) -> tuple[int, int]:
+    """The ``(row, col)`` of the cell holding a pose's position.
+
+    Args:
+        pose: ``(3,)`` or ``(2,)`` position/pose in the map frame.
+        spec: the grid.
+
+    Raises:
+        ValueError: if the pose is malformed or outside the grid.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape not in ((2,), (3,)) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pose must be a finite (3,) [x, y, phi] array, got {pose!r}")
+    col = math.floor((pose[0] - spec.origin_x) / spec.resolution)
+    row = math.floor((pose[1] - spec.origin_y) / spec.resolution)
+    if not (0 <= row < spec.height and 0 <= col < spec.width):
+        raise ValueError(
+            f"pose ({pose[0]:.3f}, {pose[1]:.3f}) lies outside the grid "
+            f"[{spec.origin_x}, {spec.origin_x + spec.width * spec.resolution}] x "
+            f"[{spec.origin_y}, {spec.origin_y + spec.height * spec.resolution}]"
+        )
+    return int(row), int(col)

@@ -1,0 +1,321 @@
+"""Shortest paths on the thinned free space, path simplification and controls.
+
+Search. All destinations of a decision are served by **one** single-source Dijkstra search
+from the robot's cell on the 8-connected grid graph of the traversable cells, with exact
+Euclidean step costs (1 cell for a side step, sqrt(2) for a diagonal one), using
+``scipy.sparse.csgraph.dijkstra`` (SciPy is already a dependency; its Dijkstra is compiled
+code). A* with an admissible heuristic returns optimal paths, so the costs it gives for each
+destination are exactly the single-source Dijkstra distances: one search replaces one A* per
+destination. The graph topology of an ``H x W`` grid (CSR ``indptr`` / ``indices`` of every
+in-bounds 8-neighbour) is built once per grid shape and cached; a decision only writes the edge
+weights, ``inf`` for an edge into a non-traversable cell (never relaxed, so such cells are
+never reached).
+
+Controls. A path (cells) is first simplified by string pulling: from each waypoint the path
+jumps to the farthest later path cell in straight line of sight over traversable cells (the
+segment sampled every quarter cell), so straight segments keep the thinned space's clearance.
+The waypoints are then followed by simulating the noise-free motion
+(turn ``dphi/2``, move ``d``, turn ``dphi/2``) with controls of at most ``step_length``:
+
+* if the bearing ``b`` of the next waypoint from the heading exceeds ``turn_in_place_above``,
+  a pure rotation ``(0, b)`` faces it (one time step);
+* else if the waypoint is within one step, ``(dist, 2 b)``: the travel direction
+  ``phi + b`` points exactly at it, so the control ends exactly on the waypoint;
+* else ``(step_length, b)``: the turn is blended into the move (travel direction
+  ``phi + b/2``, final heading ``phi + b``, the heading of the waypoint from the start of the
+  step), a chase that takes the heading error to zero within a few steps while drifting at most
+  ``step_length * sin(b / 2)`` off the straight segment (0.026 a.u. for the defaults).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from planning.cells import FREE, disc_kernel, thin_free_space
+
+__all__ = [
+    "PathField",
+    "grid_topology",
+    "shortest_paths",
+    "extract_path",
+    "traversable_space",
+    "line_of_sight",
+    "simplify_path",
+    "cells_to_points",
+    "controls_toward",
+    "apply_control_np",
+]
+
+_OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+class PathField(NamedTuple):
+    """Single-source shortest paths over a grid.
+
+    Attributes:
+        cost: path cost from the start, in cells (inf where unreachable).  shape=(H, W), float64
+        predecessor: flat index of the previous cell on a shortest path, -1 at the start and
+            at unreachable cells.                                          shape=(H, W), int64
+        start: ``(row, col)`` of the start cell.
+    """
+
+    cost: np.ndarray
+    predecessor: np.ndarray
+    start: tuple[int, int]
+
+
+@functools.lru_cache(maxsize=8)
+def grid_topology(height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR structure of the 8-connected ``height x width`` grid graph (cached per shape).
+
+    Returns:
+        ``(indptr (H W + 1,), indices (E,), lengths (E,))``: neighbour lists of the flat cell
+        indices in row-major order, each neighbour's step length in cells (1 or sqrt(2)).
+        Read-only arrays.
+    """
+    n = height * width
+    ii, jj = np.divmod(np.arange(n, dtype=np.int64), width)
+    nb = np.empty((n, 8), dtype=np.int32)
+    ok = np.empty((n, 8), dtype=bool)
+    lengths = np.empty(8)
+    for k, (di, dj) in enumerate(_OFFSETS):
+        a, b = ii + di, jj + dj
+        ok[:, k] = (a >= 0) & (a < height) & (b >= 0) & (b < width)
+        nb[:, k] = a * width + b
+        lengths[k] = math.hypot(di, dj)
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(ok.sum(axis=1), out=indptr[1:])
+    indices = np.ascontiguousarray(nb[ok])
+    lens = np.ascontiguousarray(np.broadcast_to(lengths, (n, 8))[ok])
+    for arr in (indptr, indices, lens):
+        arr.setflags(write=False)
+    return indptr, indices, lens
+
+
+def shortest_paths(traversable: np.ndarray, start: tuple[int, int]) -> PathField:
+    """Costs and predecessors of the shortest 8-connected paths from one cell to all cells.
+
+    The start cell is always treated as traversable.
+
+    Args:
+        traversable: ``(H, W)`` bool, the cells a path may use.
+        start: ``(row, col)`` of the start.
+
+    Returns:
+        :class:`PathField` with costs in cells (multiply by the resolution for a.u.).
+
+    Raises:
+        ValueError: if the mask is not 2-D or the start lies outside it.
+    """
+    trav = np.asarray(traversable, dtype=bool)
+    if trav.ndim != 2:
+        raise ValueError(f"traversable mask must be 2-D, got shape {trav.shape}")
+    h, w = trav.shape
+    r, c = int(start[0]), int(start[1])
+    if not (0 <= r < h and 0 <= c < w):
+        raise ValueError(f"start cell {(r, c)} outside the {h} x {w} grid")
+    trav = trav.copy()
+    trav[r, c] = True
+    indptr, indices, lens = grid_topology(h, w)
+    data = np.where(trav.reshape(-1)[indices], lens, np.inf)
+    graph = sp.csr_matrix((data, indices, indptr), shape=(h * w, h * w))
+    graph.has_sorted_indices = True
+    cost, pred = dijkstra(graph, directed=True, indices=r * w + c, return_predecessors=True)
+    pred = pred.astype(np.int64)
+    pred[pred < 0] = -1
+    return PathField(cost.reshape(h, w), pred.reshape(h, w), (r, c))
+
+
+def extract_path(field: PathField, goal: tuple[int, int]) -> np.ndarray | None:
+    """The shortest path from the field's start to ``goal``.
+
+    Args:
+        field: a :class:`PathField`.
+        goal: ``(row, col)``.
+
+    Returns:
+        ``(n, 2)`` int64 ``(row, col)`` cells from start to goal, or None if unreachable.
+    """
+    h, w = field.cost.shape
+    gr, gc = int(goal[0]), int(goal[1])
+    if not (0 <= gr < h and 0 <= gc < w) or not np.isfinite(field.cost[gr, gc]):
+        return None
+    pred = field.predecessor.reshape(-1)
+    start = field.start[0] * w + field.start[1]
+    node = gr * w + gc
+    out = [node]
+    while node != start:
+        node = int(pred[node])
+        out.append(node)
+    flat = np.array(out[::-1], dtype=np.int64)
+    return np.stack(np.divmod(flat, w), axis=1)
+
+
+def traversable_space(classes: np.ndarray, start: tuple[int, int], robot_radius: float,
+                      resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Thinned free space, plus an escape zone joining the robot to it when it is off it.
+
+    When the robot's cell is not in the thinned space (the robot stands closer than its radius
+    to an obstacle or unknown cell, e.g. after localisation noise), the free cells within
+    ``robot_radius + 2`` cells of it are added, so the robot can drive out along free space to
+    the nearest thinned cell. The start cell itself is always traversable.
+
+    Args:
+        classes: ``(H, W)`` int8 classes.
+        start: ``(row, col)`` of the robot.
+        robot_radius: a.u.
+        resolution: a.u. per cell.
+
+    Returns:
+        ``(traversable (H, W) bool, escape (H, W) bool)``; ``escape`` marks the added cells
+        (empty when the robot is on the thinned space).
+    """
+    thinned = thin_free_space(classes, robot_radius, resolution)
+    escape = np.zeros_like(thinned)
+    r, c = start
+    if not thinned[r, c]:
+        seed = np.zeros(thinned.shape, dtype=np.uint8)
+        seed[r, c] = 1
+        zone = cv2.dilate(seed, disc_kernel(robot_radius / resolution + 2.0)) > 0
+        escape = zone & (classes == FREE) & ~thinned
+        escape[r, c] = True
+    return thinned | escape, escape
+
+
+def line_of_sight(traversable: np.ndarray, a, b, samples_per_cell: int = 4) -> bool:
+    """True when the straight segment between two cell centres stays on traversable cells.
+
+    Args:
+        traversable: ``(H, W)`` bool.
+        a: ``(row, col)`` (float allowed).
+        b: ``(row, col)``.
+        samples_per_cell: samples per cell length along the segment.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    n = int(math.ceil(np.hypot(*(b - a)) * samples_per_cell)) + 1
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    pts = np.floor(a + t * (b - a) + 0.5).astype(np.int64)
+    h, w = traversable.shape
+    if pts.min() < 0 or pts[:, 0].max() >= h or pts[:, 1].max() >= w:
+        return False
+    return bool(traversable[pts[:, 0], pts[:, 1]].all())
+
+
+def simplify_path(cells: np.ndarray, traversable: np.ndarray) -> np.ndarray:
+    """String pulling: keep the path cells where the straight line of sight breaks.
+
+    Args:
+        cells: ``(n, 2)`` int path from :func:`extract_path`.
+        traversable: ``(H, W)`` bool, the space the path lies on.
+
+    Returns:
+        ``(m, 2)`` int waypoints, a subsequence of ``cells`` with the same first and last cell.
+    """
+    cells = np.asarray(cells)
+    if len(cells) <= 2:
+        return cells.copy()
+    keep = [0]
+    anchor = 0
+    j = anchor + 1
+    while j < len(cells) - 1:
+        if line_of_sight(traversable, cells[anchor], cells[j + 1]):
+            j += 1
+        else:
+            keep.append(j)
+            anchor = j
+            j = anchor + 1
+    keep.append(len(cells) - 1)
+    return cells[keep].copy()
+
+
+def cells_to_points(cells: np.ndarray, spec) -> np.ndarray:
+    """Cell centres ``(n, 2)`` ``(row, col)`` -> map-frame points ``(n, 2)`` ``(x, y)``."""
+    cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+    x = spec.origin_x + (cells[:, 1] + 0.5) * spec.resolution
+    y = spec.origin_y + (cells[:, 0] + 0.5) * spec.resolution
+    return np.stack([x, y], axis=1)
+
+
+def _wrap(a: float) -> float:
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
+
+def apply_control_np(pose, control) -> np.ndarray:
+    """Float64 noise-free motion, as :func:`jaxslam.se2.apply_control`. ``(3,), (2,) -> (3,)``."""
+    x, y, phi = (float(v) for v in pose)
+    d, dphi = float(control[0]), float(control[1])
+    mid = phi + 0.5 * dphi
+    return np.array([x + d * math.cos(mid), y + d * math.sin(mid), _wrap(phi + dphi)])
+
+
+def controls_toward(pose, waypoints, step_length: float, *,
+                    turn_in_place_above: float = math.pi / 6, tolerance: float = 0.0,
+                    max_controls: int = 100_000) -> np.ndarray:
+    """Controls that drive a pose through waypoints (the scheme in the module docstring).
+
+    Open loop: ``controls_toward(pose, waypoints, step)`` gives the whole control sequence,
+    which, applied without noise, ends exactly on the last waypoint (up to rounding). Closed
+    loop (mission): call it at every step with the current *estimated* pose and the remaining
+    waypoints and execute the first control; leading waypoints within ``tolerance`` of the
+    pose count as reached and are skipped, so a noisy pose does not circle a passed waypoint.
+
+    Args:
+        pose: ``(3,)`` the start pose ``[x, y, phi]``.
+        waypoints: ``(n, 2)`` map-frame points ``(x, y)`` to visit in order.
+        step_length: the longest ``d`` of a control (a.u., > 0).
+        turn_in_place_above: bearing (rad) above which the robot first turns in place.
+        tolerance: a waypoint within this distance of the pose counts as reached.
+        max_controls: a guard against a non-terminating chase.
+
+    Returns:
+        ``(L, 2)`` float64 controls ``[d, dphi]`` (``L = 0`` when all waypoints are reached).
+
+    Raises:
+        ValueError: on malformed input, or if the guard is hit.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+    if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"pose must be a finite (3,) array, got {pose!r}")
+    if not np.all(np.isfinite(wps)):
+        raise ValueError("waypoints must be finite")
+    if not (step_length > 0 and math.isfinite(step_length)):
+        raise ValueError(f"step_length must be > 0, got {step_length}")
+    eps = 1e-9
+    tol = max(float(tolerance), eps)
+    k = 0
+    while k < len(wps) and math.hypot(*(wps[k] - pose[:2])) <= tol:
+        k += 1
+    out = []
+    while k < len(wps):
+        dx, dy = wps[k] - pose[:2]
+        dist = math.hypot(dx, dy)
+        if dist <= eps:
+            k += 1
+            continue
+        bearing = _wrap(math.atan2(dy, dx) - pose[2])
+        if abs(bearing) > turn_in_place_above:
+            u = (0.0, bearing)
+        elif dist <= step_length:
+            u = (dist, 2.0 * bearing)
+        else:
+            u = (step_length, bearing)
+        out.append(u)
+        pose = apply_control_np(pose, u)
+        if u[0] == dist:
+            pose[:2] = wps[k]  # snap away the rounding of cos/sin so the next bearing is clean
+            k += 1
+        if len(out) > max_controls:
+            raise ValueError(f"controls_toward: no arrival after {max_controls} controls")
+    return np.array(out, dtype=np.float64).reshape(-1, 2)
