@@ -1,0 +1,257 @@
+"""RFS-OG-SLAM: the Rao-Blackwellised particle filter of the note's section 2.
+
+Each particle carries a pose and its own occupancy grid (log-odds). One step:
+
+1. sample every particle's pose through the motion model ``pi(theta_k | theta_{k-1}, u_k)``;
+2. gate each return to the cells around it and scatter ``S_n = sum_z g_n / (lambda c)`` (eq. 3);
+3. cast a polar depth buffer in the particle's own map (opaque: prior occupancy above the
+   threshold, or ``S_n > 1`` from this scan, MODEL.md) and find the visible cells;
+4. weight the particle by eq. 4 against its *prior* map;
+5. update its map by eq. 2 in log-odds form in the visible cells within ``R_max``, clamped;
+6. resample systematically when the effective sample size drops below ``threshold * S``.
+
+Resampling uses the stop-gradient construction of Scibior and Wood (2021): after resampling,
+the log weights are ``lw[a] - stop_gradient(lw[a]) - log S``, equal to ``-log S`` in value,
+whose gradient carries the score of the ancestor weights. The forward pass is unchanged.
+
+``make_filter(spec)`` returns ``(init, step)`` in the manner of optax and blackjax; ``run``
+replays a whole log as one ``lax.scan``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxslam import grid as grid_ops
+from jaxslam import measurement, motion, raycast, resampling
+from jaxslam.spec import FilterSpec, Params, Scan
+
+__all__ = [
+    "FilterState",
+    "StepInfo",
+    "make_filter",
+    "init_state",
+    "step",
+    "run",
+    "map_estimate",
+    "pose_estimate",
+    "particle_step",
+]
+
+
+class FilterState(NamedTuple):
+    """The particle set (leading axis S).
+
+    Attributes:
+        log_weights: normalised log weights.        shape=(S,), dtype=float32
+        poses: particle poses in the map frame.     shape=(S, 3), dtype=float32
+        logodds: per-particle occupancy log-odds.   shape=(S, H, W), dtype=float32
+    """
+
+    log_weights: jax.Array
+    poses: jax.Array
+    logodds: jax.Array
+
+
+class StepInfo(NamedTuple):
+    """Diagnostics of one step.
+
+    Attributes:
+        ess: effective sample size before resampling.               shape=(), float32
+        resampled: whether the particles were resampled.            shape=(), bool
+        log_marginal: ``log sum_i w_{k-1,i} f(Z_k | r_i, theta_i)``,
+            the log marginal likelihood increment.                  shape=(), float32
+        log_likelihoods: eq. 4 per particle.                        shape=(S,), float32
+    """
+
+    ess: jax.Array
+    resampled: jax.Array
+    log_marginal: jax.Array
+    log_likelihoods: jax.Array
+
+
+def init_state(spec: FilterSpec, pose=None) -> FilterState:
+    """Equal weights, every particle at ``pose`` (default the zero pose), all cells at 0.5."""
+    s = spec.n_particles
+    p = jnp.zeros((3,), jnp.float32) if pose is None else jnp.asarray(pose, jnp.float32)
+    return FilterState(
+        log_weights=jnp.full((s,), -math.log(s), jnp.float32),
+        poses=jnp.broadcast_to(p, (s, 3)).astype(jnp.float32),
+        logodds=jnp.zeros((s,) + spec.grid.shape, jnp.float32),
+    )
+
+
+def _opaque(logodds, ratio, nearest, params: Params, spec: FilterSpec):
+    """Cells that stop a visibility ray for one particle, ``(H, W)`` bool."""
+    opaque = logodds > params.opaque_logodds
+    if spec.opaque_from_scan == "ratio":
+        opaque = opaque | (ratio > 1.0)
+    elif spec.opaque_from_scan == "endpoint":
+        hits = jnp.zeros((spec.grid.n_cells,), bool)
+        hits = hits.at[jnp.where(nearest >= 0, nearest, spec.grid.n_cells)].set(True,
+                                                                                mode="drop")
+        opaque = opaque | hits.reshape(spec.grid.shape)
+    return opaque
+
+
+def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
+                      spec: FilterSpec):
+    """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update."""
+    opaque = _opaque(logodds, ratio, nearest, params, spec)
+    depth = raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor)
+    loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
+    visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor)
+    new = grid_ops.update_logodds(logodds, visible, ratio, params)
+    return new, loglik
+
+
+def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
+                  spec: FilterSpec):
+    """One particle's move, weight and map update (the single-item form; tests use it).
+
+    Args:
+        pose: ``(3,)`` previous pose.
+        logodds: ``(H, W)`` prior map.
+        normals: ``(2,)`` standard normals driving the motion noise.
+        control: ``(2,)``.
+        scan: ``(M,)`` padded scan.
+        params, spec: model.
+
+    Returns:
+        ``(pose (3,), logodds (H, W), loglik ())``.
+    """
+    new_pose = motion.sample_from_normals(pose, control, params.motion_noise, normals)
+    flat, value, nearest = measurement.ratio_stencil(new_pose, scan, params, spec)
+    ratio = jnp.zeros((spec.grid.n_cells,), jnp.float32).at[flat.reshape(-1)].add(
+        value.reshape(-1)).reshape(spec.grid.shape)
+    new_map, loglik = _weigh_and_update(new_pose, logodds, ratio, nearest, scan, params, spec)
+    return new_pose, new_map, loglik
+
+
+def step(key, state: FilterState, control, scan: Scan, params: Params, spec: FilterSpec):
+    """One filter step over all particles.
+
+    Args:
+        key: PRNG key (split into motion and resampling subkeys).
+        state: the particle set.
+        control: ``(2,)`` the commanded control ``u_k``.
+        scan: ``(M,)`` padded scan ``Z_k``.
+        params: traced model parameters.
+        spec: static filter spec.
+
+    Returns:
+        ``(state, info)``.
+    """
+    key_motion, key_resample = jax.random.split(key)
+    s = spec.n_particles
+    normals = jax.random.normal(key_motion, (s, 2), jnp.float32)
+    poses = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
+        state.poses, control, params.motion_noise, normals)
+
+    hw = spec.grid.n_cells
+
+    # Eq. 3 sums: one flat scatter over all particles (faster than a vmapped scatter).
+    flat, value, nearest = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
+        poses, scan, params, spec)
+    offset = (jnp.arange(s, dtype=jnp.int32) * hw)[:, None, None]
+    # The barrier stops XLA from fusing the stencil's arithmetic into the (serial) scatter
+    # loop, which made the scatter ~5x slower on the CPU.
+    index, value = jax.lax.optimization_barrier(((flat + offset).reshape(-1), value.reshape(-1)))
+    ratio = jnp.zeros((s * hw,), jnp.float32).at[index].add(value, mode="promise_in_bounds")
+    ratio = ratio.reshape((s,) + spec.grid.shape)
+
+    logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
+        poses, state.logodds, ratio, nearest, scan, params, spec)
+
+    log_w, log_marginal = resampling.normalise(state.log_weights + loglik)
+    ess = resampling.effective_sample_size(log_w)
+    threshold = params.resample_threshold
+    do_resample = (ess < threshold * s) | (threshold >= 1.0)
+
+    def resample(args):
+        lw, p, m = args
+        idx = resampling.systematic(key_resample, jnp.exp(lw), s)
+        a = lw[idx]
+        return a - jax.lax.stop_gradient(a) - math.log(s), p[idx], m[idx]
+
+    log_w, poses, logodds = jax.lax.cond(do_resample, resample, lambda args: args,
+                                         (log_w, poses, logodds))
+    info = StepInfo(ess=ess, resampled=do_resample, log_marginal=log_marginal,
+                    log_likelihoods=loglik)
+    return FilterState(log_w, poses, logodds), info
+
+
+def make_filter(spec: FilterSpec, donate: bool = True):
+    """Build ``(init, step)`` for a spec, with ``step`` jitted once.
+
+    Args:
+        spec: static filter spec.
+        donate: donate the state's buffers to the step (the grids are reused in place).
+
+    Returns:
+        ``init(pose=None) -> FilterState`` and
+        ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``.
+    """
+
+    def _init(pose=None):
+        return init_state(spec, pose)
+
+    def _step(key, state, control, scan, params):
+        return step(key, state, control, scan, params, spec)
+
+    jitted = jax.jit(_step, donate_argnums=(1,) if donate else ())
+    return _init, jitted
+
+
+def pose_estimate(state: FilterState):
+    """Weighted mean position and circular mean heading, ``(3,)``."""
+    w = jnp.exp(state.log_weights - jax.scipy.special.logsumexp(state.log_weights))
+    xy = jnp.sum(w[:, None] * state.poses[:, :2], axis=0)
+    c = jnp.sum(w * jnp.cos(state.poses[:, 2]))
+    sn = jnp.sum(w * jnp.sin(state.poses[:, 2]))
+    return jnp.concatenate([xy, jnp.arctan2(sn, c)[None]])
+
+
+def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = None):
+    """The map estimate ``r_hat``: the particles' average occupancy (the note), ``(H, W)``.
+
+    Args:
+        state: particles.
+        spec: provides the default (``spec.map_estimate``).
+        weighted: override: weight the average by the particle weights.
+    """
+    use_w = (spec.map_estimate == "weighted") if weighted is None else weighted
+    prob = grid_ops.occupancy(state.logodds)
+    if use_w:
+        w = jnp.exp(state.log_weights - jax.scipy.special.logsumexp(state.log_weights))
+        return jnp.tensordot(w, prob, axes=1)
+    return jnp.mean(prob, axis=0)
+
+
+def run(key, state: FilterState, controls, scans: Scan, params: Params, spec: FilterSpec):
+    """Replay a whole log offline as one ``lax.scan``.
+
+    Args:
+        key: PRNG key (one subkey per step).
+        state: initial particles.
+        controls: ``(T, 2)``.
+        scans: :class:`Scan` of ``(T, M)`` arrays.
+        params, spec: model.
+
+    Returns:
+        ``(final_state, infos, pose_estimates)``: a :class:`StepInfo` of ``(T, ...)``
+        arrays and the ``(T, 3)`` pose estimate after each step.
+    """
+    keys = jax.random.split(key, controls.shape[0])
+
+    def _step(st, xs):
+        k, u, z = xs
+        st, info = step(k, st, u, z, params, spec)
+        return st, (info, pose_estimate(st))
+
+    final, (infos, est) = jax.lax.scan(_step, state, (keys, controls, scans))
+    return final, infos, est

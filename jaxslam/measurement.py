@@ -1,0 +1,181 @@
+"""The RFS measurement model of a ranging sensor (note eq. 2-4, MODEL.md).
+
+Single-particle, single-scan functions; callers ``vmap`` them across particles and draws.
+
+* ``g_n(z | theta)``: the normalised 2-D Gaussian density in (range, bearing) of a return
+  from the centre of cell ``n``, bearing difference wrapped to (-pi, pi].
+* ``c(z) = rho / (pi R_max^2)``: clutter uniform over the disc, in (range, bearing).
+* ``S_n = sum_z g_n(z | theta) / (lambda c(z))`` (eq. 3), gated to a small stencil of cells
+  around each return, where ``g_n`` is not negligible (sigma_r is half a cell).
+* eq. 4: ``log f(Z | r, theta) = sum_z log([1 - d r_nz] lambda c(z) + d r_nz g_nz(z | theta))``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jaxslam import raycast
+from jaxslam.se2 import atan2, wrap_angle
+from jaxslam.spec import FilterSpec, GridSpec, Params, Scan, SensorSpec
+
+__all__ = [
+    "endpoints",
+    "log_clutter",
+    "log_g",
+    "ratio_stencil",
+    "ratio_sum",
+    "log_likelihood",
+    "log_likelihood_terms",
+]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def endpoints(pose, scan: Scan):
+    """Map-frame end points of the returns, ``(M, 2)``."""
+    a = pose[2] + scan.bearings
+    return jnp.stack([pose[0] + scan.ranges * jnp.cos(a), pose[1] + scan.ranges * jnp.sin(a)],
+                     axis=-1)
+
+
+def log_clutter(ranges, params: Params, sensor: SensorSpec):
+    """``log(lambda c(z))`` with ``c(rho, b) = rho / (pi R_max^2)``. ``(M,) -> (M,)``."""
+    rho = jnp.maximum(ranges, 1e-6)
+    return jnp.log(params.clutter_rate) + jnp.log(rho) - math.log(math.pi * sensor.r_max ** 2)
+
+
+def log_g(pose, cell_xy, ranges, bearings, params: Params):
+    """``log g_n(z | theta)`` for cell centres ``cell_xy (..., 2)`` and returns ``(...)``."""
+    dx = cell_xy[..., 0] - pose[0]
+    dy = cell_xy[..., 1] - pose[1]
+    rho_n = jnp.sqrt(dx * dx + dy * dy)
+    b_n = atan2(dy, dx) - pose[2]
+    er = (ranges - rho_n) / params.sigma_r
+    eb = wrap_angle(bearings - b_n) / params.sigma_b
+    return (-0.5 * (er * er + eb * eb) - _LOG_2PI - jnp.log(params.sigma_r)
+            - jnp.log(params.sigma_b))
+
+
+def _nearest_cell(xy, grid: GridSpec):
+    col = jnp.floor((xy[..., 0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
+    row = jnp.floor((xy[..., 1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    return row, col
+
+
+def _centre(row, col, grid: GridSpec):
+    return jnp.stack([grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution,
+                      grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution], -1)
+
+
+def ratio_stencil(pose, scan: Scan, params: Params, spec: FilterSpec):
+    """Per-return contributions ``g_n(z) / (lambda c(z))`` to the cells around each return.
+
+    Args:
+        pose: ``(3,)``.
+        scan: a padded :class:`Scan` with ``(M,)`` arrays.
+        params: model parameters.
+        spec: filter spec (grid, sensor, ``gate_cells``).
+
+    Returns:
+        ``(flat_index, value, nearest)``: ``(M, G*G)`` int32 flat cell indices (clipped into
+        the grid), ``(M, G*G)`` float32 ratios (0 for padding and cells outside the grid), and
+        ``(M,)`` the flat index of the cell nearest each return (-1 outside the grid), with
+        ``G = 2 * gate_cells + 1``.
+    """
+    grid = spec.grid
+    g = spec.gate_cells
+    xy = endpoints(pose, scan)
+    row0, col0 = _nearest_cell(xy, grid)
+    off = jnp.arange(-g, g + 1, dtype=jnp.int32)
+    drow = jnp.repeat(off, 2 * g + 1)
+    dcol = jnp.tile(off, 2 * g + 1)
+    rows = row0[:, None] + drow[None, :]
+    cols = col0[:, None] + dcol[None, :]
+    inside = (rows >= 0) & (rows < grid.height) & (cols >= 0) & (cols < grid.width)
+    lg = log_g(pose, _centre(rows, cols, grid), scan.ranges[:, None], scan.bearings[:, None],
+               params)
+    lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]
+    ok = inside & scan.mask[:, None]
+    value = jnp.where(ok, jnp.exp(lg - lc), 0.0)
+    flat = jnp.where(inside, rows * grid.width + cols, 0)
+    in0 = (row0 >= 0) & (row0 < grid.height) & (col0 >= 0) & (col0 < grid.width)
+    nearest = jnp.where(in0 & scan.mask, row0 * grid.width + col0, -1)
+    return flat, value, nearest
+
+
+def ratio_sum(pose, scan: Scan, params: Params, spec: FilterSpec):
+    """``S_n`` of eq. 3 for every cell, ``(H, W)`` float32 (scatter-add of the stencils)."""
+    flat, value, _ = ratio_stencil(pose, scan, params, spec)
+    out = jnp.zeros((spec.grid.n_cells,), jnp.float32)
+    out = out.at[flat.reshape(-1)].add(value.reshape(-1), mode="promise_in_bounds")
+    return out.reshape(spec.grid.shape)
+
+
+def _corners(xy, grid: GridSpec, how: str):
+    """Cells that carry a return's likelihood and their weights.
+
+    ``nearest``: the cell nearest the end point, weight 1 (the note). ``bilinear``: the four
+    cells around it with bilinear weights, which makes eq. 4 continuous in the pose.
+
+    Returns ``(rows, cols, weights)``, each ``(M, C)`` with C = 1 or 4.
+    """
+    if how == "nearest":
+        row, col = _nearest_cell(xy, grid)
+        return row[:, None], col[:, None], jnp.ones(row.shape + (1,), jnp.float32)
+    fc, fr = grid.world_to_cell(xy[..., 0], xy[..., 1])
+    c0 = jnp.floor(fc)
+    r0 = jnp.floor(fr)
+    tc = (fc - c0)[:, None]
+    tr = (fr - r0)[:, None]
+    c0 = c0.astype(jnp.int32)[:, None]
+    r0 = r0.astype(jnp.int32)[:, None]
+    rows = jnp.concatenate([r0, r0, r0 + 1, r0 + 1], axis=1)
+    cols = jnp.concatenate([c0, c0 + 1, c0, c0 + 1], axis=1)
+    w = jnp.concatenate([(1 - tr) * (1 - tc), (1 - tr) * tc, tr * (1 - tc), tr * tc], axis=1)
+    return rows, cols, w
+
+
+def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
+    """Per-return log-likelihood of eq. 4, ``(M,)`` (0 for padding).
+
+    ``d_n = P_d`` when cell ``n`` lies in the grid, within ``R_max`` and is visible from the
+    pose by the depth buffer ``depth``, else 0 (the return can then only be clutter). With
+    ``spec.likelihood == "bilinear"`` the bracket of eq. 4 is interpolated bilinearly over the
+    four cells around the end point (each with its own ``r``, ``d`` and ``g``).
+
+    Args:
+        pose: ``(3,)``.
+        logodds: ``(H, W)`` the particle's prior map in log-odds.
+        depth: ``(n_vis_bins,)`` depth buffer from this pose (:func:`raycast.depth_buffer`).
+        scan: padded scan ``(M,)``.
+        params: model parameters.
+        spec: filter spec.
+    """
+    grid = spec.grid
+    h, w = grid.shape
+    xy = endpoints(pose, scan)
+    rows, cols, wts = _corners(xy, grid, spec.likelihood)  # (M, C)
+    centre = _centre(rows, cols, grid)  # (M, C, 2)
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    vis = raycast.points_visible(centre[..., 0] - pose[0], centre[..., 1] - pose[1], depth,
+                                 grid, spec.sensor)
+    l = logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)]
+    r = jax.nn.sigmoid(l)
+    d = jnp.where(vis & inside, params.p_d, 0.0)
+    lg = log_g(pose, centre, scan.ranges[:, None], scan.bearings[:, None], params)
+    lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]
+    dr = d * r
+    # log of w * ([1 - d r] lambda c + d r g), summed over the corners in log space.
+    term = jnp.logaddexp(jnp.log1p(-dr) + lc, jnp.log(jnp.maximum(dr, 1e-30)) + lg)
+    term = jnp.where(dr > 0, term, lc) + jnp.log(jnp.maximum(wts, 1e-30))
+    term = jnp.where(wts > 0, term, -jnp.inf)
+    total = jax.scipy.special.logsumexp(term, axis=1)
+    return jnp.where(scan.mask, total, 0.0)
+
+
+def log_likelihood(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
+    """``log f(Z | r, theta)`` of eq. 4, summed over the returns: a scalar."""
+    return jnp.sum(log_likelihood_terms(pose, logodds, depth, scan, params, spec))

@@ -1,0 +1,136 @@
+"""Visibility by ray casting: a polar depth buffer, then a per-cell range comparison.
+
+MODEL.md, "Measurement model inside the filter": a cell is visible from a pose when it lies
+within ``R_max`` and no opaque cell stands before it on the ray from the pose. The first
+opaque cell on a ray is itself visible; unknown cells are transparent.
+
+The fast form used here (JAX-CPU-NOTES): cast one ray per fine bearing bin and keep the range
+of the *centre* of the first opaque cell it meets (the depth buffer), then compare every
+cell's own centre range with its bin's depth:
+
+    visible_n  <=>  rho_n <= R_max  and  rho_n <= depth[bin(n)] + res / 2.
+
+The tolerance of half a cell keeps the wall cells of a bin that are a little further than the
+one the ray met, while the cell behind a one-cell wall (a whole cell further) stays hidden.
+
+Bins are uniform in the *diamond angle* (a monotone pseudo-angle in [0, 4) that needs one
+division instead of an ``atan2``). With ``N`` bins a bin spans between ``4/N`` and ``8/N``
+radians of true angle (the pseudo-angle's slope is between 1/2 and 1), i.e. 0.22 to 0.45
+degrees for ``N = 1024``: finer than a 0.02 cell seen at 2.5 (0.46 degrees).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslam.spec import GridSpec, SensorSpec
+
+__all__ = ["diamond_angle", "bin_directions", "depth_buffer", "cell_visibility", "n_ray_samples"]
+
+_BIG = 1e6
+
+
+def diamond_angle(dy, dx):
+    """Monotone pseudo-angle of the direction ``(dx, dy)`` in [0, 4).
+
+    0 is +x, 1 is +y, 2 is -x, 3 is -y; ``(0, 0)`` maps to 0.
+    """
+    a = jnp.abs(dx) + jnp.abs(dy)
+    a = jnp.where(a > 0, a, 1.0)
+    p = jnp.where(
+        dy >= 0,
+        jnp.where(dx >= 0, dy / a, 1.0 - dx / a),
+        jnp.where(dx < 0, 2.0 - dy / a, 3.0 + dx / a),
+    )
+    return jnp.where(p >= 4.0, 0.0, p)
+
+
+def bin_directions(n_bins: int) -> np.ndarray:
+    """Unit direction of the centre of each diamond-angle bin, ``(n_bins, 2)`` float64."""
+    p = 4.0 * (np.arange(n_bins) + 0.5) / n_bins
+    q = np.floor(p)
+    f = p - q
+    dx = np.select([q == 0, q == 1, q == 2, q == 3], [1 - f, -f, -(1 - f), f])
+    dy = np.select([q == 0, q == 1, q == 2, q == 3], [f, 1 - f, -f, -(1 - f)])
+    v = np.stack([dx, dy], axis=-1)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def n_ray_samples(grid: GridSpec, sensor: SensorSpec) -> int:
+    """Samples per visibility ray: spacing ``ray_step * resolution`` up to ``R_max``."""
+    return int(math.ceil(sensor.r_max / (sensor.ray_step * grid.resolution)))
+
+
+def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
+    """Range of the first opaque cell centre in each bearing bin, for one particle.
+
+    Args:
+        position: ``(2,)`` the ray origin ``[x, y]`` in the map frame.
+        opaque: ``(H, W)`` bool, the cells that stop a ray.
+        grid: the grid geometry.
+        sensor: provides ``r_max``, ``n_vis_bins`` and ``ray_step``.
+
+    Returns:
+        ``(n_vis_bins,)`` float32 depths; a large number where a ray meets nothing opaque.
+        Rays leave the grid as through transparent cells.
+    """
+    n_bins = sensor.n_vis_bins
+    n_samp = n_ray_samples(grid, sensor)
+    step = sensor.ray_step * grid.resolution
+    dirs = jnp.asarray(bin_directions(n_bins), dtype=jnp.float32)  # (N, 2)
+    s = (jnp.arange(n_samp, dtype=jnp.float32) + 0.5) * step  # (K,)
+    px = position[0] + dirs[:, 0:1] * s[None, :]  # (N, K)
+    py = position[1] + dirs[:, 1:2] * s[None, :]
+    col = jnp.floor((px - grid.origin_x) / grid.resolution).astype(jnp.int32)
+    row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+    flat = jnp.where(inside, row * grid.width + col, 0)
+    hit = inside & opaque.reshape(-1)[flat]
+    cx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution - position[0]
+    cy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution - position[1]
+    rng = jnp.sqrt(cx * cx + cy * cy)
+    cand = jnp.where(hit, rng, _BIG)
+    # Two-stage reduction keeps the min fused (JAX-CPU-NOTES).
+    k1 = _split(n_samp)
+    if k1 > 1:
+        pad = k1 * ((n_samp + k1 - 1) // k1) - n_samp
+        cand = jnp.pad(cand, ((0, 0), (0, pad)), constant_values=_BIG)
+        cand = cand.reshape(n_bins, k1, -1).min(axis=2)
+    return cand.min(axis=1)
+
+
+def _split(n: int) -> int:
+    for k in (5, 4, 6, 8, 3, 2):
+        if n % k == 0 and n > k:
+            return k
+    return 1
+
+
+def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec):
+    """Cells visible from ``position`` given its depth buffer.
+
+    Args:
+        position: ``(2,)``.
+        depth: ``(n_vis_bins,)`` from :func:`depth_buffer`.
+        grid: grid geometry.
+        sensor: sensor geometry.
+
+    Returns:
+        ``(H, W)`` bool.
+    """
+    xs, ys = grid.cell_centres()
+    dx = jnp.asarray(xs, dtype=jnp.float32)[None, :] - position[0]
+    dy = jnp.asarray(ys, dtype=jnp.float32)[:, None] - position[1]
+    return points_visible(dx, dy, depth, grid, sensor)
+
+
+def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec):
+    """Visibility of cell centres at offsets ``(dx, dy)`` from the ray origin (any shape)."""
+    n_bins = sensor.n_vis_bins
+    rng = jnp.sqrt(dx * dx + dy * dy)
+    b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
+                 n_bins - 1)
+    return (rng <= sensor.r_max) & (rng <= depth[b] + 0.5 * grid.resolution)

@@ -1,0 +1,41 @@
+"""Resampling and effective sample size, on log weights (blackjax's conventions)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["systematic", "effective_sample_size", "normalise"]
+
+
+def normalise(log_weights):
+    """Log weights shifted so that ``logsumexp == 0``; returns ``(normalised, log_total)``."""
+    total = jax.scipy.special.logsumexp(log_weights)
+    return log_weights - total, total
+
+
+def effective_sample_size(log_weights):
+    """``1 / sum w_i^2`` of the normalised weights. ``(S,) -> ()``."""
+    lw, _ = normalise(log_weights)
+    return jnp.exp(-jax.scipy.special.logsumexp(2.0 * lw))
+
+
+def systematic(key, weights, num_samples: int):
+    """Systematic resampling: one uniform offset, ``num_samples`` evenly spaced pointers.
+
+    Args:
+        key: PRNG key.
+        weights: ``(S,)`` non-negative weights summing to 1.
+        num_samples: number of indices to draw.
+
+    Returns:
+        ``(num_samples,)`` int32 indices into the weights; each index ``i`` appears
+        ``floor(n w_i)`` or ``ceil(n w_i)`` times, and ``n w_i`` times in expectation.
+    """
+    n = num_samples
+    u = jax.random.uniform(key, (), dtype=jnp.float32)
+    pointers = (jnp.arange(n, dtype=jnp.float32) + u) / n
+    cdf = jnp.cumsum(weights)
+    cdf = cdf / cdf[-1]
+    idx = jnp.searchsorted(cdf, pointers, side="right")
+    return jnp.clip(idx, 0, weights.shape[0] - 1).astype(jnp.int32)
