@@ -1,0 +1,170 @@
+"""Cell classes, frontier cells, clusters and termination on hand-drawn maps."""
+
+import numpy as np
+import pytest
+
+from planning.cells import FREE, OCCUPIED, UNKNOWN, classify, disc_kernel, thin_free_space
+from planning.frontiers import find_frontiers, termination
+from planning.settings import PlannerSettings
+
+VALUE = {".": 0.1, "?": 0.5, "#": 0.95}
+
+
+def draw(rows):
+    """'.' free, '?' unknown, '#' occupied; row 0 of the list is grid row 0."""
+    return np.array([[VALUE[ch] for ch in r] for r in rows], dtype=np.float64)
+
+
+def reference_frontier(classes):
+    """The definition, cell by cell: free, an unknown 4-neighbour, no occupied 8-neighbour."""
+    h, w = classes.shape
+    out = np.zeros((h, w), bool)
+    for i in range(h):
+        for j in range(w):
+            if classes[i, j] != FREE:
+                continue
+            four = [(i + a, j + b) for a, b in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+            eight = [(i + a, j + b) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)]
+            inside = lambda c: 0 <= c[0] < h and 0 <= c[1] < w  # noqa: E731
+            unk = any(inside(c) and classes[c] == UNKNOWN for c in four)
+            occ = any(inside(c) and classes[c] == OCCUPIED for c in eight)
+            out[i, j] = unk and not occ
+    return out
+
+
+def test_classify_thresholds():
+    s = PlannerSettings()
+    p = np.array([[0.0, 0.17, 0.2999, 0.3, 0.5, 0.7, 0.7001, 0.99, 1.0]])
+    got = classify(p, s)[0]
+    want = [FREE, FREE, FREE, UNKNOWN, UNKNOWN, UNKNOWN, OCCUPIED, OCCUPIED, OCCUPIED]
+    assert got.tolist() == want
+
+
+@pytest.mark.parametrize("bad, msg", [
+    (np.zeros(4), "2-D"),
+    (np.full((3, 3), np.nan), "non-finite"),
+    (np.full((3, 3), 1.5), r"\[0, 1\]"),
+])
+def test_bad_map_is_named(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        find_frontiers(bad)
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match="free_below"):
+        PlannerSettings(free_below=0.6)
+    with pytest.raises(ValueError, match="step_length"):
+        PlannerSettings(step_length=0.0)
+
+
+def test_tiny_map_known_frontier():
+    m = draw([
+        "########",
+        "#......?",
+        "#......?",
+        "#......?",
+        "#....#??",
+        "########",
+    ])
+    fr = find_frontiers(m, PlannerSettings(min_cluster_size=0))
+    # (1,6) touches the top wall, (3,6) touches the wall cell (4,5): only (2,6) remains.
+    assert np.argwhere(fr.frontier).tolist() == [[2, 6]]
+    assert fr.sizes.tolist() == [1]
+    assert fr.kept.tolist() == [1]
+
+
+def test_probability_valued_map_gives_the_same_frontier_as_the_clean_one():
+    rng = np.random.default_rng(3)
+    clean = np.full((30, 30), 0.5)
+    clean[5:25, 5:20] = 0.1
+    clean[5:25, 4] = 0.95
+    noisy = clean.copy()
+    free, occ = clean == 0.1, clean == 0.95
+    noisy[free] = rng.uniform(0.01, 0.29, free.sum())
+    noisy[occ] = rng.uniform(0.71, 1.0, occ.sum())
+    unk = clean == 0.5
+    noisy[unk] = rng.uniform(0.31, 0.69, unk.sum())
+    a, b = find_frontiers(clean), find_frontiers(noisy)
+    np.testing.assert_array_equal(a.frontier, b.frontier)
+    assert a.frontier.sum() > 0
+
+
+def cluster_map():
+    """An 18 x 18 free room in a wall ring, unknown outside, with two wall openings."""
+    m = np.full((26, 26), VALUE["?"])
+    m[3, 3:23] = m[22, 3:23] = m[3:23, 3] = m[3:23, 22] = VALUE["#"]
+    m[4:22, 4:22] = VALUE["."]
+    m[4:21, 3] = VALUE["?"]  # left opening, rows 4..20: frontier rows 5..19 = 15 cells
+    m[6:22, 22] = VALUE["?"]  # right opening, rows 6..21: frontier rows 7..20 = 14 cells
+    return m
+
+
+def test_clusters_sizes_and_the_14_cell_rule():
+    fr = find_frontiers(cluster_map())
+    want = np.zeros((26, 26), bool)
+    want[5:20, 4] = True
+    want[7:21, 21] = True
+    np.testing.assert_array_equal(fr.frontier, want)
+    np.testing.assert_array_equal(fr.frontier, reference_frontier(fr.classes))
+    assert sorted(fr.sizes.tolist()) == [14, 15]
+    assert len(fr.kept) == 1
+    kept = fr.kept[0]
+    assert fr.sizes[kept - 1] == 15
+    np.testing.assert_allclose(fr.centres[kept - 1], [12.0, 4.0])
+    # with the threshold one lower, both survive, largest first
+    fr13 = find_frontiers(cluster_map(), PlannerSettings(min_cluster_size=13))
+    assert [fr13.sizes[k - 1] for k in fr13.kept] == [15, 14]
+
+
+def test_open_room_is_one_cluster():
+    # a free 2 x 4 patch in unknown space: every free cell is a frontier cell, one cluster
+    m = draw([
+        "??????",
+        "?....?",
+        "?....?",
+        "??????",
+    ])
+    fr = find_frontiers(m, PlannerSettings(min_cluster_size=0))
+    np.testing.assert_array_equal(fr.frontier, reference_frontier(fr.classes))
+    assert fr.frontier.sum() == 8 and fr.sizes.tolist() == [8]
+
+
+def test_random_blobs_match_the_definition():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        base = rng.uniform(size=(8, 8))
+        big = np.kron(base, np.ones((5, 5)))  # blocky, so every region is several cells wide
+        p = np.where(big < 0.5, 0.1, np.where(big < 0.85, 0.5, 0.95))
+        fr = find_frontiers(p)
+        np.testing.assert_array_equal(fr.frontier, reference_frontier(fr.classes))
+
+
+def test_termination():
+    closed = draw([
+        "#######",
+        "#.....#",
+        "#.....#",
+        "#######",
+    ])
+    t = termination(find_frontiers(closed))
+    assert t.done and t.reason.startswith("no cluster") and t.largest == 0
+    t = termination(find_frontiers(cluster_map()))
+    assert not t.done and t.largest == 15
+    t = termination(find_frontiers(cluster_map()), n_reachable=0)
+    assert t.done and t.reason.startswith("unreachable")
+    small = find_frontiers(cluster_map(), PlannerSettings(min_cluster_size=15))
+    t = termination(small, PlannerSettings(min_cluster_size=15))
+    assert t.done and "no cluster has more than 15 cells (largest 15)" in t.reason
+
+
+def test_disc_and_erosion_by_hand():
+    assert disc_kernel(0.5).tolist() == [[1]]
+    assert disc_kernel(1.0).tolist() == [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    assert disc_kernel(1.5).tolist() == [[1, 1, 1]] * 3
+    classes = np.full((7, 7), FREE, dtype=np.int8)
+    classes[0, 3] = OCCUPIED
+    thin = thin_free_space(classes, robot_radius=0.2, resolution=0.1)  # 2 cells
+    want = np.zeros((7, 7), bool)
+    want[2:5, 2:5] = True  # 2 cells away from the grid edge ...
+    want[2, 3] = False  # ... and more than 2 from (0, 3)
+    np.testing.assert_array_equal(thin, want)

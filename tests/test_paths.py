@@ -1,0 +1,211 @@
+"""Shortest paths, thinned space, string pulling and controls."""
+
+import heapq
+import math
+
+import numpy as np
+import pytest
+
+from jaxslam import se2
+from planning.cells import FREE, OCCUPIED, UNKNOWN
+from planning.paths import (
+    controls_toward,
+    extract_path,
+    line_of_sight,
+    shortest_paths,
+    simplify_path,
+    traversable_space,
+)
+
+SQ2 = math.sqrt(2.0)
+
+
+def heapq_dijkstra(trav, start):
+    """Plain 8-connected Dijkstra with Euclidean steps, the test's own reference."""
+    h, w = trav.shape
+    dist = np.full((h, w), np.inf)
+    dist[start] = 0.0
+    heap = [(0.0, start)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > dist[i, j]:
+            continue
+        for a in (-1, 0, 1):
+            for b in (-1, 0, 1):
+                if a == b == 0:
+                    continue
+                u, v = i + a, j + b
+                if 0 <= u < h and 0 <= v < w and trav[u, v]:
+                    nd = d + (SQ2 if a and b else 1.0)
+                    if nd < dist[u, v]:
+                        dist[u, v] = nd
+                        heapq.heappush(heap, (nd, (u, v)))
+    return dist
+
+
+def parse(rows):
+    return np.array([[ch == "." for ch in r] for r in rows])
+
+
+def test_hand_drawn_costs():
+    trav = parse([
+        "#######",
+        "#.....#",
+        "#.###.#",
+        "#.....#",
+        "#######",
+    ])
+    f = shortest_paths(trav, (1, 1))
+    assert f.cost[3, 3] == pytest.approx(2.0 + SQ2)  # (1,1)->(2,1)->(3,2)->(3,3)
+    assert f.cost[1, 5] == pytest.approx(4.0)
+    # around the wall: 3 along row 1, a diagonal to (2,5), 1 down (the open grid would be 2 + 2 sqrt2)
+    assert f.cost[3, 5] == pytest.approx(4.0 + SQ2)
+    assert np.isinf(f.cost[2, 3])  # a wall cell
+    path = extract_path(f, (3, 3))
+    assert path.tolist() == [[1, 1], [2, 1], [3, 2], [3, 3]]
+    assert extract_path(f, (2, 3)) is None
+
+
+def test_hand_drawn_open_grid_cost():
+    trav = np.ones((6, 6), bool)
+    f = shortest_paths(trav, (0, 0))
+    assert f.cost[4, 3] == pytest.approx(3 * SQ2 + 1.0)
+    assert f.cost[5, 5] == pytest.approx(5 * SQ2)
+
+
+def test_costs_equal_reference_on_random_maps():
+    rng = np.random.default_rng(1)
+    for trial in range(6):
+        h, w = rng.integers(5, 40, size=2)
+        trav = rng.uniform(size=(h, w)) > rng.uniform(0.1, 0.45)
+        start = (int(rng.integers(h)), int(rng.integers(w)))
+        f = shortest_paths(trav, start)
+        ref = heapq_dijkstra(np.where(np.arange(h * w).reshape(h, w) == start[0] * w + start[1],
+                                      True, trav), start)
+        np.testing.assert_allclose(f.cost, ref, rtol=1e-12, atol=1e-12)
+        # every extracted path is an 8-connected walk on traversable cells whose length is the cost
+        for goal in np.argwhere(np.isfinite(ref))[:50]:
+            p = extract_path(f, tuple(goal))
+            steps = np.diff(p, axis=0)
+            assert np.all(np.abs(steps).max(axis=1) == 1)
+            assert np.all(trav[p[1:, 0], p[1:, 1]])
+            assert np.hypot(*steps.T).sum() == pytest.approx(ref[tuple(goal)], abs=1e-9)
+
+
+def blob_classes(rng, shape=(60, 60), block=6):
+    base = rng.uniform(size=(shape[0] // block, shape[1] // block))
+    big = np.kron(base, np.ones((block, block)))
+    return np.where(big < 0.6, FREE, np.where(big < 0.8, UNKNOWN, OCCUPIED)).astype(np.int8)
+
+
+def test_path_cells_keep_the_robot_radius_clear():
+    rng = np.random.default_rng(7)
+    res, radius = 0.02, 0.07  # 3.5 cells
+    checked = 0
+    for _ in range(8):
+        classes = blob_classes(rng)
+        h, w = classes.shape
+        # non-free cells, including a ring of cells just outside the grid
+        padded = np.pad(classes, 1, constant_values=UNKNOWN)
+        blocked = np.argwhere(padded != FREE) - 1
+        trav, escape = traversable_space(classes, (0, 0), radius, res)
+        cand = np.argwhere(trav & ~escape)
+        if len(cand) == 0:
+            continue
+        start = tuple(cand[rng.integers(len(cand))])
+        trav, escape = traversable_space(classes, start, radius, res)
+        assert not escape.any()
+        f = shortest_paths(trav, start)
+        goals = np.argwhere(np.isfinite(f.cost))
+        for goal in goals[rng.choice(len(goals), size=min(20, len(goals)), replace=False)]:
+            p = extract_path(f, tuple(goal))
+            d = np.hypot(*(p[:, None, :] - blocked[None, :, :]).transpose(2, 0, 1))
+            assert d.min() * res > radius
+            checked += 1
+    assert checked > 50
+
+
+def test_robot_off_the_thinned_space_is_connected():
+    classes = np.full((20, 30), FREE, dtype=np.int8)
+    classes[:, 0] = OCCUPIED
+    trav, escape = traversable_space(classes, (10, 1), 0.1, 0.02)  # 5 cells
+    assert escape[10, 1] and escape.any()
+    f = shortest_paths(trav, (10, 1))
+    assert np.isfinite(f.cost[10, 20])
+    p = extract_path(f, (10, 20))
+    # leaves the wall straight away: once on the thinned space it stays there
+    on_thin = trav[p[:, 0], p[:, 1]] & ~escape[p[:, 0], p[:, 1]]
+    first = int(np.argmax(on_thin))
+    assert on_thin[first:].all()
+
+
+def test_start_outside_grid_is_named():
+    with pytest.raises(ValueError, match="outside"):
+        shortest_paths(np.ones((3, 3), bool), (3, 0))
+
+
+def test_simplify_keeps_line_of_sight():
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        trav = np.kron(rng.uniform(size=(8, 8)) > 0.3, np.ones((4, 4), bool))
+        cells = np.argwhere(trav)
+        start = tuple(cells[0])
+        f = shortest_paths(trav, start)
+        goal = np.argwhere(np.isfinite(f.cost))[-1]
+        p = extract_path(f, tuple(goal))
+        s = simplify_path(p, trav)
+        assert s[0].tolist() == p[0].tolist() and s[-1].tolist() == p[-1].tolist()
+        assert len(s) <= len(p)
+        for a, b in zip(s[:-1], s[1:]):
+            assert line_of_sight(trav, a, b)
+    # straight corridor: only the ends survive
+    trav = np.ones((3, 10), bool)
+    p = np.array([[1, j] for j in range(10)])
+    assert simplify_path(p, trav).tolist() == [[1, 0], [1, 9]]
+
+
+def apply_np(pose, u):
+    """Float64 re-implementation of the motion: turn dphi/2, move d, turn dphi/2."""
+    x, y, phi = pose
+    d, dphi = u
+    return np.array([x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2),
+                     phi + dphi])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_controls_reach_every_waypoint(seed):
+    rng = np.random.default_rng(seed)
+    step = 0.1
+    pose = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-math.pi, math.pi)])
+    wps = pose[:2] + np.cumsum(rng.uniform(-0.8, 0.8, size=(5, 2)), axis=0)
+    u = controls_toward(pose, wps, step)
+    assert u.shape[1] == 2 and np.all(np.abs(u[:, 0]) <= step + 1e-12) and np.all(u[:, 0] >= 0)
+    q = pose.copy()
+    visited = []
+    for c in u:
+        q = apply_np(q, c)
+        visited.append(q[:2].copy())
+    visited = np.array(visited)
+    for w in wps:  # each waypoint is hit (the final control to it lands on it)
+        assert np.min(np.hypot(*(visited - w).T)) < 1e-9
+    assert np.hypot(*(q[:2] - wps[-1])) < 1e-9
+    # not wasteful: within the straight-line distance / step + turns at waypoints + chase slack
+    length = np.hypot(*np.diff(np.vstack([pose[:2], wps]), axis=0).T).sum()
+    assert len(u) <= math.ceil(length / step) + 3 * len(wps)
+    # the same with JAX's own noise-free motion, in float32
+    qj = np.asarray(pose, np.float32)
+    for c in u:
+        qj = se2.apply_control(qj, c.astype(np.float32))
+    assert np.hypot(*(np.asarray(qj)[:2] - wps[-1])) < step
+
+
+def test_controls_closed_loop_tolerance_and_empty():
+    pose = np.array([0.0, 0.0, 0.0])
+    assert controls_toward(pose, np.array([[0.02, 0.0]]), 0.1, tolerance=0.05).shape == (0, 2)
+    u = controls_toward(pose, np.array([[0.02, 0.0], [1.0, 0.0]]), 0.1, tolerance=0.05)
+    assert u.shape == (10, 2) and np.all(u[:, 1] == 0.0)  # skips the first, goes straight
+    u = controls_toward(pose, np.array([[0.0, 1.0]]), 0.1)
+    assert u[0].tolist() == [0.0, pytest.approx(math.pi / 2)]  # turns in place first
+    assert np.allclose(u[1:, 1], 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="step_length"):
+        controls_toward(pose, np.array([[1.0, 0.0]]), 0.0)
