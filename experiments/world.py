@@ -352,8 +352,10 @@ class World:
             inv_x = np.where(dx != 0, 1.0 / np.abs(dx), np.inf)
             inv_y = np.where(dy != 0, 1.0 / np.abs(dy), np.inf)
         fx, fy = gx - math.floor(gx), gy - math.floor(gy)
-        t_max_x = np.where(dx > 0, (1.0 - fx), fx) * inv_x  # in cell units
-        t_max_y = np.where(dy > 0, (1.0 - fy), fy) * inv_y
+        # Range (in cells) to the first vertical / horizontal cell boundary.
+        with np.errstate(invalid="ignore"):
+            t_max_x = np.where(dx != 0, np.where(dx > 0, 1.0 - fx, fx) * inv_x, np.inf)
+            t_max_y = np.where(dy != 0, np.where(dy > 0, 1.0 - fy, fy) * inv_y, np.inf)
         t_enter = np.zeros(n_b)
         t_limit = r_max / res + math.sqrt(2.0)
         hit = np.zeros(n_b, dtype=bool)
