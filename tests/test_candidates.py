@@ -1,0 +1,219 @@
+"""Candidate actions: destinations, unreachable and blacklisted clusters, re-visits, padding."""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxslam.spec import GridSpec
+from planning.candidates import Blacklist, plan_candidates, revisit_targets
+from planning.cells import UNKNOWN, classify
+from planning.settings import PlannerSettings
+
+FREE_P, UNK_P, OCC_P = 0.1, 0.5, 0.95
+
+
+def cluster_map():
+    """18 x 18 room in a wall ring; a 17-cell opening left (15 frontier cells), 16 right (14)."""
+    m = np.full((26, 26), UNK_P)
+    m[3, 3:23] = m[22, 3:23] = m[3:23, 3] = m[3:23, 22] = OCC_P
+    m[4:22, 4:22] = FREE_P
+    m[4:21, 3] = UNK_P
+    m[6:22, 22] = UNK_P
+    return m
+
+
+UNIT = GridSpec(height=26, width=26, resolution=1.0)
+HAND = PlannerSettings(robot_radius=0.0, reach_margin=0.0, step_length=1.0, k_max=4, l_max=30)
+
+
+def apply_np(pose, u):
+    x, y, phi = pose
+    d, dphi = u
+    return np.array([x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2),
+                     phi + dphi])
+
+
+def run_controls(pose, controls, mask):
+    q = np.asarray(pose, np.float64)
+    for u in controls[mask]:
+        q = apply_np(q, u.astype(np.float64))
+    return q
+
+
+def test_hand_map_destination_and_cost():
+    pose = np.array([12.5, 12.5, 0.0])  # cell (12, 12)
+    c = plan_candidates(cluster_map(), UNIT, pose, settings=HAND)
+    assert c.n == 1 and c.kinds == ["explore"]
+    assert c.cluster_sizes.tolist() == [15]
+    # the cluster is col 4, rows 5..19: centre (12, 4), itself reachable -> destination
+    np.testing.assert_allclose(c.targets, [[4.5, 12.5]])
+    np.testing.assert_allclose(c.destinations, [[4.5, 12.5]])
+    assert c.path_lengths[0] == pytest.approx(8.0)
+    assert c.skipped == []
+    assert not c.termination.done
+    end = run_controls(pose, c.controls[0], c.mask[0])
+    # exact up to the float32 rounding of the stored controls (8 steps, dphi = pi)
+    assert np.hypot(*(end[:2] - c.destinations[0])) < 1e-5
+
+
+def test_destination_is_the_reachable_cell_nearest_the_centre():
+    # radius 1 cell: the thinned space drops every cell with a non-free 4-neighbour, so no
+    # frontier cell (col 4) is on it; a frontier cell is reachable when a thinned cell lies
+    # within radius + margin = 1 cell, and the path ends there (col 5)
+    s = PlannerSettings(robot_radius=1.0, reach_margin=0.0, step_length=1.0)
+    pose = np.array([12.5, 12.5, 0.0])
+    c = plan_candidates(cluster_map(), UNIT, pose, settings=s)
+    np.testing.assert_allclose(c.targets, [[4.5, 12.5]])
+    np.testing.assert_allclose(c.destinations, [[5.5, 12.5]])
+    assert c.path_lengths[0] == pytest.approx(7.0)
+    # a pillar at (12, 6) takes (12, 5) off the thinned space: the centre cell (12, 4) is now
+    # unreachable and the next nearest, (11, 4) (tied with (13, 4), first in raster order),
+    # becomes the target
+    m = cluster_map()
+    m[12, 6] = OCC_P
+    c = plan_candidates(m, UNIT, pose, settings=s)
+    assert c.cluster_sizes.tolist() == [15]
+    np.testing.assert_allclose(c.targets, [[4.5, 11.5]])
+    np.testing.assert_allclose(c.destinations, [[5.5, 11.5]])
+    assert c.path_lengths[0] == pytest.approx(4.0 + 3.0 * math.sqrt(2.0))  # around the pillar
+
+
+def test_unreachable_cluster_is_reported_not_crashed_on():
+    m = cluster_map()
+    m[4:22, 10] = OCC_P  # seal the left part of the room off
+    c = plan_candidates(m, UNIT, np.array([15.5, 12.5, 0.0]), settings=HAND)
+    assert c.n == 0 and not c.valid.any() and not c.mask.any()
+    assert [(s.kind, s.size, s.reason) for s in c.skipped] == [("explore", 15, "unreachable")]
+    assert c.termination.done and c.termination.reason.startswith("unreachable")
+
+
+def test_blacklist_skips_then_expires():
+    bl = Blacklist(radius=1.0, duration=10)
+    pose = np.array([12.5, 12.5, 0.0])
+    first = plan_candidates(cluster_map(), UNIT, pose, settings=HAND, blacklist=bl, now=0)
+    bl.add(first.destinations[0], now=5)
+    banned = plan_candidates(cluster_map(), UNIT, pose, settings=HAND, blacklist=bl, now=14)
+    assert banned.n == 0 and banned.skipped[0].reason == "blacklisted"
+    assert banned.termination.done
+    back = plan_candidates(cluster_map(), UNIT, pose, settings=HAND, blacklist=bl, now=15)
+    assert back.n == 1 and len(bl) == 0
+
+
+def house():
+    """A 3 x 2.4 a.u. two-room map at 0.02, right part unexplored."""
+    spec = GridSpec(height=140, width=170, resolution=0.02, origin_x=-0.4, origin_y=-0.4)
+    p = np.full(spec.shape, UNK_P)
+    p[10:130, 10:160] = FREE_P
+    p[10:130, 120:160] = UNK_P
+    p[8:11, 8:162] = p[129:132, 8:162] = p[8:132, 8:11] = OCC_P
+    p[8:70, 70:73] = p[100:132, 70:73] = OCC_P  # inner wall with a door
+    return spec, p
+
+
+def test_candidates_follow_their_paths_and_keep_shape():
+    spec, p = house()
+    s = PlannerSettings()
+    traj = np.stack([np.linspace(1.0, 0.0, 80), np.linspace(1.8, 0.0, 80), np.zeros(80)], 1)
+    shapes = []
+    for pose in (np.array([0.0, 0.0, 0.3]), np.array([1.5, 1.2, -2.0])):
+        c = plan_candidates(p, spec, pose, traj, s)
+        shapes.append((c.controls.shape, c.controls.dtype, c.mask.shape, c.mask.dtype,
+                       c.valid.shape))
+        assert c.n >= 1 and "explore" in c.kinds
+        assert np.all(c.controls[~c.mask] == 0)
+        assert np.all(np.abs(c.controls[..., 0]) <= s.step_length + 1e-6)
+        for k in range(c.n):
+            m = c.mask[k]
+            assert m.sum() == min(c.n_controls[k], s.l_max)
+            assert np.all(m[: m.sum()])  # controls are a prefix
+            end = run_controls(pose, c.controls[k], m)
+            if not c.truncated[k]:
+                assert np.hypot(*(end[:2] - c.destinations[k])) < s.step_length
+            # the path ends at the destination and its cells are traversable
+            np.testing.assert_allclose(c.paths[k][-1], c.destinations[k])
+            cells = np.floor((c.paths[k] - [spec.origin_x, spec.origin_y]) / spec.resolution)
+            cells = cells.astype(int)
+            assert c.traversable[cells[:, 1], cells[:, 0]].all()
+    assert shapes[0] == shapes[1] == (
+        (s.k_max, s.l_max, 2), np.float32, (s.k_max, s.l_max), np.bool_, (s.k_max,))
+
+
+def test_revisit_targets_are_old_known_spread_and_away():
+    spec, p = house()
+    s = PlannerSettings(n_revisit=3)
+    traj = np.stack([np.linspace(0.0, 1.1, 120), np.linspace(0.0, 1.9, 120),
+                     np.zeros(120)], 1)
+    pose = traj[-1]
+    idx = revisit_targets(traj, classify(p, s), spec, pose, s)
+    assert 1 <= len(idx) <= 3
+    assert np.all(idx < len(traj) - s.revisit_min_age)
+    pts = traj[idx, :2]
+    assert np.all(np.hypot(*(pts - pose[:2]).T) >= s.revisit_min_distance)
+    for a in range(len(pts)):
+        for b in range(a):
+            assert np.hypot(*(pts[a] - pts[b])) >= s.revisit_min_distance
+    # the first pick is the eligible pose farthest from the robot, eligibility recomputed here
+    # by plain slicing (poses near the outer wall see unknown space beyond it: not eligible)
+    classes = classify(p, s)
+    half = round(s.revisit_window / spec.resolution)
+    padded = np.pad(classes != UNKNOWN, half, constant_values=False)
+    eligible = []
+    for k in range(len(traj) - s.revisit_min_age):
+        j, i = np.floor((traj[k, :2] - [spec.origin_x, spec.origin_y]) / spec.resolution)
+        i, j = int(i), int(j)
+        win = padded[i:i + 2 * half + 1, j:j + 2 * half + 1]
+        far = np.hypot(*(traj[k, :2] - pose[:2])) >= s.revisit_min_distance
+        if far and win.mean() >= s.revisit_known_fraction:
+            eligible.append(k)
+    assert 0 not in eligible and len(eligible) > 10
+    assert set(idx.tolist()) <= set(eligible)
+    d = np.hypot(*(traj[eligible, :2] - pose[:2]).T)
+    assert idx[0] == eligible[int(np.argmax(d))]
+    c = plan_candidates(p, spec, pose, traj, s)
+    assert c.kinds.count("revisit") == len(idx)
+    # a trajectory through unknown space gives no re-visit target
+    lost = np.stack([np.full(60, 2.6), np.linspace(0.2, 2.0, 60), np.zeros(60)], 1)
+    assert len(revisit_targets(lost, classify(p, s), spec, pose, s)) == 0
+
+
+def test_more_clusters_than_slots_are_reported():
+    spec, p = house()
+    p[40:50, 10:60] = UNK_P  # extra unknown patches make extra clusters
+    p[90:100, 10:60] = UNK_P
+    s = PlannerSettings(k_max=2, n_revisit=0)
+    c = plan_candidates(p, spec, np.array([0.8, 0.8, 0.0]), None, s)
+    assert c.n == 2
+    over = [x for x in c.skipped if x.reason == "over_k_max"]
+    assert len(over) >= 1
+    assert np.all(np.diff(c.path_lengths) >= 0)  # nearest first
+    assert not c.termination.done
+
+
+def test_bad_inputs_are_named():
+    spec, p = house()
+    with pytest.raises(ValueError, match="outside the grid"):
+        plan_candidates(p, spec, np.array([50.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="GridSpec says"):
+        plan_candidates(p[:-1], spec, np.array([0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="trajectory"):
+        plan_candidates(p, spec, np.array([0.0, 0.0, 0.0]), np.zeros((5, 2)))
+
+
+def test_decision_figure(tmp_path):
+    import matplotlib.image as mpimg
+
+    from experiments.fig_decision import plot_decision
+
+    spec, p = house()
+    pose = np.array([0.0, 0.0, 0.3])
+    c = plan_candidates(p, spec, pose)
+    out = tmp_path / "decision.png"
+    plot_decision(out, p, spec, pose, c, chosen=0)
+    img = mpimg.imread(out)[..., :3]
+    magenta = (img[..., 0] > 0.8) & (img[..., 1] < 0.3) & (img[..., 2] > 0.8)
+    blue = (img[..., 0] < 0.2) & (img[..., 1] < 0.2) & (img[..., 2] > 0.8)
+    green = (img[..., 0] < 0.3) & (img[..., 1] > 0.8) & (img[..., 2] < 0.3)
+    assert magenta.sum() > 20 and blue.sum() > 20 and green.sum() > 20
+    with pytest.raises(ValueError, match="chosen candidate"):
+        plot_decision(tmp_path / "x.png", p, spec, pose, c, chosen=c.n)
