@@ -15,19 +15,27 @@ import sys
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from jaxslam.spec import GridSpec  # noqa: E402
-from planning.candidates import Candidates  # noqa: E402
-from planning.cells import check_map  # noqa: E402
+from jaxslam.spec import GridSpec
+from planning.candidates import Candidates
+from planning.cells import check_map
 
-__all__ = ["plot_decision", "demo_decision"]
+__all__ = ["demo_decision", "plot_decision"]
 
 
-def plot_decision(path, prob, spec: GridSpec, pose, candidates: Candidates,
-                  chosen: int | None = None, robot_radius: float = 0.15,
-                  title: str | None = None, dpi: int = 120) -> None:
+def plot_decision(
+    path,
+    prob,
+    spec: GridSpec,
+    pose,
+    candidates: Candidates,
+    chosen: int | None = None,
+    robot_radius: float = 0.15,
+    title: str | None = None,
+    dpi: int = 120,
+) -> None:
     """Save a PNG of a decision.
 
     Args:
@@ -47,11 +55,22 @@ def plot_decision(path, prob, spec: GridSpec, pose, candidates: Candidates,
     p = check_map(prob, spec)
     if chosen is not None and not 0 <= chosen < candidates.n:
         raise ValueError(f"chosen candidate {chosen} is not one of the {candidates.n} candidates")
-    extent = (spec.origin_x, spec.origin_x + spec.width * spec.resolution,
-              spec.origin_y, spec.origin_y + spec.height * spec.resolution)
+    extent = (
+        spec.origin_x,
+        spec.origin_x + spec.width * spec.resolution,
+        spec.origin_y,
+        spec.origin_y + spec.height * spec.resolution,
+    )
     fig, ax = plt.subplots(figsize=(6, 6 * spec.height / spec.width + 0.4))
-    ax.imshow(1.0 - p, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=extent,
-              interpolation="nearest")
+    ax.imshow(
+        1.0 - p,
+        cmap="gray",
+        vmin=0.0,
+        vmax=1.0,
+        origin="lower",
+        extent=extent,
+        interpolation="nearest",
+    )
     rows, cols = np.nonzero(candidates.frontiers.frontier)
     fx = spec.origin_x + (cols + 0.5) * spec.resolution
     fy = spec.origin_y + (rows + 0.5) * spec.resolution
@@ -63,8 +82,12 @@ def plot_decision(path, prob, spec: GridSpec, pose, candidates: Candidates,
         pts = candidates.waypoints[chosen]
         ax.plot(pts[:, 0], pts[:, 1], color="blue", lw=2.0, label="chosen path")
     ax.add_patch(plt.Circle((pose[0], pose[1]), robot_radius, fill=False, color="lime", lw=2))
-    ax.plot([pose[0], pose[0] + 1.5 * robot_radius * np.cos(pose[2])],
-            [pose[1], pose[1] + 1.5 * robot_radius * np.sin(pose[2])], color="lime", lw=2)
+    ax.plot(
+        [pose[0], pose[0] + 1.5 * robot_radius * np.cos(pose[2])],
+        [pose[1], pose[1] + 1.5 * robot_radius * np.sin(pose[2])],
+        color="lime",
+        lw=2,
+    )
     ax.set_xlim(extent[:2])
     ax.set_ylim(extent[2:])
     ax.set_aspect("equal")
@@ -98,6 +121,13 @@ def demo_decision():
 if __name__ == "__main__":
     out = sys.argv[1] if len(sys.argv) > 1 else "decision.png"
     p, spec, pose, cands = demo_decision()
-    plot_decision(out, p, spec, pose, cands, chosen=0 if cands.n else None,
-                  title=f"{cands.n} candidates: {', '.join(cands.kinds)}")
+    plot_decision(
+        out,
+        p,
+        spec,
+        pose,
+        cands,
+        chosen=0 if cands.n else None,
+        title=f"{cands.n} candidates: {', '.join(cands.kinds)}",
+    )
     print(out)

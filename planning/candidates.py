@@ -45,9 +45,9 @@ from planning.paths import (
     simplify_path,
     traversable_space,
 )
-from planning.settings import PlannerSettings
+from planning.settings import DEFAULT_SETTINGS, PlannerSettings
 
-__all__ = ["Blacklist", "Skipped", "Candidates", "plan_candidates", "revisit_targets"]
+__all__ = ["Blacklist", "Candidates", "Skipped", "plan_candidates", "revisit_targets"]
 
 
 class Blacklist:
@@ -72,7 +72,7 @@ class Blacklist:
         self._points: list[tuple[float, float, int]] = []  # (x, y, expires at)
 
     @classmethod
-    def from_settings(cls, settings: PlannerSettings) -> "Blacklist":
+    def from_settings(cls, settings: PlannerSettings) -> Blacklist:
         return cls(settings.blacklist_radius, settings.blacklist_duration)
 
     def add(self, point, now: int) -> None:
@@ -178,8 +178,13 @@ def _nearest_reachable(reachable: np.ndarray):
     return dist, idx
 
 
-def revisit_targets(trajectory, classes: np.ndarray, spec: GridSpec, pose,
-                    settings: PlannerSettings = PlannerSettings()) -> np.ndarray:
+def revisit_targets(
+    trajectory,
+    classes: np.ndarray,
+    spec: GridSpec,
+    pose,
+    settings: PlannerSettings = DEFAULT_SETTINGS,
+) -> np.ndarray:
     """Indices of trajectory poses to go back to: earlier, well mapped, spread out.
 
     A pose qualifies when it is at least ``revisit_min_age`` steps old, at least
@@ -217,7 +222,7 @@ def revisit_targets(trajectory, classes: np.ndarray, spec: GridSpec, pose,
     if not ok.any():
         return np.zeros(0, dtype=np.int64)
     known = cv2.integral((classes != UNKNOWN).astype(np.uint8))  # (H+1, W+1)
-    half = int(round(settings.revisit_window / spec.resolution))
+    half = round(settings.revisit_window / spec.resolution)
     r0 = np.clip(row - half, 0, spec.height)
     r1 = np.clip(row + half + 1, 0, spec.height)
     c0 = np.clip(col - half, 0, spec.width)
@@ -239,9 +244,15 @@ def revisit_targets(trajectory, classes: np.ndarray, spec: GridSpec, pose,
     return np.array(picks, dtype=np.int64)
 
 
-def plan_candidates(prob, spec: GridSpec, pose, trajectory=None,
-                    settings: PlannerSettings = PlannerSettings(),
-                    blacklist: Blacklist | None = None, now: int = 0) -> Candidates:
+def plan_candidates(
+    prob,
+    spec: GridSpec,
+    pose,
+    trajectory=None,
+    settings: PlannerSettings = DEFAULT_SETTINGS,
+    blacklist: Blacklist | None = None,
+    now: int = 0,
+) -> Candidates:
     """All candidate actions at one decision, padded to ``(k_max, l_max)``.
 
     Args:
@@ -324,8 +335,7 @@ def plan_candidates(prob, spec: GridSpec, pose, trajectory=None,
             revisit.append((float(field.cost[dest[0], dest[1]]), 0, 0, point, dest))
     n_explore = min(len(explore), settings.k_max - min(len(revisit), settings.n_revisit))
     for e in explore[n_explore:]:
-        skipped.append(Skipped("explore", e[1], e[2], to_point(fr.centres[e[1] - 1]),
-                               "over_k_max"))
+        skipped.append(Skipped("explore", e[1], e[2], to_point(fr.centres[e[1] - 1]), "over_k_max"))
     chosen = [("explore", e) for e in explore[:n_explore]]
     chosen += [("revisit", e) for e in revisit[: settings.k_max - n_explore]]
 
@@ -339,8 +349,12 @@ def plan_candidates(prob, spec: GridSpec, pose, trajectory=None,
         cells = extract_path(field, dest)
         way = simplify_path(cells, trav)
         way_pts = cells_to_points(way, spec)
-        u = controls_toward(pose, way_pts[1:], settings.step_length,
-                            turn_in_place_above=settings.turn_in_place_above)
+        u = controls_toward(
+            pose,
+            way_pts[1:],
+            settings.step_length,
+            turn_in_place_above=settings.turn_in_place_above,
+        )
         n = min(len(u), l_max)
         controls[slot, :n] = u[:n]
         mask[slot, :n] = True
@@ -355,8 +369,12 @@ def plan_candidates(prob, spec: GridSpec, pose, trajectory=None,
         lengths.append(cost * res)
         n_ctrl.append(len(u))
     n_ctrl = np.array(n_ctrl, dtype=np.int64)
-    term = termination(fr, settings, n_reachable=sum(1 for k in kinds if k == "explore")
-                       + sum(1 for s in skipped if s.reason == "over_k_max"))
+    term = termination(
+        fr,
+        settings,
+        n_reachable=sum(1 for k in kinds if k == "explore")
+        + sum(1 for s in skipped if s.reason == "over_k_max"),
+    )
     return Candidates(
         controls=controls,
         mask=mask,

@@ -13,18 +13,18 @@ import cv2
 import numpy as np
 
 from jaxslam.spec import GridSpec
-from planning.settings import PlannerSettings
+from planning.settings import DEFAULT_SETTINGS, PlannerSettings
 
 __all__ = [
     "FREE",
-    "UNKNOWN",
     "OCCUPIED",
+    "UNKNOWN",
     "check_map",
-    "classify",
     "class_image",
+    "classify",
     "disc_kernel",
-    "thin_free_space",
     "pose_cell",
+    "thin_free_space",
 ]
 
 FREE = np.int8(0)
@@ -58,7 +58,7 @@ def check_map(prob, spec: GridSpec | None = None) -> np.ndarray:
     return p
 
 
-def classify(prob, settings: PlannerSettings = PlannerSettings()) -> np.ndarray:
+def classify(prob, settings: PlannerSettings = DEFAULT_SETTINGS) -> np.ndarray:
     """Free / unknown / occupied class of every cell, with the explicit thresholds.
 
     ``FREE`` where ``p < settings.free_below``, ``OCCUPIED`` where
@@ -103,7 +103,7 @@ def disc_kernel(radius_cells: float) -> np.ndarray:
     """
     if not (radius_cells >= 0 and math.isfinite(radius_cells)):
         raise ValueError(f"disc radius must be finite and >= 0, got {radius_cells}")
-    r = int(math.floor(radius_cells + 1e-9))
+    r = math.floor(radius_cells + 1e-9)
     o = np.arange(-r, r + 1)
     return ((o[:, None] ** 2 + o[None, :] ** 2) <= radius_cells**2 + 1e-9).astype(np.uint8)
 

@@ -26,9 +26,9 @@ import cv2
 import numpy as np
 
 from planning.cells import FREE, OCCUPIED, UNKNOWN, class_image, classify
-from planning.settings import PlannerSettings
+from planning.settings import DEFAULT_SETTINGS, PlannerSettings
 
-__all__ = ["FrontierResult", "Termination", "frontier_cells", "find_frontiers", "termination"]
+__all__ = ["FrontierResult", "Termination", "find_frontiers", "frontier_cells", "termination"]
 
 _CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], dtype=np.uint8)
 _SQUARE = np.ones((3, 3), dtype=np.uint8)
@@ -70,7 +70,7 @@ class Termination(NamedTuple):
     largest: int
 
 
-def frontier_cells(classes: np.ndarray, settings: PlannerSettings = PlannerSettings()) -> np.ndarray:
+def frontier_cells(classes: np.ndarray, settings: PlannerSettings = DEFAULT_SETTINGS) -> np.ndarray:
     """Frontier-cell mask of a class map (see the module docstring for the definition).
 
     Args:
@@ -90,7 +90,7 @@ def frontier_cells(classes: np.ndarray, settings: PlannerSettings = PlannerSetti
     return (classes == FREE) & (next_to_unknown > 0) & near_edge & (next_to_occupied == 0)
 
 
-def find_frontiers(prob, settings: PlannerSettings = PlannerSettings()) -> FrontierResult:
+def find_frontiers(prob, settings: PlannerSettings = DEFAULT_SETTINGS) -> FrontierResult:
     """Classify cells, find frontier cells and cluster them by 8-connectivity.
 
     Args:
@@ -102,7 +102,7 @@ def find_frontiers(prob, settings: PlannerSettings = PlannerSettings()) -> Front
     """
     classes = classify(prob, settings)
     frontier = frontier_cells(classes, settings)
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(
+    _, labels, stats, centroids = cv2.connectedComponentsWithStats(
         frontier.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S
     )
     sizes = stats[1:, cv2.CC_STAT_AREA].astype(np.int64)
@@ -112,8 +112,11 @@ def find_frontiers(prob, settings: PlannerSettings = PlannerSettings()) -> Front
     return FrontierResult(classes, frontier, labels.astype(np.int32), sizes, centres, kept)
 
 
-def termination(frontiers: FrontierResult, settings: PlannerSettings = PlannerSettings(),
-                n_reachable: int | None = None) -> Termination:
+def termination(
+    frontiers: FrontierResult,
+    settings: PlannerSettings = DEFAULT_SETTINGS,
+    n_reachable: int | None = None,
+) -> Termination:
     """The note's termination test: stop when no cluster has more than 14 cells.
 
     Args:
@@ -142,5 +145,7 @@ def termination(frontiers: FrontierResult, settings: PlannerSettings = PlannerSe
             largest,
         )
     return Termination(
-        False, f"{frontiers.kept.size} clusters with more than {m} cells (largest {largest})", largest
+        False,
+        f"{frontiers.kept.size} clusters with more than {m} cells (largest {largest})",
+        largest,
     )

@@ -42,15 +42,15 @@ from planning.cells import FREE, disc_kernel, thin_free_space
 
 __all__ = [
     "PathField",
-    "grid_topology",
-    "shortest_paths",
-    "extract_path",
-    "traversable_space",
-    "line_of_sight",
-    "simplify_path",
+    "apply_control_np",
     "cells_to_points",
     "controls_toward",
-    "apply_control_np",
+    "extract_path",
+    "grid_topology",
+    "line_of_sight",
+    "shortest_paths",
+    "simplify_path",
+    "traversable_space",
 ]
 
 _OFFSETS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -158,8 +158,9 @@ def extract_path(field: PathField, goal: tuple[int, int]) -> np.ndarray | None:
     return np.stack(np.divmod(flat, w), axis=1)
 
 
-def traversable_space(classes: np.ndarray, start: tuple[int, int], robot_radius: float,
-                      resolution: float) -> tuple[np.ndarray, np.ndarray]:
+def traversable_space(
+    classes: np.ndarray, start: tuple[int, int], robot_radius: float, resolution: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Thinned free space, plus an escape zone joining the robot to it when it is off it.
 
     When the robot's cell is not in the thinned space (the robot stands closer than its radius
@@ -200,7 +201,7 @@ def line_of_sight(traversable: np.ndarray, a, b, samples_per_cell: int = 4) -> b
     """
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    n = int(math.ceil(np.hypot(*(b - a)) * samples_per_cell)) + 1
+    n = math.ceil(np.hypot(*(b - a)) * samples_per_cell) + 1
     t = np.linspace(0.0, 1.0, n)[:, None]
     pts = np.floor(a + t * (b - a) + 0.5).astype(np.int64)
     h, w = traversable.shape
@@ -259,9 +260,15 @@ def apply_control_np(pose, control) -> np.ndarray:
     return np.array([x + d * math.cos(mid), y + d * math.sin(mid), _wrap(phi + dphi)])
 
 
-def controls_toward(pose, waypoints, step_length: float, *,
-                    turn_in_place_above: float = math.pi / 6, tolerance: float = 0.0,
-                    max_controls: int = 100_000) -> np.ndarray:
+def controls_toward(
+    pose,
+    waypoints,
+    step_length: float,
+    *,
+    turn_in_place_above: float = math.pi / 6,
+    tolerance: float = 0.0,
+    max_controls: int = 100_000,
+) -> np.ndarray:
     """Controls that drive a pose through waypoints (the scheme in the module docstring).
 
     Open loop: ``controls_toward(pose, waypoints, step)`` gives the whole control sequence,

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-__all__ = ["PlannerSettings"]
+__all__ = ["DEFAULT_SETTINGS", "PlannerSettings"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,3 +125,7 @@ class PlannerSettings:
             bad("revisit_known_fraction", "in [0, 1]")
         if self.blacklist_duration < 0:
             bad("blacklist_duration", ">= 0")
+
+
+DEFAULT_SETTINGS = PlannerSettings()
+"""The defaults, shared as the default argument of the planning functions."""

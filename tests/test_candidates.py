@@ -30,8 +30,9 @@ HAND = PlannerSettings(robot_radius=0.0, reach_margin=0.0, step_length=1.0, k_ma
 def apply_np(pose, u):
     x, y, phi = pose
     d, dphi = u
-    return np.array([x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2),
-                     phi + dphi])
+    return np.array(
+        [x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2), phi + dphi]
+    )
 
 
 def run_controls(pose, controls, mask):
@@ -118,8 +119,9 @@ def test_candidates_follow_their_paths_and_keep_shape():
     shapes = []
     for pose in (np.array([0.0, 0.0, 0.3]), np.array([1.5, 1.2, -2.0])):
         c = plan_candidates(p, spec, pose, traj, s)
-        shapes.append((c.controls.shape, c.controls.dtype, c.mask.shape, c.mask.dtype,
-                       c.valid.shape))
+        shapes.append(
+            (c.controls.shape, c.controls.dtype, c.mask.shape, c.mask.dtype, c.valid.shape)
+        )
         assert c.n >= 1 and "explore" in c.kinds
         assert np.all(c.controls[~c.mask] == 0)
         assert np.all(np.abs(c.controls[..., 0]) <= s.step_length + 1e-6)
@@ -135,15 +137,17 @@ def test_candidates_follow_their_paths_and_keep_shape():
             cells = np.floor((c.paths[k] - [spec.origin_x, spec.origin_y]) / spec.resolution)
             cells = cells.astype(int)
             assert c.traversable[cells[:, 1], cells[:, 0]].all()
-    assert shapes[0] == shapes[1] == (
-        (s.k_max, s.l_max, 2), np.float32, (s.k_max, s.l_max), np.bool_, (s.k_max,))
+    assert (
+        shapes[0]
+        == shapes[1]
+        == ((s.k_max, s.l_max, 2), np.float32, (s.k_max, s.l_max), np.bool_, (s.k_max,))
+    )
 
 
 def test_revisit_targets_are_old_known_spread_and_away():
     spec, p = house()
     s = PlannerSettings(n_revisit=3)
-    traj = np.stack([np.linspace(0.0, 1.1, 120), np.linspace(0.0, 1.9, 120),
-                     np.zeros(120)], 1)
+    traj = np.stack([np.linspace(0.0, 1.1, 120), np.linspace(0.0, 1.9, 120), np.zeros(120)], 1)
     pose = traj[-1]
     idx = revisit_targets(traj, classify(p, s), spec, pose, s)
     assert 1 <= len(idx) <= 3
@@ -162,7 +166,7 @@ def test_revisit_targets_are_old_known_spread_and_away():
     for k in range(len(traj) - s.revisit_min_age):
         j, i = np.floor((traj[k, :2] - [spec.origin_x, spec.origin_y]) / spec.resolution)
         i, j = int(i), int(j)
-        win = padded[i:i + 2 * half + 1, j:j + 2 * half + 1]
+        win = padded[i : i + 2 * half + 1, j : j + 2 * half + 1]
         far = np.hypot(*(traj[k, :2] - pose[:2])) >= s.revisit_min_distance
         if far and win.mean() >= s.revisit_known_fraction:
             eligible.append(k)

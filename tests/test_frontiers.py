@@ -25,7 +25,7 @@ def reference_frontier(classes):
                 continue
             four = [(i + a, j + b) for a, b in ((-1, 0), (1, 0), (0, -1), (0, 1))]
             eight = [(i + a, j + b) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)]
-            inside = lambda c: 0 <= c[0] < h and 0 <= c[1] < w  # noqa: E731
+            inside = lambda c: 0 <= c[0] < h and 0 <= c[1] < w
             unk = any(inside(c) and classes[c] == UNKNOWN for c in four)
             occ = any(inside(c) and classes[c] == OCCUPIED for c in eight)
             out[i, j] = unk and not occ
@@ -40,11 +40,14 @@ def test_classify_thresholds():
     assert got.tolist() == want
 
 
-@pytest.mark.parametrize("bad, msg", [
-    (np.zeros(4), "2-D"),
-    (np.full((3, 3), np.nan), "non-finite"),
-    (np.full((3, 3), 1.5), r"\[0, 1\]"),
-])
+@pytest.mark.parametrize(
+    "bad, msg",
+    [
+        (np.zeros(4), "2-D"),
+        (np.full((3, 3), np.nan), "non-finite"),
+        (np.full((3, 3), 1.5), r"\[0, 1\]"),
+    ],
+)
 def test_bad_map_is_named(bad, msg):
     with pytest.raises(ValueError, match=msg):
         find_frontiers(bad)
@@ -58,14 +61,16 @@ def test_bad_settings_are_named():
 
 
 def test_tiny_map_known_frontier():
-    m = draw([
-        "########",
-        "#......?",
-        "#......?",
-        "#......?",
-        "#....#??",
-        "########",
-    ])
+    m = draw(
+        [
+            "########",
+            "#......?",
+            "#......?",
+            "#......?",
+            "#....#??",
+            "########",
+        ]
+    )
     fr = find_frontiers(m, PlannerSettings(min_cluster_size=0))
     # (1,6) touches the top wall, (3,6) touches the wall cell (4,5): only (2,6) remains.
     assert np.argwhere(fr.frontier).tolist() == [[2, 6]]
@@ -118,12 +123,14 @@ def test_clusters_sizes_and_the_14_cell_rule():
 
 def test_open_room_is_one_cluster():
     # a free 2 x 4 patch in unknown space: every free cell is a frontier cell, one cluster
-    m = draw([
-        "??????",
-        "?....?",
-        "?....?",
-        "??????",
-    ])
+    m = draw(
+        [
+            "??????",
+            "?....?",
+            "?....?",
+            "??????",
+        ]
+    )
     fr = find_frontiers(m, PlannerSettings(min_cluster_size=0))
     np.testing.assert_array_equal(fr.frontier, reference_frontier(fr.classes))
     assert fr.frontier.sum() == 8 and fr.sizes.tolist() == [8]
@@ -140,12 +147,14 @@ def test_random_blobs_match_the_definition():
 
 
 def test_termination():
-    closed = draw([
-        "#######",
-        "#.....#",
-        "#.....#",
-        "#######",
-    ])
+    closed = draw(
+        [
+            "#######",
+            "#.....#",
+            "#.....#",
+            "#######",
+        ]
+    )
     t = termination(find_frontiers(closed))
     assert t.done and t.reason.startswith("no cluster") and t.largest == 0
     t = termination(find_frontiers(cluster_map()))

@@ -1,6 +1,7 @@
 """Shortest paths, thinned space, string pulling and controls."""
 
 import heapq
+import itertools
 import math
 
 import numpy as np
@@ -48,13 +49,15 @@ def parse(rows):
 
 
 def test_hand_drawn_costs():
-    trav = parse([
-        "#######",
-        "#.....#",
-        "#.###.#",
-        "#.....#",
-        "#######",
-    ])
+    trav = parse(
+        [
+            "#######",
+            "#.....#",
+            "#.###.#",
+            "#.....#",
+            "#######",
+        ]
+    )
     f = shortest_paths(trav, (1, 1))
     assert f.cost[3, 3] == pytest.approx(2.0 + SQ2)  # (1,1)->(2,1)->(3,2)->(3,3)
     assert f.cost[1, 5] == pytest.approx(4.0)
@@ -76,12 +79,13 @@ def test_hand_drawn_open_grid_cost():
 def test_costs_equal_reference_on_random_maps():
     rng = np.random.default_rng(1)
     for trial in range(6):
-        h, w = rng.integers(5, 40, size=2)
+        h, w = (int(v) for v in rng.integers(5, 40, size=2))
         trav = rng.uniform(size=(h, w)) > rng.uniform(0.1, 0.45)
         start = (int(rng.integers(h)), int(rng.integers(w)))
         f = shortest_paths(trav, start)
-        ref = heapq_dijkstra(np.where(np.arange(h * w).reshape(h, w) == start[0] * w + start[1],
-                                      True, trav), start)
+        ref = heapq_dijkstra(
+            np.where(np.arange(h * w).reshape(h, w) == start[0] * w + start[1], True, trav), start
+        )
         np.testing.assert_allclose(f.cost, ref, rtol=1e-12, atol=1e-12)
         # every extracted path is an 8-connected walk on traversable cells whose length is the cost
         for goal in np.argwhere(np.isfinite(ref))[:50]:
@@ -104,7 +108,6 @@ def test_path_cells_keep_the_robot_radius_clear():
     checked = 0
     for _ in range(8):
         classes = blob_classes(rng)
-        h, w = classes.shape
         # non-free cells, including a ring of cells just outside the grid
         padded = np.pad(classes, 1, constant_values=UNKNOWN)
         blocked = np.argwhere(padded != FREE) - 1
@@ -156,7 +159,7 @@ def test_simplify_keeps_line_of_sight():
         s = simplify_path(p, trav)
         assert s[0].tolist() == p[0].tolist() and s[-1].tolist() == p[-1].tolist()
         assert len(s) <= len(p)
-        for a, b in zip(s[:-1], s[1:]):
+        for a, b in itertools.pairwise(s):
             assert line_of_sight(trav, a, b)
     # straight corridor: only the ends survive
     trav = np.ones((3, 10), bool)
@@ -168,8 +171,9 @@ def apply_np(pose, u):
     """Float64 re-implementation of the motion: turn dphi/2, move d, turn dphi/2."""
     x, y, phi = pose
     d, dphi = u
-    return np.array([x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2),
-                     phi + dphi])
+    return np.array(
+        [x + d * math.cos(phi + dphi / 2), y + d * math.sin(phi + dphi / 2), phi + dphi]
+    )
 
 
 @pytest.mark.parametrize("seed", range(6))
