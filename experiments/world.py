@@ -308,6 +308,8 @@ class World:
         :meth:`is_free` at the cell centres.
         """
         key = float(radius)
+        if key <= 0:
+            return ~self.occupied
         if key not in self._clearance_cache:
             kernel = _disc_kernel(radius / self.resolution)
             n = kernel.shape[0] // 2
