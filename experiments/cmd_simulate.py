@@ -17,15 +17,27 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import UserError
-from experiments.routes import MAX_STEP_DEFAULT, RouteFollower, read_route, route_length, \
-    validate_route
+from experiments.routes import (
+    MAX_STEP_DEFAULT,
+    RouteFollower,
+    read_route,
+    route_length,
+    validate_route,
+)
 from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.simlog import save_log
 from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World
 from jaxslam.spec import MOTION_NOISE_DEFAULT, Scan
 
-__all__ = ["register", "run", "parse_start", "check_start", "simulate", "SimResult",
-           "plot_run"]
+__all__ = [
+    "SimResult",
+    "check_start",
+    "parse_start",
+    "plot_run",
+    "register",
+    "run",
+    "simulate",
+]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -66,7 +78,7 @@ def check_start(world: World, pose, radius: float, source: str) -> None:
 
 
 def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
-             sensor: SensorConfig = SensorConfig(), motion_noise=MOTION_NOISE_DEFAULT,
+             sensor: SensorConfig | None = None, motion_noise=MOTION_NOISE_DEFAULT,
              radius: float = ROBOT_RADIUS_DEFAULT, max_steps: int | None = None,
              max_step: float = MAX_STEP_DEFAULT, progress: bool = False) -> SimResult:
     """Drive the waypoints from ``start_pose`` with noise, scanning at every pose.
@@ -76,7 +88,7 @@ def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
         start_pose: ``(3,)`` world frame (free for ``radius``).
         waypoints: ``(N, 2)``.
         rng: NumPy generator (all randomness: motion and sensor).
-        sensor, motion_noise, radius: the models.
+        sensor, motion_noise, radius: the models (sensor default ``SensorConfig()``).
         max_steps: cap on the number of moves (default: 10 x the route length / max_step + 200).
         max_step: longest straight move per control.
         progress: show a tqdm bar.
@@ -84,6 +96,7 @@ def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
     Returns:
         :class:`SimResult` with ``T`` moves.
     """
+    sensor = SensorConfig() if sensor is None else sensor
     if max_steps is None:
         max_steps = int(10 * route_length(start_pose, waypoints) / max_step) + 200
     robot = TrueRobot(world, start_pose, motion_noise=motion_noise, radius=radius)

@@ -41,7 +41,7 @@ import yaml
 
 from experiments.errors import UserError
 
-__all__ = ["OccupancyMap", "load_map", "save_map", "REQUIRED_FIELDS"]
+__all__ = ["REQUIRED_FIELDS", "OccupancyMap", "load_map", "save_map"]
 
 REQUIRED_FIELDS = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 MODES = ("trinary", "scale", "raw")
@@ -92,7 +92,7 @@ class OccupancyMap:
         """``(H, W)`` bool: unknown cells (NaN)."""
         return np.isnan(self.occupancy)
 
-    def equals(self, other: "OccupancyMap", atol: float = 0.0) -> bool:
+    def equals(self, other: OccupancyMap, atol: float = 0.0) -> bool:
         """Same geometry, mode, thresholds and occupancy (NaN equal to NaN; ``atol`` on values)."""
         return (
             self.shape == other.shape
@@ -169,7 +169,7 @@ def load_map(yaml_path) -> OccupancyMap:
                         f"got {origin[2]}")
     origin = (origin[0], origin[1], 0.0)
     negate = data["negate"]
-    if negate not in (0, 1) or isinstance(negate, float) and negate not in (0.0, 1.0):
+    if isinstance(negate, str) or negate not in (0, 1):
         raise UserError(f"{path}: negate must be 0 or 1, got {negate!r}")
     occ_t = _number(path, data, "occupied_thresh")
     free_t = _number(path, data, "free_thresh")

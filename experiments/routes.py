@@ -27,12 +27,12 @@ from experiments.world import ROBOT_RADIUS_DEFAULT, World, wrap_angle_np
 
 __all__ = [
     "MAX_STEP_DEFAULT",
+    "RouteFollower",
     "read_route",
-    "write_route",
+    "route_length",
     "validate_route",
     "waypoints_to_controls",
-    "RouteFollower",
-    "route_length",
+    "write_route",
 ]
 
 MAX_STEP_DEFAULT = 0.1

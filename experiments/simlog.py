@@ -51,7 +51,7 @@ from experiments.errors import UserError
 from experiments.world import SensorConfig, World
 from jaxslam.spec import Scan
 
-__all__ = ["SimLog", "save_log", "load_log", "FORMAT_VERSION"]
+__all__ = ["FORMAT_VERSION", "SimLog", "load_log", "save_log"]
 
 FORMAT_VERSION = 1
 _SENSOR_FIELDS = [f.name for f in dataclasses.fields(SensorConfig)]

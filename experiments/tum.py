@@ -15,7 +15,7 @@ import numpy as np
 
 from experiments.errors import UserError
 
-__all__ = ["write_tum", "read_tum"]
+__all__ = ["read_tum", "write_tum"]
 
 
 def write_tum(path, timestamps, poses, header: str = "") -> None:

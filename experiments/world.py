@@ -46,11 +46,11 @@ from jaxslam.spec import MOTION_NOISE_DEFAULT, GridSpec, Scan, SensorSpec, defau
 __all__ = [
     "ROBOT_RADIUS_DEFAULT",
     "SensorConfig",
-    "World",
     "TrueRobot",
+    "World",
+    "apply_control_np",
     "filter_grid_spec",
     "sample_executed_control",
-    "apply_control_np",
     "wrap_angle_np",
 ]
 
@@ -159,7 +159,7 @@ class SensorConfig:
         return dataclasses.asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "SensorConfig":
+    def from_dict(d: dict) -> SensorConfig:
         fields = {f.name: f.type for f in dataclasses.fields(SensorConfig)}
         kw = {}
         for k in fields:
@@ -208,13 +208,13 @@ class World:
         self._clearance_cache: dict[float, np.ndarray] = {}
 
     @classmethod
-    def from_map(cls, occ_map, name: str | None = None) -> "World":
+    def from_map(cls, occ_map, name: str | None = None) -> World:
         """From an :class:`experiments.mapio.OccupancyMap` (unknown cells become occupied)."""
         return cls(occ_map.occupied_mask(unknown_as_occupied=True), occ_map.resolution,
                    occ_map.origin[:2], name=name or (occ_map.source or "world"))
 
     @classmethod
-    def from_yaml(cls, yaml_path, name: str | None = None) -> "World":
+    def from_yaml(cls, yaml_path, name: str | None = None) -> World:
         """Load a ROS map file as a world (errors as :func:`experiments.mapio.load_map`)."""
         from experiments.mapio import load_map
 
@@ -275,7 +275,6 @@ class World:
         x, y = np.broadcast_to(x, shape).ravel(), np.broadcast_to(y, shape).ravel()
         res = self.resolution
         n = int(math.ceil(radius / res)) + 1
-        h, w = self.shape
         padded = np.pad(self.occupied, n, constant_values=True)
         gx = (x - self.origin_x) / res  # continuous cell coords, cell edges at integers
         gy = (y - self.origin_y) / res
@@ -394,7 +393,7 @@ class World:
         return (self.origin_x + (np.asarray(col) + 0.5) * self.resolution,
                 self.origin_y + (np.asarray(row) + 0.5) * self.resolution)
 
-    def visible_cells(self, pose, config: "SensorConfig"):
+    def visible_cells(self, pose, config: SensorConfig):
         """The noise-free detectable cell of every beam.
 
         Returns:
@@ -411,19 +410,20 @@ class World:
         valid = hit & (rng_c <= config.r_max)
         return valid, row, col, rng_c, brg_c, t_enter
 
-    def simulate_scan(self, rng: np.random.Generator, pose, config: SensorConfig = SensorConfig()
+    def simulate_scan(self, rng: np.random.Generator, pose, config: SensorConfig | None = None
                       ) -> Scan:
         """One scan from ``pose`` (MODEL.md sensor; layout in the module docstring).
 
         Args:
             rng: NumPy generator.
             pose: ``(3,)`` true pose ``[x, y, phi]`` in the world frame.
-            config: the sensor's numbers.
+            config: the sensor's numbers (default: the note's, ``SensorConfig()``).
 
         Returns:
             :class:`jaxslam.spec.Scan` of NumPy arrays: ranges, bearings ``(M,)`` float32,
             mask ``(M,)`` bool, ``M = config.max_returns``.
         """
+        config = SensorConfig() if config is None else config
         pose = np.asarray(pose, dtype=np.float64)
         if pose.shape != (3,) or not np.all(np.isfinite(pose)):
             raise ValueError(f"pose must be a finite (3,) array, got {pose!r}")

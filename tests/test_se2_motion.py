@@ -5,15 +5,16 @@ Statistical checks use bounds with a stated false-failure probability (each belo
 
 import math
 
-import numpy as np
 import jax
+import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
+from experiments.world import apply_control_np, sample_executed_control, wrap_angle_np
 from jaxslam import motion, se2
 from jaxslam.spec import MOTION_NOISE_DEFAULT
-from experiments.world import apply_control_np, sample_executed_control, wrap_angle_np
 
 finite = st.floats(-10, 10, allow_nan=False)
 angle = st.floats(-3 * math.pi, 3 * math.pi, allow_nan=False)

@@ -12,9 +12,16 @@ import pytest
 from scipy import stats
 
 from experiments.scenarios import load_scenario
-from experiments.world import (ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World,
-                               apply_control_np, filter_grid_spec, sample_clutter,
-                               wrap_angle_np)
+from experiments.world import (
+    ROBOT_RADIUS_DEFAULT,
+    SensorConfig,
+    TrueRobot,
+    World,
+    apply_control_np,
+    filter_grid_spec,
+    sample_clutter,
+    wrap_angle_np,
+)
 from jaxslam.spec import Params, SensorSpec
 
 Z = 5.33  # two-sided normal quantile, false-failure probability 1e-7

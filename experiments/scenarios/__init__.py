@@ -37,15 +37,15 @@ from experiments.routes import read_route, write_route
 from experiments.world import World
 
 __all__ = [
-    "Scenario",
-    "LoadedScenario",
-    "SCENARIOS",
     "DEFAULT_SCENARIO",
+    "SCENARIOS",
     "SCENARIO_DIR",
-    "rasterise",
-    "build_occupancy",
+    "LoadedScenario",
+    "Scenario",
     "build_all",
+    "build_occupancy",
     "load_scenario",
+    "rasterise",
     "scenario_names",
 ]
 
