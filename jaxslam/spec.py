@@ -176,8 +176,12 @@ class FilterSpec:
         gate_cells: half-width of the stencil of cells around each return that receive its
             ``g_n / (lambda c)`` contribution in eq. 3 (2 -> 5 x 5 cells, 4 sigma_r).
         opaque_from_scan: visibility treats a cell as opaque when the current scan puts a
-            return on it: ``"ratio"`` (MODEL.md: ``S_n > 1``) or ``"endpoint"`` (only the cell
-            nearest each return), or ``"none"``.
+            return on it: ``"endpoint"`` (default: the cell nearest each return), ``"ratio"``
+            (MODEL.md's literal rule, ``S_n > 1``) or ``"none"``. The literal rule is a trap:
+            with ``sigma_r`` half a cell, ``S_n`` exceeds 1 one or two cells *in front of* the
+            wall too, so the first opaque cell on the ray is the free cell before the wall,
+            the true wall cell is hidden and never updated, and every wall is mapped one cell
+            towards the viewer (``tests/test_filter_reference.py`` shows it).
     """
 
     grid: GridSpec
@@ -186,7 +190,7 @@ class FilterSpec:
     likelihood: str = "nearest"
     map_estimate: str = "mean"
     gate_cells: int = 2
-    opaque_from_scan: str = "ratio"
+    opaque_from_scan: str = "endpoint"
 
     def __post_init__(self):
         if self.n_particles <= 0:

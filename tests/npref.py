@@ -1,0 +1,182 @@
+"""Float64 NumPy references of the filter's pieces, written from MODEL.md and the note alone.
+
+Nothing here imports from ``jaxslam`` (except plain value objects in the callers); loops
+are used where they make the reference obviously right. ``benchmarks/filter_step.py``
+uses :func:`step` as the NumPy reference of a whole filter step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wrap(a):
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def pseudo_angle(dy, dx):
+    """Diamond angle in [0, 4): written case by case."""
+    dy = float(dy)
+    dx = float(dx)
+    a = abs(dx) + abs(dy)
+    if a == 0:
+        return 0.0
+    if dx >= 0 and dy >= 0:
+        p = dy / a
+    elif dx < 0 and dy >= 0:
+        p = 1 + (-dx) / a
+    elif dx < 0 and dy < 0:
+        p = 2 + (-dy) / a
+    else:
+        p = 3 + dx / a
+    return 0.0 if p >= 4 else p
+
+
+def bin_direction(b, n_bins):
+    p = 4.0 * (b + 0.5) / n_bins
+    q = int(p)
+    f = p - q
+    v = [(1 - f, f), (-f, 1 - f), (-(1 - f), -f), (f, -(1 - f))][q]
+    n = math.hypot(*v)
+    return v[0] / n, v[1] / n
+
+
+def depth_buffer(x, y, opaque, res, ox, oy, r_max, n_bins, ray_step=1.0):
+    """First opaque cell centre range per bin (MODEL.md's polar depth buffer)."""
+    h, w = opaque.shape
+    step = ray_step * res
+    n_samp = int(math.ceil(r_max / step))
+    depth = np.full(n_bins, np.inf)
+    for b in range(n_bins):
+        ux, uy = bin_direction(b, n_bins)
+        for k in range(n_samp):
+            s = (k + 0.5) * step
+            j = int(math.floor((x + s * ux - ox) / res))
+            i = int(math.floor((y + s * uy - oy) / res))
+            if 0 <= i < h and 0 <= j < w and opaque[i, j]:
+                cx = ox + (j + 0.5) * res - x
+                cy = oy + (i + 0.5) * res - y
+                depth[b] = min(depth[b], math.hypot(cx, cy))
+    return depth
+
+
+def visibility(x, y, depth, shape, res, ox, oy, r_max):
+    """Cells whose centre is within R_max and not beyond its bin's depth + res / 2."""
+    h, w = shape
+    n_bins = depth.shape[0]
+    vis = np.zeros(shape, bool)
+    for i in range(h):
+        for j in range(w):
+            dx = ox + (j + 0.5) * res - x
+            dy = oy + (i + 0.5) * res - y
+            r = math.hypot(dx, dy)
+            b = min(int(math.floor(pseudo_angle(dy, dx) * n_bins / 4)), n_bins - 1)
+            vis[i, j] = r <= r_max and r <= depth[b] + 0.5 * res
+    return vis
+
+
+def log_gauss2(rho, b, rho_n, b_n, sr, sb):
+    er = (rho - rho_n) / sr
+    eb = wrap(b - b_n) / sb
+    return -0.5 * (er * er + eb * eb) - math.log(2 * math.pi * sr * sb)
+
+
+def ratio_sum(pose, ranges, bearings, mask, shape, res, ox, oy, p, gate=2):
+    """S_n = sum_z g_n(z) / (lambda c(z)) over the (2 gate + 1)^2 cells around each return."""
+    h, w = shape
+    S = np.zeros(shape)
+    x, y, phi = pose
+    for rho, b, m in zip(ranges, bearings, mask):
+        if not m:
+            continue
+        ex = x + rho * math.cos(phi + b)
+        ey = y + rho * math.sin(phi + b)
+        j0 = int(math.floor((ex - ox) / res))
+        i0 = int(math.floor((ey - oy) / res))
+        lam_c = p["clutter_rate"] * max(rho, 1e-6) / (math.pi * p["r_max"] ** 2)
+        for i in range(i0 - gate, i0 + gate + 1):
+            for j in range(j0 - gate, j0 + gate + 1):
+                if not (0 <= i < h and 0 <= j < w):
+                    continue
+                cx = ox + (j + 0.5) * res - x
+                cy = oy + (i + 0.5) * res - y
+                g = math.exp(log_gauss2(rho, b, math.hypot(cx, cy), math.atan2(cy, cx) - phi,
+                                        p["sigma_r"], p["sigma_b"]))
+                S[i, j] += g / lam_c
+    return S
+
+
+def map_update(logodds, vis, S, p):
+    """Eq. 2 in its original probability form, then back to log-odds, clamped."""
+    r = 1.0 / (1.0 + np.exp(-logodds))
+    alpha = np.where(vis, p["p_d"] * (1.0 - S), 0.0)
+    r_new = (1 - alpha) * r / (1 - alpha * r)
+    lo = np.log(r_new) - np.log1p(-r_new)
+    return np.clip(lo, -p["clamp"], p["clamp"])
+
+
+def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p):
+    """Eq. 4 with the nearest cell, summed over the returns."""
+    h, w = logodds.shape
+    x, y, phi = pose
+    n_bins = depth.shape[0]
+    total = 0.0
+    for rho, b, m in zip(ranges, bearings, mask):
+        if not m:
+            continue
+        ex = x + rho * math.cos(phi + b)
+        ey = y + rho * math.sin(phi + b)
+        j = int(math.floor((ex - ox) / res))
+        i = int(math.floor((ey - oy) / res))
+        lam_c = p["clutter_rate"] * max(rho, 1e-6) / (math.pi * p["r_max"] ** 2)
+        if not (0 <= i < h and 0 <= j < w):
+            total += math.log(lam_c)
+            continue
+        cx = ox + (j + 0.5) * res - x
+        cy = oy + (i + 0.5) * res - y
+        rn = math.hypot(cx, cy)
+        bb = min(int(math.floor(pseudo_angle(cy, cx) * n_bins / 4)), n_bins - 1)
+        visible = rn <= p["r_max"] and rn <= depth[bb] + 0.5 * res
+        d = p["p_d"] if visible else 0.0
+        r = 1.0 / (1.0 + math.exp(-logodds[i, j]))
+        g = math.exp(log_gauss2(rho, b, rn, math.atan2(cy, cx) - phi, p["sigma_r"], p["sigma_b"]))
+        total += math.log((1 - d * r) * lam_c + d * r * g)
+    return total
+
+
+def systematic(u, weights, n):
+    """Systematic resampling with offset u in [0, 1): loop over the pointers."""
+    cdf = np.cumsum(weights) / np.sum(weights)
+    out = []
+    i = 0
+    for k in range(n):
+        ptr = (k + u) / n
+        while i < len(cdf) - 1 and cdf[i] <= ptr:
+            i += 1
+        out.append(i)
+    return np.array(out)
+
+
+def move(pose, control, normals, a):
+    d, dphi = control
+    sd = a[0] * abs(d) + a[1] * abs(dphi)
+    sp = a[2] * abs(d) + a[3] * abs(dphi)
+    d = d + sd * normals[0]
+    dphi = dphi + sp * normals[1]
+    x, y, phi = pose
+    mid = phi + dphi / 2
+    return np.array([x + d * math.cos(mid), y + d * math.sin(mid), float(wrap(phi + dphi))])
+
+
+def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, ox, oy, p,
+                  n_bins, opaque_logodds=0.0):
+    """Move, S_n, visibility (opaque: prior > threshold or S_n > 1), eq. 4, eq. 2."""
+    new_pose = move(pose, control, normals, p["motion_noise"])
+    S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p)
+    opaque = (logodds > opaque_logodds) | (S > 1.0)
+    depth = depth_buffer(new_pose[0], new_pose[1], opaque, res, ox, oy, p["r_max"], n_bins)
+    ll = log_likelihood(new_pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p)
+    vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"])
+    return new_pose, map_update(logodds, vis, S, p), ll
