@@ -1,0 +1,659 @@
+"""The Renyi-divergence reward of candidate paths (note eq. 5-7, MODEL.md "Reward").
+
+For one step with control ``u``, every particle ``i`` is moved through the motion model to
+``theta_i``; ``J`` hypothetical scans ``Z^j`` are drawn from the predictive density (a particle
+picked by weight, its map ray-cast, :mod:`planning.hypothetical`); eq. 4 gives
+``l_ij = log f(Z^j | theta_i, r_i)`` for every particle and draw, and
+
+    log gamma_beta(Z^j) = logsumexp_i(log w_i + beta l_ij)                         (eq. 7)
+    D_alpha(Z^j) = (log gamma_alpha(Z^j) - alpha log gamma_1(Z^j)) / (alpha - 1).
+
+The step's reward is the plain mean ``(1/J) sum_j D_alpha(Z^j)`` (default, ``estimator="mean"``:
+the draws come from the predictive density, so this is the consistent estimate), or eq. 6 as
+printed, ``sum_j v_j D_alpha(Z^j)`` with ``v_j = gamma_1(Z^j) / sum_j' gamma_1(Z^j')``
+(``estimator="eq6"``: it counts the predictive density twice and is biased, see the tests).
+A path's reward is the sum of its single-step rewards (the note).
+
+Stable form of ``D_alpha``. With ``pi_i = w_i f_i / gamma_1`` (the posterior weights) and
+``x_i = l_i - log gamma_1``, ``gamma_alpha / gamma_1^alpha = sum_i pi_i exp((alpha - 1) x_i)``, so
+
+    D_alpha = log1p(sum_i pi_i expm1(eps x_i)) / eps,     eps = alpha - 1,
+
+which has no cancellation near ``alpha = 1`` and tends to the Kullback-Leibler divergence
+``sum_i pi_i x_i = KL(pi || w)`` (the expected information gain) there; for ``|eps| < 1e-5`` the
+two-term series ``m1 + eps (m2 - m1^2) / 2`` (moments of ``x`` under ``pi``) is used. Terms whose
+``|eps x_i|`` is large are summed as ``exp(log pi_i + eps x_i) - pi_i`` instead, which cannot
+overflow. ``D_alpha >= 0`` for every ``alpha >= 0``; ``D_0 = 0``.
+
+Likelihood inside gamma (``likelihood=``):
+
+* ``"eq7"`` (default): as printed; if all particles agree the reward is 0.
+* ``"joint"``: the exact divergence over pose *and* map, in which each visible cell's
+  Bernoulli is marginalised after raising to ``beta``:
+  ``log gamma_beta(Z) = logsumexp_i(log w_i + A_i(beta))``,
+  ``A_i(beta) = sum_{n visible} log(1 - r_in + r_in L_in(Z)^beta)``, ``L_in = 1 - d + d S_in``
+  (the clutter factor cancels in ``D_alpha``). The same stable form is used with
+  ``eps x_i = A_i(alpha) - A_i(1) - eps log gamma_1``, each cell's
+  ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as ``log1p(r L expm1(eps log L) / (1 - r + r L))``.
+  It costs a scatter of eq. 3 per (particle, draw): about 20x the default.
+
+Visibility inside the reward (``d_n`` of eq. 4) comes from a polar depth buffer of each
+particle's *prior* map at its predicted pose (opaque: log-odds above ``params.opaque_logodds``),
+cast once per (step, particle) and shared by all draws, with its own, coarser resolution
+(:class:`RewardSettings` ``vis_bins``, ``vis_ray_step``). The scan-dependent opacity of the
+filter (``FilterSpec.opaque_from_scan``) is not applied to hypothetical scans.
+
+Which steps are evaluated (``eval_every``, ``max_eval_steps``): a path of ``n`` real controls is
+evaluated at steps ``n-1, n-1-s, n-1-2s, ...`` (0-based, counted back from the last real step,
+which is always evaluated) while they are ``>= 0``, with stride
+``s = max(eval_every, ceil(n / max_eval_steps))``, so at most ``E = max_eval_steps`` steps.
+With ``step_weights="stride"`` (default) each evaluated step stands for the ``s`` steps before
+it (the earliest for the rest), so the path reward estimates the sum over *all* its steps and
+paths evaluated with different strides stay comparable; ``"one"`` sums the evaluated steps.
+
+Randomness (common random numbers): the motion normals ``(L, S, 2)``, the particle picked for
+each draw, and the scans' noise ``(E, J)`` (indexed by evaluated-step slot) are drawn once per
+call and shared by every candidate, so differences between candidates are not sampling noise
+(``common_random_numbers=False`` draws them per candidate, for comparison). The particles are
+first put in a canonical order (by weight, pose and a fingerprint of the map) before the
+random numbers are attached to them, so the reward is a function of the particle *set*: it
+does not change when the particles are permuted.
+
+Compilation. ``make_reward(spec, settings)`` jits once; ``controls (K, L, 2)``/``mask (K, L)`` of
+fixed padded shapes and traced :class:`jaxslam.spec.Params` (``alpha`` included) never recompile:
+a sweep over ``alpha`` is one ``vmap`` of the returned function.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import logsumexp
+
+from jaxslam import measurement, motion, raycast
+from jaxslam.filter import FilterState
+from jaxslam.se2 import atan2
+from jaxslam.spec import FilterSpec, Params, validate_params
+from planning import hypothetical
+
+__all__ = [
+    "RewardSettings",
+    "Randomness",
+    "divergence",
+    "divergence_per_draw",
+    "divergence_from_terms",
+    "eval_schedule",
+    "draw_randomness",
+    "canonical_order",
+    "reward_from_randomness",
+    "make_reward",
+    "select",
+    "reward_spec",
+]
+
+_TINY_EPS = 1e-5
+_BIG_EXPONENT = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardSettings:
+    """Static settings of the reward (shapes and structural options).
+
+    Attributes:
+        n_draws: J, hypothetical scans per evaluated step.
+        max_eval_steps: E, the most evaluated steps of one path.
+        eval_every: the smallest stride between evaluated steps (1 = every step).
+        step_weights: ``"stride"`` (each evaluated step counts for the steps it stands for,
+            default) or ``"one"``.
+        estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
+            printed eq. 6 with ``gamma_1`` normalised over the draws).
+        likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
+        vis_bins: bearing bins of the reward's depth buffers (the filter uses 1024).
+        vis_ray_step: sample spacing of the reward's visibility rays, in cells.
+        scan_ray_step: sample spacing of the hypothetical scans' beams, in cells.
+        common_random_numbers: the same draws for every candidate (default True).
+        candidate_batch: candidates evaluated together inside the ``lax.map`` over candidates
+            (more is faster until memory runs out).
+    """
+
+    n_draws: int = 10
+    max_eval_steps: int = 10
+    eval_every: int = 1
+    step_weights: str = "stride"
+    estimator: str = "mean"
+    likelihood: str = "eq7"
+    vis_bins: int = 256
+    vis_ray_step: float = 1.0
+    scan_ray_step: float = 1.0
+    common_random_numbers: bool = True
+    candidate_batch: int = 1
+
+    def __post_init__(self):
+        def bad(name, what):
+            raise ValueError(f"RewardSettings.{name} must be {what}, got {getattr(self, name)!r}")
+
+        for name in ("n_draws", "max_eval_steps", "eval_every", "vis_bins", "candidate_batch"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                bad(name, "an integer >= 1")
+        if self.step_weights not in ("stride", "one"):
+            bad("step_weights", "'stride' or 'one'")
+        if self.estimator not in ("mean", "eq6"):
+            bad("estimator", "'mean' or 'eq6'")
+        if self.likelihood not in ("eq7", "joint"):
+            bad("likelihood", "'eq7' or 'joint'")
+        for name in ("vis_ray_step", "scan_ray_step"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                bad(name, "a finite number > 0")
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator math (pure, testable on enumerated likelihood tables)
+# --------------------------------------------------------------------------------------------
+
+def divergence_from_terms(log_w, a_one, eps_y, y0, alpha):
+    """``D_alpha(Z^j)`` per draw from generic terms (the stable form of the module docstring).
+
+    With ``Lambda_j = logsumexp_i(log w_i + a_one[i, j])`` (``log gamma_1``) and
+    ``pi_ij = exp(log w_i + a_one[i, j] - Lambda_j)``:
+    ``D_j = log(sum_i pi_ij exp(eps_y[i, j])) / eps`` with ``eps = alpha - 1``, where
+    ``eps_y[i, j] = log f_ij^alpha-part - log f_ij - eps Lambda_j`` (eq. 7: ``eps (l_ij - Lambda_j)``),
+    and ``y0 = lim eps_y / eps`` at ``alpha = 1`` (used when ``|alpha - 1| < 1e-5``).
+
+    Args:
+        log_w: ``(S,)`` log weights (normalised here).
+        a_one: ``(S, J)`` ``log f_ij`` (the exponent of ``gamma_1``).
+        eps_y: ``(S, J)`` as above.
+        y0: ``(S, J)`` as above.
+        alpha: scalar, ``>= 0``.
+
+    Returns:
+        ``(D (J,), log_gamma_1 (J,))``.
+    """
+    log_w = log_w - logsumexp(log_w)
+    lw = log_w[:, None] + a_one
+    lam = logsumexp(lw, axis=0)  # (J,)
+    log_pi = lw - lam[None, :]
+    pi = jnp.exp(log_pi)
+    eps = jnp.asarray(alpha, a_one.dtype) - 1.0
+    tiny = jnp.abs(eps) < _TINY_EPS
+    # sum_i pi_i expm1(eps y_i) without overflow: where |eps y| is large use exp(log pi + eps y) - pi.
+    small = jnp.abs(eps_y) < _BIG_EXPONENT
+    t_small = pi * jnp.expm1(jnp.clip(eps_y, -_BIG_EXPONENT, _BIG_EXPONENT))
+    t_big = jnp.exp(jnp.minimum(log_pi + eps_y, 80.0)) - pi
+    t = jnp.sum(jnp.where(small, t_small, t_big), axis=0)
+    eps_safe = jnp.where(tiny, 1.0, eps)
+    generic = jnp.log1p(jnp.maximum(t, -1.0 + 1e-7)) / eps_safe
+    # With |eps| tiny, T / eps is the pi-mean of y to first order; use the series.
+    m1 = jnp.sum(pi * y0, axis=0)
+    m2 = jnp.sum(pi * y0 * y0, axis=0)
+    series = m1 + 0.5 * eps * (m2 - m1 * m1)
+    return jnp.where(tiny, series, generic), lam
+
+
+def divergence_per_draw(log_lik, log_w, alpha):
+    """Eq. 7 ``D_alpha(Z^j)`` for every draw from a likelihood table.
+
+    Args:
+        log_lik: ``(S, J)`` ``log f(Z^j | theta_i, r_i)`` (eq. 4).
+        log_w: ``(S,)`` log weights (need not be normalised).
+        alpha: scalar Renyi order, ``>= 0`` (``alpha = 1`` gives the KL divergence).
+
+    Returns:
+        ``(D (J,), log_gamma_1 (J,))``.
+    """
+    log_lik = jnp.asarray(log_lik)
+    log_w = jnp.asarray(log_w, log_lik.dtype)
+    # D is unchanged by a per-draw shift of log_lik; shifting by the max keeps x_i small.
+    shift = jnp.max(log_lik, axis=0, keepdims=True)
+    rel = log_lik - shift
+    lam_rel = logsumexp((log_w - logsumexp(log_w))[:, None] + rel, axis=0)
+    y = rel - lam_rel[None, :]
+    eps = jnp.asarray(alpha, log_lik.dtype) - 1.0
+    d, lam = divergence_from_terms(log_w, rel, eps * y, y, alpha)
+    return d, lam + shift[0]
+
+
+def _combine(d, log_gamma1, estimator: str):
+    """Average per-draw divergences ``(J,)`` with the chosen estimator."""
+    if estimator == "mean":
+        return jnp.mean(d)
+    v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
+    return jnp.sum(v * d)
+
+
+def divergence(log_lik, log_w, alpha, estimator: str = "mean"):
+    """The single-step reward from a likelihood table (note eq. 6-7 and MODEL.md).
+
+    Args:
+        log_lik: ``(S, J)`` eq. 4 log-likelihood of draw ``j`` under particle ``i``.
+        log_w: ``(S,)`` log weights.
+        alpha: scalar Renyi order ``>= 0``.
+        estimator: ``"mean"`` (``(1/J) sum_j D_alpha(Z^j)``) or ``"eq6"`` (weights ``gamma_1``
+            normalised over the draws).
+
+    Returns:
+        scalar.
+    """
+    if estimator not in ("mean", "eq6"):
+        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
+    d, lam = divergence_per_draw(log_lik, log_w, alpha)
+    return _combine(d, lam, estimator)
+
+
+# --------------------------------------------------------------------------------------------
+# Schedules and randomness
+# --------------------------------------------------------------------------------------------
+
+def eval_schedule(mask, settings: RewardSettings):
+    """The evaluated steps of every candidate and their weights (module docstring).
+
+    Args:
+        mask: ``(K, L)`` bool, real controls first.
+        settings: ``max_eval_steps``, ``eval_every``, ``step_weights``.
+
+    Returns:
+        ``(steps (K, E) int32, weights (K, E) float32)``; unused slots have step 0, weight 0.
+    """
+    e_max = settings.max_eval_steps
+    n = jnp.sum(mask.astype(jnp.int32), axis=-1)  # (K,)
+    stride = jnp.maximum(settings.eval_every, (n + e_max - 1) // e_max)
+    e = jnp.arange(e_max, dtype=jnp.int32)
+    steps = n[:, None] - 1 - stride[:, None] * e[None, :]
+    valid = steps >= 0
+    if settings.step_weights == "one":
+        weights = valid.astype(jnp.float32)
+    else:
+        n_eval = jnp.sum(valid.astype(jnp.int32), axis=-1)
+        last = n - stride * (n_eval - 1)  # steps the earliest evaluated one stands for
+        w = jnp.where(e[None, :] == (n_eval - 1)[:, None], last[:, None], stride[:, None])
+        weights = jnp.where(valid, w, 0).astype(jnp.float32)
+    return jnp.where(valid, steps, 0).astype(jnp.int32), weights
+
+
+class Randomness(NamedTuple):
+    """Every random input of one reward call (leading ``K`` axis: per candidate; under common
+    random numbers all ``K`` slices are equal).
+
+    Attributes:
+        motion_normals: standard normals of the motion noise.   shape=(K, L, S, 2)
+        pick: uniforms choosing the particle of each draw.        shape=(K, E, J)
+        noise: :class:`planning.hypothetical.ScanNoise` with leading ``(K, E, J)``.
+    """
+
+    motion_normals: jax.Array
+    pick: jax.Array
+    noise: hypothetical.ScanNoise
+
+
+def draw_randomness(key, spec: FilterSpec, settings: RewardSettings, params: Params,
+                    n_candidates: int, n_steps: int) -> Randomness:
+    """Draw the random inputs for ``K = n_candidates`` candidates of ``L = n_steps`` controls."""
+    k_motion, k_pick, k_noise = jax.random.split(key, 3)
+    s = spec.n_particles
+    e, j = settings.max_eval_steps, settings.n_draws
+    kk = 1 if settings.common_random_numbers else n_candidates
+    normals = jax.random.normal(k_motion, (kk, n_steps, s, 2), jnp.float32)
+    pick = jax.random.uniform(k_pick, (kk, e, j), jnp.float32)
+    keys = jax.random.split(k_noise, kk * e * j)
+    noise = jax.vmap(lambda k: hypothetical.draw_noise(k, spec.sensor, params))(keys)
+    noise = jax.tree.map(lambda a: a.reshape((kk, e, j) + a.shape[1:]), noise)
+    rnd = Randomness(normals, pick, noise)
+    if kk != n_candidates:
+        rnd = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_candidates,) + a.shape[1:]), rnd)
+    return rnd
+
+
+def canonical_order(state: FilterState):
+    """A permutation that sorts the particles by (log weight, pose, map fingerprint), ``(S,)``.
+
+    The fingerprint is the map's log-odds summed against fixed pseudo-random cell weights, so
+    particles with equal weights and poses but different maps are told apart.
+    """
+    s, h, w = state.logodds.shape
+    cw = hypothetical.bits_to_uniform(
+        hypothetical.hash_bits(jnp.uint32(0x5EED), jnp.arange(h * w, dtype=jnp.int32)))
+    fp = state.logodds.reshape(s, -1) @ (cw - 0.5)
+    keys = (fp, state.poses[:, 2], state.poses[:, 1], state.poses[:, 0], state.log_weights)
+    return jnp.lexsort(keys)
+
+
+def reward_spec(spec: FilterSpec, settings: RewardSettings) -> FilterSpec:
+    """The filter spec with the reward's own visibility resolution."""
+    sensor = dataclasses.replace(spec.sensor, n_vis_bins=settings.vis_bins,
+                                 ray_step=settings.vis_ray_step)
+    return dataclasses.replace(spec, sensor=sensor)
+
+
+# --------------------------------------------------------------------------------------------
+# The batched reward
+# --------------------------------------------------------------------------------------------
+
+def _depth_buffer_fast(position, opaque_flat, base, vspec: FilterSpec):
+    """Depth buffer of one particle's map in a flattened ``(S*H*W,)`` stack (map at ``base``).
+
+    The quantity of :func:`jaxslam.raycast.depth_buffer` (the range of the centre of the first
+    opaque cell met by each bin's ray), found as the first opaque *sample* along the ray and
+    one range computation for it instead of a range per sample. It can differ from the
+    library's (which takes the least centre range over all opaque samples) when a later sample
+    meets a cell whose centre is nearer, at most by a fraction of a cell.
+    """
+    grid, sensor = vspec.grid, vspec.sensor
+    n_bins = sensor.n_vis_bins
+    n_samp = raycast.n_ray_samples(grid, sensor)
+    step = sensor.ray_step * grid.resolution
+    dirs = jnp.asarray(raycast.bin_directions(n_bins), dtype=jnp.float32)
+    t = (jnp.arange(n_samp, dtype=jnp.float32) + 0.5) * step
+    px = position[0] + dirs[:, 0:1] * t[None, :]
+    py = position[1] + dirs[:, 1:2] * t[None, :]
+    col = jnp.floor((px - grid.origin_x) / grid.resolution).astype(jnp.int32)
+    row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+    flat = jnp.where(inside, row * grid.width + col, 0)
+    hit = inside & (opaque_flat[base + flat] > 0)
+    k = jnp.arange(n_samp, dtype=jnp.int32)
+    first = hypothetical._min_two_stage(jnp.where(hit, k[None, :], n_samp), n_samp)
+    cell = jnp.take_along_axis(flat, jnp.minimum(first, n_samp - 1)[:, None], axis=1)[:, 0]
+    cx = grid.origin_x + ((cell % grid.width).astype(jnp.float32) + 0.5) * grid.resolution
+    cy = grid.origin_y + ((cell // grid.width).astype(jnp.float32) + 0.5) * grid.resolution
+    dx, dy = cx - position[0], cy - position[1]
+    return jnp.where(first < n_samp, jnp.sqrt(dx * dx + dy * dy), 1e6)
+
+
+def _scan_terms(scan, params: Params, spec: FilterSpec):
+    """Per-return quantities of a scan shared by all particles: ``(cos b, sin b, log lambda c)``."""
+    return (jnp.cos(scan.bearings), jnp.sin(scan.bearings),
+            measurement.log_clutter(scan.ranges, params, spec.sensor))
+
+
+def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Params,
+                         vspec: FilterSpec):
+    """Eq. 4 (nearest cell), the same value as :func:`jaxslam.measurement.log_likelihood`.
+
+    A private form for the reward's inner loop (S x J x E x K evaluations): the heading's
+    sine and cosine are combined with the returns' (``pre``, shared by all particles) instead
+    of a ``cos``/``sin`` per (particle, return); the bearing difference is the ``atan2`` of the
+    cross and dot products of the return's and the cell's directions (no wrap); eq. 4's bracket
+    is ``lambda c (1 + d r expm1(log g - log lambda c))``. ``tests/test_reward.py`` checks it
+    against the library's function.
+
+    Args:
+        pose: ``(3,)``; logodds_flat: ``(S*H*W,)`` stacked maps, this one at ``base``;
+        depth: ``(N,)``; scan: ``(M,)``; pre: :func:`_scan_terms` of the scan.
+    """
+    grid = vspec.grid
+    cb, sb, lc = pre
+    cp, sp = jnp.cos(pose[2]), jnp.sin(pose[2])
+    ux = cp * cb - sp * sb
+    uy = sp * cb + cp * sb
+    ex = pose[0] + scan.ranges * ux
+    ey = pose[1] + scan.ranges * uy
+    col = jnp.floor((ex - grid.origin_x) / grid.resolution).astype(jnp.int32)
+    row = jnp.floor((ey - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+    flat = jnp.clip(row, 0, grid.height - 1) * grid.width + jnp.clip(col, 0, grid.width - 1)
+    r = jax.nn.sigmoid(logodds_flat[base + flat])
+    dx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
+    dy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]
+    vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor)
+    rho = jnp.sqrt(dx * dx + dy * dy)
+    eb = atan2(dx * uy - dy * ux, dx * ux + dy * uy) / params.sigma_b
+    er = (scan.ranges - rho) / params.sigma_r
+    lg = (-0.5 * (er * er + eb * eb) - math.log(2.0 * math.pi) - jnp.log(params.sigma_r)
+          - jnp.log(params.sigma_b))
+    dr = jnp.where(vis & inside, params.p_d, 0.0) * r
+    term = lc + jnp.log1p(dr * jnp.expm1(jnp.minimum(lg - lc, 80.0)))
+    return jnp.sum(jnp.where(scan.mask, term, 0.0))
+
+
+def _predict_path(poses0, controls, mask, normals, motion_noise):
+    """Particle poses after each control of one path, ``(L, S, 3)`` (masked steps stay put)."""
+
+    def body(poses, xs):
+        u, m, nrm = xs
+        moved = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
+            poses, u, motion_noise, nrm)
+        poses = jnp.where(m, moved, poses)
+        return poses, poses
+
+    _, out = jax.lax.scan(body, poses0, (controls, mask, normals))
+    return out
+
+
+def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, eps):
+    """``A_i(1)``, ``A_i(alpha) - A_i(1)`` and its ``eps -> 0`` slope for one particle and draw,
+    without the visible cells' scan-independent part (added by :func:`_joint_base`)."""
+    grid = vspec.grid
+    hw = grid.n_cells
+    flat, value, _ = measurement.ratio_stencil(pose, scan, params, vspec)
+    flat = flat.reshape(-1)
+    value = value.reshape(-1)
+    ok = value > 0
+    ratio = jnp.zeros((hw,), jnp.float32).at[flat].add(value, mode="promise_in_bounds")
+    count = jnp.zeros((hw,), jnp.float32).at[flat].add(ok.astype(jnp.float32),
+                                                       mode="promise_in_bounds")
+    s_n = ratio[flat]
+    cnt = jnp.maximum(count[flat], 1.0)
+    row, col = flat // grid.width, flat % grid.width
+    cx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution
+    cy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution
+    vis = raycast.points_visible(cx - pose[0], cy - pose[1], depth, grid, vspec.sensor)
+    r = jax.nn.sigmoid(logodds.reshape(-1)[flat])
+    d = jnp.where(vis & ok, params.p_d, 0.0)
+    a1, da, da0 = _cell_terms(r, d, s_n, eps)
+    b1, db, db0 = _cell_terms(r, d, jnp.zeros_like(s_n), eps)
+    wgt = jnp.where(ok, 1.0 / cnt, 0.0)
+    return (jnp.sum(wgt * (a1 - b1)), jnp.sum(wgt * (da - db)), jnp.sum(wgt * (da0 - db0)))
+
+
+def _cell_terms(r, d, s_n, eps):
+    """Per cell: ``log P(1)``, ``log P(alpha) - log P(1)`` and ``d/d alpha`` of it at 1, with
+    ``P(beta) = 1 - r + r L^beta``, ``L = 1 - d + d S``."""
+    lg = jnp.log(jnp.maximum(1.0 - d + d * s_n, 1e-30))  # log L
+    p1 = 1.0 - r + r * jnp.exp(lg)
+    logp1 = jnp.log(jnp.maximum(p1, 1e-30))
+    rl = r * jnp.exp(lg) / jnp.maximum(p1, 1e-30)  # r L / P(1)
+    x = eps * lg
+    expm = jnp.where(jnp.abs(x) < 50.0, jnp.expm1(jnp.clip(x, -50.0, 50.0)), jnp.exp(jnp.minimum(x, 80.0)))
+    diff = jnp.log1p(jnp.maximum(rl * expm, -1.0 + 1e-7))
+    return logp1, diff, rl * lg
+
+
+def _joint_base(pose, logodds, depth, params: Params, vspec: FilterSpec, eps):
+    """Scan-independent part of the joint terms, over every visible cell (``S_n = 0``)."""
+    vis = raycast.cell_visibility(pose[:2], depth, vspec.grid, vspec.sensor)
+    r = jax.nn.sigmoid(logodds)
+    d = jnp.where(vis, params.p_d, 0.0)
+    a1, da, da0 = _cell_terms(r, d, jnp.zeros_like(r), eps)
+    return jnp.sum(a1), jnp.sum(da), jnp.sum(da0)
+
+
+def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
+                      spec: FilterSpec, settings: RewardSettings):
+    """``D_alpha(Z^j)`` ``(J,)`` and ``log gamma_1`` ``(J,)`` for one evaluated step.
+
+    Args:
+        poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
+        thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8; chosen: ``(J,)`` particle of each draw;
+        noise: ScanNoise with leading ``(J,)``.
+    """
+    vspec = reward_spec(spec, settings)
+    bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
+    depth = jax.vmap(_depth_buffer_fast, in_axes=(0, None, 0, None))(
+        poses[:, :2], opaque_flat, bases, vspec)  # (S, N)
+    scans = jax.vmap(hypothetical.draw_scan_in_stack,
+                     in_axes=(0, None, 0, 0, None, None, None))(
+        poses[chosen], thr_flat, chosen, noise, params, spec, settings.scan_ray_step)
+    pre = jax.vmap(_scan_terms, in_axes=(0, None, None))(scans, params, spec)
+    lo_flat = logodds.reshape(-1)
+    per_draw = jax.vmap(_log_likelihood_fast, in_axes=(None, None, None, None, 0, 0, None, None))
+    log_lik = jax.vmap(per_draw, in_axes=(0, None, 0, 0, None, None, None, None))(
+        poses, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
+    alpha = params.alpha
+    if settings.likelihood == "eq7":
+        d, lam = divergence_per_draw(log_lik, log_w, alpha)
+        return d, lam
+    eps = alpha - 1.0
+    base = jax.vmap(_joint_base, in_axes=(0, 0, 0, None, None, None))(
+        poses, logodds, depth, params, vspec, eps)  # 3 x (S,)
+    per_draw = jax.vmap(_joint_terms, in_axes=(None, None, None, 0, None, None, None))
+    a1, da, da0 = jax.lax.map(
+        lambda args: per_draw(*args, scans, params, vspec, eps),
+        (poses, logodds, depth))  # 3 x (S, J)
+    a1 = a1 + base[0][:, None]
+    da = da + base[1][:, None]
+    da0 = da0 + base[2][:, None]
+    lam_ = logsumexp((log_w - logsumexp(log_w))[:, None] + a1, axis=0)
+    d, lam = divergence_from_terms(log_w, a1, da - eps * lam_[None, :], da0 - lam_[None, :],
+                                   alpha)
+    # For eq. 6 weights, gamma_1 needs the clutter factor that cancels inside D.
+    lc = jax.vmap(lambda sc: jnp.sum(jnp.where(
+        sc.mask, measurement.log_clutter(sc.ranges, params, spec.sensor), 0.0)))(scans)
+    return d, lam + lc
+
+
+def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, params: Params,
+                           spec: FilterSpec, settings: RewardSettings):
+    """Rewards ``(K,)`` of the candidates for given random inputs (the traced core).
+
+    Args:
+        rnd: from :func:`draw_randomness` (leading K).
+        state: the particles (any order; they are put in canonical order first).
+        controls: ``(K, L, 2)`` float32.
+        mask: ``(K, L)`` bool, real controls first.
+        params: traced parameters (``alpha`` included).
+        spec, settings: static.
+    """
+    order = canonical_order(state)
+    rank = jnp.argsort(order)
+    log_w = state.log_weights - logsumexp(state.log_weights)
+    w_sorted = jnp.exp(log_w[order])
+    cdf = jnp.cumsum(w_sorted)
+    cdf = cdf / cdf[-1]
+    thr_flat = hypothetical.occupancy_thresholds(state.logodds).reshape(-1)
+    opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
+    steps, weights = eval_schedule(mask, settings)
+    s = spec.n_particles
+
+    def one_candidate(xs):
+        u, m, st, wt, normals, pick, noise = xs
+        poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
+        poses_eval = poses_path[st]  # (E, S, 3)
+        chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]  # (E, J)
+        d, lam = jax.vmap(_step_divergences, in_axes=(0, None, None, None, None, 0, 0, None, None,
+                                                      None))(
+            poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise, params, spec,
+            settings)
+        per_step = jax.vmap(lambda a, b: _combine(a, b, settings.estimator))(d, lam)  # (E,)
+        return jnp.sum(wt * per_step)
+
+    return jax.lax.map(one_candidate,
+                       (controls, mask, steps, weights, rnd.motion_normals, rnd.pick, rnd.noise),
+                       batch_size=settings.candidate_batch if settings.candidate_batch > 1 else None)
+
+
+def _check_inputs(state: FilterState, controls, mask, params: Params, spec: FilterSpec):
+    """Host-side checks of concrete inputs; traced ones are skipped."""
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(
+        (state, controls, mask, params)))
+    s = spec.n_particles
+    h, w = spec.grid.shape
+    if tuple(state.poses.shape) != (s, 3) or tuple(state.log_weights.shape) != (s,) or \
+            tuple(state.logodds.shape) != (s, h, w):
+        raise ValueError(f"state must hold {s} particles on a {h} x {w} grid, got poses "
+                         f"{tuple(state.poses.shape)}, log_weights {tuple(state.log_weights.shape)},"
+                         f" logodds {tuple(state.logodds.shape)}")
+    if len(controls.shape) != 3 or controls.shape[-1] != 2:
+        raise ValueError(f"controls must have shape (K, L, 2), got {tuple(controls.shape)}")
+    if tuple(mask.shape) != tuple(controls.shape[:2]):
+        raise ValueError(f"mask must have shape {tuple(controls.shape[:2])} (K, L), "
+                         f"got {tuple(mask.shape)}")
+    if not concrete:
+        return
+    a = np.asarray(params.alpha, dtype=np.float64)
+    if a.shape != () or not np.isfinite(a) or a < 0:
+        raise ValueError(f"parameter alpha must be a finite scalar >= 0, got {a}")
+    validate_params(params)
+    m = np.asarray(mask, dtype=bool)
+    if np.any(m[:, 1:] & ~m[:, :-1]):
+        bad = int(np.nonzero(np.any(m[:, 1:] & ~m[:, :-1], axis=1))[0][0])
+        raise ValueError(f"mask row {bad} has a real control after padding; real controls "
+                         f"must come first")
+    if not np.all(np.isfinite(np.asarray(controls))):
+        raise ValueError("controls must be finite")
+
+
+def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()):
+    """Build the jitted reward of candidate paths.
+
+    Args:
+        spec: the filter's static spec (grid, sensor, S).
+        settings: :class:`RewardSettings`.
+
+    Returns:
+        ``reward_fn(key, state, controls, mask, params) -> rewards (K,)`` float32: ``key`` a PRNG
+        key, ``state`` a :class:`jaxslam.filter.FilterState`, ``controls (K, L, 2)``,
+        ``mask (K, L)`` bool (real controls first), ``params`` with ``alpha >= 0``. Concrete
+        inputs are checked on the host (a clear ``ValueError``); the function may also be
+        ``vmap``-ed (e.g. over ``params.alpha``), skipping the checks. Candidates without a real
+        control get 0. Attributes: ``reward_fn.jitted`` (the compiled core),
+        ``reward_fn.trace_count()`` (how many times it was traced).
+    """
+    if not isinstance(spec, FilterSpec):
+        raise TypeError(f"spec must be a FilterSpec, got {type(spec).__name__}")
+    if not isinstance(settings, RewardSettings):
+        raise TypeError(f"settings must be RewardSettings, got {type(settings).__name__}")
+    traces = [0]
+
+    def core(key, state, controls, mask, params):
+        traces[0] += 1
+        k, l = controls.shape[0], controls.shape[1]
+        rnd = draw_randomness(key, spec, settings, params, k, l)
+        return reward_from_randomness(rnd, state, controls.astype(jnp.float32),
+                                      mask.astype(bool), params, spec, settings)
+
+    jitted = jax.jit(core)
+
+    def reward_fn(key, state, controls, mask, params):
+        state = FilterState(*state)
+        controls = jnp.asarray(controls, jnp.float32) if not isinstance(
+            controls, jax.core.Tracer) else controls
+        mask = jnp.asarray(mask, bool) if not isinstance(mask, jax.core.Tracer) else mask
+        _check_inputs(state, controls, mask, params, spec)
+        return jitted(key, state, controls, mask, params)
+
+    reward_fn.jitted = jitted
+    reward_fn.trace_count = lambda: traces[0]
+    reward_fn.spec = spec
+    reward_fn.settings = settings
+    return reward_fn
+
+
+def select(rewards, valid) -> int:
+    """The index of the highest-reward valid candidate (host side).
+
+    Args:
+        rewards: ``(K,)`` from the reward function.
+        valid: ``(K,)`` bool, the real candidates.
+
+    Returns:
+        int, the first index of the maximum among valid candidates.
+
+    Raises:
+        ValueError: no valid candidate, mismatched shapes, or a NaN reward of a valid one.
+    """
+    r = np.asarray(rewards, dtype=np.float64).reshape(-1)
+    v = np.asarray(valid, dtype=bool).reshape(-1)
+    if r.shape != v.shape:
+        raise ValueError(f"rewards {r.shape} and valid {v.shape} must have the same shape")
+    if not v.any():
+        raise ValueError("no valid candidate to select")
+    if np.any(np.isnan(r[v])):
+        raise ValueError(f"NaN reward for valid candidate(s) {np.nonzero(v & np.isnan(r))[0].tolist()}")
+    return int(np.argmax(np.where(v, r, -np.inf)))
