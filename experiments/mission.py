@@ -1,0 +1,734 @@
+"""One autonomous exploration mission: world -> scan -> filter -> map -> frontiers -> plan -> move.
+
+The loop (:class:`Mission`), one time step per control:
+
+1. At the start the robot takes a scan and the filter processes it with a zero control.
+2. **Decision** (when a re-planning trigger holds, below): the map estimate and the pose
+   estimate come to the host; :func:`planning.candidates.plan_candidates` builds the padded
+   candidates on them; if its termination test holds the mission ends (the note: no frontier
+   cluster with more than 14 cells; also when every remaining cluster is unreachable or
+   blacklisted); else the planner (:mod:`planning.planners`) scores the candidates and the
+   chosen path's waypoints become the plan.
+3. **Execution**, closed loop on the *estimated* pose: each step the next control is
+   :func:`planning.paths.controls_toward` from the current pose estimate to the next plan
+   waypoint (waypoints within ``waypoint_tolerance`` count as reached), the true robot
+   executes it with motion noise (:class:`experiments.world.TrueRobot`, which stops at walls
+   and counts collisions), the world simulates a scan at the true pose and the filter steps
+   with the commanded control and that scan.
+
+Re-planning triggers, checked after every step, in this order:
+
+* ``collision``: the true robot hit a wall on this step;
+* ``path_done``: every waypoint of the plan is reached;
+* ``frontier_gone``: (exploration paths) no frontier cell of a kept cluster is left within
+  ``frontier_gone_radius`` of the plan's target frontier cell: what it was going to see has
+  been seen (checked on the map estimate after every step);
+* ``periodic``: ``replan_every`` steps since the last decision (the note's reward is costly, so
+  this bounds how stale a plan gets without re-planning at every step);
+* ``stalled``: the plan has run ``2 n + 20`` steps for a path of ``n`` controls.
+
+When a plan ends with ``path_done`` or ``stalled`` while its target is still a frontier, the
+target is blacklisted (:class:`planning.candidates.Blacklist`): it could not be cleared from
+there, and choosing it again would loop.
+
+The mission ends when the termination test holds at a decision or at the step cap
+``max_steps``. ``termination_reason`` is
+
+* ``"frontier"``: the note's criterion on the space the robot can reach: no frontier cluster
+  with more than 14 cells is left that a path on the thinned free space leads to. Clusters
+  with no path are not counted: they lie outside the building, where a beam that missed a
+  not-yet-mapped wall (``P_d < 1``) marks a streak of cells free, and no robot could go;
+* ``"blacklisted"``: the only reachable clusters left are blacklisted (the robot went there
+  and could not clear them);
+* ``"step_cap"``.
+
+``terminated`` in the metrics is True only for ``"frontier"``; ``clusters_left`` counts the
+clusters with more than 14 cells in the final map, reachable or not.
+
+Randomness: one seed drives everything. ``numpy.random.default_rng(seed)`` drives the world
+(motion noise, sensor); ``jax.random.key(seed)`` is split into a filter key (folded with the
+step number) and a planner key (folded with the decision number). The same seed gives the same
+mission.
+
+Compiled functions (the filter step, the map summary, the reward, the Shannon gain) are cached
+per spec in the process, so a worker that runs several missions compiles once; the persistent
+compilation cache (:func:`enable_compilation_cache`) carries compilations across processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import metrics as mx
+from experiments.errors import UserError
+from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
+from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World, filter_grid_spec
+from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
+from jaxslam.grid import entropy_bits
+from jaxslam.spec import FilterSpec
+from planning.candidates import Blacklist, Candidates, plan_candidates
+from planning.frontiers import find_frontiers
+from planning.paths import controls_toward
+from planning.planners import PLANNERS, BaselineSettings, make_planner
+from planning.reward import RewardSettings, make_reward
+from planning.settings import PlannerSettings
+
+__all__ = [
+    "METRIC_KEYS",
+    "Decision",
+    "Mission",
+    "MissionConfig",
+    "MissionResult",
+    "enable_compilation_cache",
+    "load_metrics",
+    "resolve_world",
+    "run_mission",
+    "write_json_atomic",
+    "write_outputs",
+]
+
+METRIC_KEYS = (
+    "steps", "terminated", "termination_reason", "termination_detail", "final_entropy",
+    "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
+    "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
+    "collisions", "decisions", "replans", "blacklisted", "clusters_left", "wall_time_s", "seed", "alpha",
+    "planner", "world", "start_pose", "config", "settings",
+)
+"""Every key of ``metrics.json``."""
+
+REWARD_VARIANTS = ("eq7", "joint")
+ESTIMATORS = ("mean", "eq6")
+
+
+def enable_compilation_cache(path=None) -> str:
+    """Turn on JAX's persistent compilation cache (default ``~/.cache/jaxslam/jax``).
+
+    ``JAXSLAM_CACHE_DIR`` overrides the default. Returns the folder.
+    """
+    folder = path or os.environ.get("JAXSLAM_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "jaxslam", "jax")
+    os.makedirs(folder, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return folder
+
+
+@dataclasses.dataclass(frozen=True)
+class MissionConfig:
+    """Everything that defines a mission (its seed included); JSON round-trips exactly.
+
+    Attributes:
+        scenario: built-in scenario name (used when ``world`` is None).
+        world: a ROS map YAML file as the world (needs ``start``), or None.
+        start: ``(x, y, phi)`` start pose in the world frame, phi in radians; None = the
+            scenario's.
+        seed: the one seed of the mission.
+        alpha: Renyi order (>= 0); used by the ``renyi`` planner.
+        particles: S.
+        planner: one of :data:`planning.planners.PLANNERS`.
+        reward_variant: ``"eq7"`` (the note) or ``"joint"`` (MODEL.md's pose-and-map option).
+        estimator: ``"mean"`` (MODEL.md default) or ``"eq6"`` (as printed).
+        draws: J, hypothetical scans per evaluated step of the reward.
+        eval_steps: the most evaluated steps of a path in the reward.
+        max_steps: step cap.
+        replan_every: N, re-plan at least every N steps.
+        robot_radius: the true robot's radius (collisions).
+        plan_margin: extra clearance of the planner's thinning beyond ``robot_radius``
+            (the robot drives on its estimated pose, a few cm off).
+        step_length: the longest move of one control (a.u.).
+        waypoint_tolerance: a waypoint within this distance of the estimate is reached.
+        frontier_gone_radius: see the module docstring (a.u.).
+        decision_figures: how many decision pictures to save (Figure 1).
+        figures: whether to save the final map figure (Figure 3).
+        return_model: the simulated sensor's return model.
+    """
+
+    scenario: str = DEFAULT_SCENARIO
+    world: str | None = None
+    start: tuple | None = None
+    seed: int = 0
+    alpha: float = 0.5
+    particles: int = 40
+    planner: str = "renyi"
+    reward_variant: str = "eq7"
+    estimator: str = "mean"
+    draws: int = 10
+    eval_steps: int = 10
+    max_steps: int = 400
+    replan_every: int = 20
+    robot_radius: float = ROBOT_RADIUS_DEFAULT
+    plan_margin: float = 0.05
+    step_length: float = 0.1
+    waypoint_tolerance: float = 0.05
+    frontier_gone_radius: float = 0.2
+    decision_figures: int = 3
+    figures: bool = True
+    return_model: str = "cell_centre"
+
+    def __post_init__(self):
+        if self.start is not None:
+            object.__setattr__(self, "start", tuple(float(v) for v in self.start))
+
+    def validate(self) -> None:
+        """Raise :class:`UserError` naming the first bad field."""
+        def bad(name, what):
+            raise UserError(f"--{name.replace('_', '-')} must be {what}, "
+                            f"got {getattr(self, name)!r}")
+
+        if self.world is None and self.scenario not in SCENARIOS:
+            raise UserError(f"unknown scenario {self.scenario!r}; known: {', '.join(SCENARIOS)}")
+        if self.world is not None and self.start is None:
+            raise UserError(f"{self.world}: --world needs --start x,y,heading_deg")
+        if self.start is not None and (len(self.start) != 3
+                                       or not all(math.isfinite(v) for v in self.start)):
+            bad("start", "three finite numbers")
+        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha)
+                and self.alpha >= 0):
+            bad("alpha", "a finite number >= 0")
+        if self.planner not in PLANNERS:
+            raise UserError(f"--planner: unknown planner {self.planner!r}; known: "
+                            f"{', '.join(PLANNERS)}")
+        if self.reward_variant not in REWARD_VARIANTS:
+            bad("reward_variant", f"one of {', '.join(REWARD_VARIANTS)}")
+        if self.estimator not in ESTIMATORS:
+            bad("estimator", f"one of {', '.join(ESTIMATORS)}")
+        for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every"):
+            if int(getattr(self, name)) < 1:
+                bad(name, "an integer >= 1")
+        for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
+                     "frontier_gone_radius"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                bad(name, "a finite number >= 0")
+        if not (math.isfinite(self.step_length) and self.step_length > 0):
+            bad("step_length", "a finite number > 0")
+        if self.decision_figures < 0:
+            bad("decision_figures", "an integer >= 0")
+        if self.return_model not in ("cell_centre", "exact"):
+            bad("return_model", "'cell_centre' or 'exact'")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["start"] = None if self.start is None else list(self.start)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> MissionConfig:
+        names = {f.name for f in dataclasses.fields(MissionConfig)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown mission config field(s): {sorted(unknown)}")
+        kw = dict(d)
+        if kw.get("start") is not None:
+            kw["start"] = tuple(kw["start"])
+        return MissionConfig(**kw)
+
+    # derived settings ------------------------------------------------------------------------
+    def planner_settings(self) -> PlannerSettings:
+        return PlannerSettings(robot_radius=self.robot_radius + self.plan_margin,
+                               step_length=self.step_length)
+
+    def reward_settings(self) -> RewardSettings:
+        return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
+                              estimator=self.estimator, likelihood=self.reward_variant)
+
+    def sensor(self) -> SensorConfig:
+        return SensorConfig(return_model=self.return_model)
+
+
+def resolve_world(config: MissionConfig) -> tuple[World, np.ndarray, str]:
+    """The world, the true start pose and a label for messages.
+
+    Raises:
+        UserError: a missing or broken map file, an unknown scenario, a start that is off the
+            map, in a wall or closer than the robot radius to one.
+    """
+    from experiments.cmd_simulate import check_start
+
+    if config.world is not None:
+        path = Path(config.world)
+        if not path.is_file():
+            raise UserError(f"{config.world}: world file not found")
+        world = World.from_yaml(path, name=path.stem)
+        source = str(config.world)
+        start = np.asarray(config.start, dtype=np.float64)
+    else:
+        sc = load_scenario(config.scenario)
+        world, source = sc.world, sc.name
+        start = (np.asarray(config.start, dtype=np.float64) if config.start is not None
+                 else sc.start_pose)
+    check_start(world, start, config.robot_radius, source)
+    return world, start, source
+
+
+@dataclasses.dataclass(eq=False)
+class Decision:
+    """One planning decision.
+
+    Attributes:
+        step: the mission step at which it was taken.
+        index: its number (0-based).
+        trigger: why it was taken (``start`` or a re-planning trigger).
+        pose: ``(3,)`` the estimated pose (map frame).
+        candidates: the candidates (None when the mission terminated here).
+        scores: ``(K,)`` the planner's scores (None when terminated).
+        chosen: the chosen slot (None when terminated).
+        termination: the termination test's outcome.
+        seconds: time spent planning and scoring.
+        prob: ``(H, W)`` the map estimate it was taken on (kept only with the candidates).
+    """
+
+    step: int
+    index: int
+    trigger: str
+    pose: np.ndarray
+    candidates: Candidates | None
+    scores: np.ndarray | None
+    chosen: int | None
+    termination: object
+    seconds: float
+    prob: np.ndarray | None = None
+
+
+@dataclasses.dataclass(eq=False)
+class MissionResult:
+    """What a finished mission produced (in memory; :func:`write_outputs` writes it).
+
+    Attributes:
+        config: the :class:`MissionConfig`.
+        metrics: the ``metrics.json`` dict (keys :data:`METRIC_KEYS`).
+        world: the ground truth.
+        start_pose: ``(3,)`` true start (world frame).
+        grid: the filter's grid (map frame).
+        prob: ``(H, W)`` final map estimate, map frame.
+        prob_world: ``(Hw, Ww)`` final map estimate, world frame.
+        est_map: ``(T+1, 3)`` estimated poses, map frame.
+        est_world: ``(T+1, 3)`` estimated poses, world frame.
+        true_world: ``(T+1, 3)`` true poses, world frame.
+        controls: ``(T, 2)`` commanded controls.
+        collided: ``(T,)`` bool.
+        entropy: ``(T+1,)`` whole-grid entropy (bits per cell) after each step.
+        n_clusters: ``(T+1,)`` frontier clusters with more than 14 cells after each step.
+        pos_err, head_err_deg: ``(T+1,)`` pose errors.
+        decisions: the :class:`Decision` list.
+        figure_decisions: the decisions kept for pictures.
+    """
+
+    config: MissionConfig
+    metrics: dict
+    world: World
+    start_pose: np.ndarray
+    grid: object
+    prob: np.ndarray
+    prob_world: np.ndarray
+    est_map: np.ndarray
+    est_world: np.ndarray
+    true_world: np.ndarray
+    controls: np.ndarray
+    collided: np.ndarray
+    entropy: np.ndarray
+    n_clusters: np.ndarray
+    pos_err: np.ndarray
+    head_err_deg: np.ndarray
+    decisions: list
+    figure_decisions: list
+
+
+@functools.lru_cache(maxsize=4)
+def _filter_engine(spec: FilterSpec):
+    """``(init, step, summary)`` compiled once per spec in this process."""
+    init, step = make_filter(spec)
+
+    def summary(state: FilterState):
+        prob = map_estimate(state, spec)
+        return prob, pose_estimate(state), entropy_bits(prob)
+
+    return init, step, jax.jit(summary)
+
+
+@functools.lru_cache(maxsize=4)
+def _reward_engine(spec: FilterSpec, settings: RewardSettings):
+    return make_reward(spec, settings)
+
+
+def _figure_slots(n: int) -> set[int]:
+    """Decision numbers kept for pictures: 0, 1, 3, 7, 15, ... (spread over the mission)."""
+    return {2 ** i - 1 for i in range(n)}
+
+
+class Mission:
+    """A mission in progress (the loop of the module docstring), for stepping by hand.
+
+    ``Mission(config).run()`` runs it to the end; a notebook can instead call
+    :meth:`decide` and :meth:`advance` and look at the state in between.
+
+    Args:
+        config: the mission's configuration (validated here).
+        progress: show a tqdm bar (step, frontier clusters, entropy).
+        keep_decisions: keep every :class:`Decision` with its candidates (memory: a few MB
+            each); by default only the ones kept for pictures keep their candidates.
+    """
+
+    def __init__(self, config: MissionConfig, progress: bool = False,
+                 keep_decisions: bool = False):
+        config.validate()
+        self.config = config
+        self.keep_decisions = keep_decisions
+        self.t_start = time.perf_counter()
+        self.world, self.start_pose, self.source = resolve_world(config)
+        self.sensor = config.sensor()
+        self.grid = filter_grid_spec(self.world, self.start_pose)
+        self.spec = FilterSpec(grid=self.grid, sensor=self.sensor.sensor_spec(),
+                               n_particles=int(config.particles))
+        self.params = self.sensor.params(alpha=float(config.alpha))
+        self.settings = config.planner_settings()
+        self.baseline = BaselineSettings()
+        init, self._step, self._summary = _filter_engine(self.spec)
+        reward_fn = (_reward_engine(self.spec, config.reward_settings())
+                     if config.planner == "renyi" else None)
+        self.planner = make_planner(config.planner, self.spec, config.reward_settings(),
+                                    self.baseline, reward_fn=reward_fn)
+        self.rng = np.random.default_rng(config.seed)
+        key = jax.random.key(config.seed)
+        self._key_filter, self._key_plan = jax.random.split(key)
+        self.robot = TrueRobot(self.world, self.start_pose, motion_noise=self.params.motion_noise,
+                               radius=config.robot_radius)
+        self.blacklist = Blacklist.from_settings(self.settings)
+        self.state = init()
+        self.t = 0  # controls executed
+        self.decisions: list[Decision] = []
+        self.figure_decisions: list[Decision] = []
+        self._figure_slots = _figure_slots(config.decision_figures)
+        self.replans: dict[str, int] = {}
+        self.n_blacklisted = 0
+        self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
+        self.finished = False
+        self.reason = ""
+        self.detail = ""
+        self._controls: list[np.ndarray] = []
+        self._collided: list[bool] = []
+        self._true = [self.robot.pose.copy()]
+        self._bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=config.max_steps, desc=f"{self.source} {config.planner}",
+                             unit="step", disable=None, leave=False)
+        # The first scan, processed with a zero control.
+        self._filter_step(np.zeros(2))
+        self._est = [self.pose.copy()]
+        self._entropy = [self.entropy]
+        self._clusters = [len(self.frontiers.kept)]
+
+    # -- state on the host --------------------------------------------------------------------
+    def _filter_step(self, control) -> None:
+        scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
+        key = jax.random.fold_in(self._key_filter, self.t)
+        self.state, _ = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
+                                   self.params)
+        prob, pose, ent = self._summary(self.state)
+        self.prob = np.asarray(prob)
+        self.pose = np.asarray(pose, dtype=np.float64)
+        self.entropy = float(ent)
+        self.frontiers = find_frontiers(self.prob, self.settings)
+
+    # -- the loop -----------------------------------------------------------------------------
+    def decide(self, trigger: str = "start") -> Decision:
+        """Plan candidates, test termination, score and choose; sets the plan.
+
+        Returns:
+            The :class:`Decision`; ``chosen`` is None when the mission terminated.
+        """
+        t0 = time.perf_counter()
+        traj = np.asarray(self._est, dtype=np.float64)
+        cands = plan_candidates(self.prob, self.grid, self.pose, traj, self.settings,
+                                self.blacklist, now=self.t)
+        index = len(self.decisions)
+        self.replans[trigger] = self.replans.get(trigger, 0) + 1
+        if cands.termination.done:
+            self.finished = True
+            banned = sum(1 for s in cands.skipped
+                         if s.kind == "explore" and s.reason == "blacklisted")
+            self.reason = "blacklisted" if banned else "frontier"
+            self.detail = cands.termination.reason + (
+                f" ({banned} blacklisted)" if banned else "")
+            d = Decision(self.t, index, trigger, self.pose.copy(), cands, None, None,
+                         cands.termination, time.perf_counter() - t0)
+        else:
+            key = jax.random.fold_in(self._key_plan, index)
+            choice = self.planner(key, self.state, cands, self.prob, self.params)
+            k = choice.index
+            self.plan = dict(waypoints=np.asarray(cands.waypoints[k][1:], dtype=np.float64),
+                             target=np.asarray(cands.targets[k], dtype=np.float64),
+                             kind=cands.kinds[k], n_controls=int(cands.n_controls[k]), steps=0,
+                             decision=index)
+            d = Decision(self.t, index, trigger, self.pose.copy(), cands, choice.scores, k,
+                         cands.termination, time.perf_counter() - t0)
+        keep_fig = index in self._figure_slots and d.chosen is not None
+        if self.keep_decisions or keep_fig:
+            d.prob = self.prob.copy()
+        else:
+            d = dataclasses.replace(d, candidates=None)
+        if keep_fig:
+            self.figure_decisions.append(d)
+        self.decisions.append(d)
+        return d
+
+    def _target_is_frontier(self) -> bool:
+        fr = self.frontiers
+        if fr.kept.size == 0:
+            return False
+        res = self.grid.resolution
+        tx, ty = self.plan["target"]
+        col = (tx - self.grid.origin_x) / res - 0.5
+        row = (ty - self.grid.origin_y) / res - 0.5
+        n = int(math.ceil(self.config.frontier_gone_radius / res)) + 1
+        r0, r1 = max(int(round(row)) - n, 0), min(int(round(row)) + n + 1, self.grid.height)
+        c0, c1 = max(int(round(col)) - n, 0), min(int(round(col)) + n + 1, self.grid.width)
+        if r0 >= r1 or c0 >= c1:
+            return False
+        lab = fr.labels[r0:r1, c0:c1]
+        kept = np.isin(lab, fr.kept)
+        if not kept.any():
+            return False
+        rr, cc = np.nonzero(kept)
+        dist = np.hypot(rr + r0 - row, cc + c0 - col) * res
+        return bool(dist.min() <= self.config.frontier_gone_radius)
+
+    def advance(self) -> str | None:
+        """Execute one control of the plan; return the re-planning trigger that now holds.
+
+        Returns:
+            ``None`` to go on with the plan, or one of ``collision``, ``path_done``,
+            ``frontier_gone``, ``periodic``, ``stalled``.
+        """
+        plan = self.plan
+        wps = plan["waypoints"]
+        tol = self.config.waypoint_tolerance
+        while len(wps) and math.hypot(*(wps[0] - self.pose[:2])) <= tol:
+            wps = wps[1:]
+        plan["waypoints"] = wps
+        if len(wps) == 0:
+            return "path_done"
+        u = controls_toward(self.pose, wps[:1], self.config.step_length,
+                            turn_in_place_above=self.settings.turn_in_place_above,
+                            tolerance=tol)[0]
+        collided = self.robot.move(self.rng, u)
+        self.t += 1
+        plan["steps"] += 1
+        self._filter_step(u)
+        self._controls.append(np.asarray(u, dtype=np.float64))
+        self._collided.append(bool(collided))
+        self._true.append(self.robot.pose.copy())
+        self._est.append(self.pose.copy())
+        self._entropy.append(self.entropy)
+        self._clusters.append(len(self.frontiers.kept))
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix(frontiers=len(self.frontiers.kept),
+                                  entropy=f"{self.entropy:.3f}", refresh=False)
+        while len(wps) and math.hypot(*(wps[0] - self.pose[:2])) <= tol:
+            wps = wps[1:]
+        plan["waypoints"] = wps
+        if collided:
+            return "collision"
+        if len(wps) == 0:
+            return "path_done"
+        if plan["kind"] == "explore" and not self._target_is_frontier():
+            return "frontier_gone"
+        if self.t - self.decisions[-1].step >= self.config.replan_every:
+            return "periodic"
+        if plan["steps"] >= 2 * plan["n_controls"] + 20:
+            return "stalled"
+        return None
+
+    def _end_plan(self, trigger: str) -> None:
+        if trigger in ("path_done", "stalled") and self.plan["kind"] == "explore" \
+                and self._target_is_frontier():
+            self.blacklist.add(self.plan["target"], now=self.t)
+            self.n_blacklisted += 1
+        self.plan = None
+
+    def run(self) -> MissionResult:
+        """Run to the end (termination or the step cap) and compute the metrics."""
+        trigger = "start"
+        try:
+            while not self.finished:
+                if self.plan is None:
+                    self.decide(trigger)
+                    if self.finished:
+                        break
+                if self.t >= self.config.max_steps:
+                    self.finished, self.reason = True, "step_cap"
+                    self.detail = f"stopped at the step cap of {self.config.max_steps} steps"
+                    break
+                trig = self.advance()
+                if trig is not None:
+                    self._end_plan(trig)
+                    trigger = trig
+        finally:
+            if self._bar is not None:
+                self._bar.close()
+        return self.result()
+
+    # -- results ------------------------------------------------------------------------------
+    def result(self) -> MissionResult:
+        """The :class:`MissionResult` of the mission so far."""
+        est_map = np.asarray(self._est, dtype=np.float64)
+        true_world = np.asarray(self._true, dtype=np.float64)
+        est_world = mx.trajectory_to_world(est_map, self.start_pose)
+        pos_err, head_err = mx.pose_errors(est_world, true_world)
+        prob_world = mx.map_to_world(self.prob, self.grid, self.start_pose, self.world)
+        travelled = float(np.sum(np.hypot(*np.diff(true_world[:, :2], axis=0).T)))
+        cfg = self.config
+        m = dict(
+            steps=int(self.t),
+            terminated=self.reason == "frontier",
+            termination_reason=self.reason or "running",
+            termination_detail=self.detail,
+            final_entropy=float(self.entropy),
+            final_entropy_observable=mx.entropy_observable(prob_world, self.world,
+                                                           self.start_pose),
+            coverage=mx.coverage(prob_world, self.world, self.start_pose),
+            map_accuracy=mx.map_accuracy(prob_world, self.world, self.start_pose),
+            mean_position_error=float(np.mean(pos_err)),
+            mean_heading_error_deg=float(np.mean(head_err)),
+            final_position_error=float(pos_err[-1]),
+            max_position_error=float(np.max(pos_err)),
+            path_length=travelled,
+            collisions=int(self.robot.collisions),
+            decisions=len(self.decisions),
+            replans=dict(self.replans),
+            blacklisted=int(self.n_blacklisted),
+            clusters_left=int(len(self.frontiers.kept)),
+            wall_time_s=float(time.perf_counter() - self.t_start),
+            seed=int(cfg.seed),
+            alpha=float(cfg.alpha),
+            planner=cfg.planner,
+            world=self.source,
+            start_pose=[float(v) for v in self.start_pose],
+            config=cfg.to_dict(),
+            settings=dict(
+                planner=dataclasses.asdict(self.settings),
+                reward=dataclasses.asdict(cfg.reward_settings()),
+                baseline=dataclasses.asdict(self.baseline),
+                sensor=self.sensor.to_dict(),
+                motion_noise=[float(v) for v in np.asarray(self.params.motion_noise)],
+                grid=dict(height=self.grid.height, width=self.grid.width,
+                          resolution=self.grid.resolution, origin_x=self.grid.origin_x,
+                          origin_y=self.grid.origin_y),
+            ),
+        )
+        return MissionResult(
+            config=cfg, metrics=m, world=self.world, start_pose=self.start_pose,
+            grid=self.grid, prob=self.prob, prob_world=prob_world, est_map=est_map,
+            est_world=est_world, true_world=true_world,
+            controls=np.asarray(self._controls, dtype=np.float64).reshape(-1, 2),
+            collided=np.asarray(self._collided, dtype=bool),
+            entropy=np.asarray(self._entropy), n_clusters=np.asarray(self._clusters),
+            pos_err=pos_err, head_err_deg=head_err, decisions=self.decisions,
+            figure_decisions=self.figure_decisions)
+
+
+def run_mission(config: MissionConfig, out_dir=None, progress: bool = False) -> MissionResult:
+    """Run one mission and, when ``out_dir`` is given, write its files (:func:`write_outputs`)."""
+    result = Mission(config, progress=progress).run()
+    if out_dir is not None:
+        write_outputs(result, out_dir)
+    return result
+
+
+def _json_safe(x):
+    """Non-finite floats become None (strict JSON); containers recursively."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def write_json_atomic(path, data) -> None:
+    """Write JSON to ``path`` via a temp file in the same folder and ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(_json_safe(data), f, indent=1, allow_nan=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_metrics(path) -> dict | None:
+    """A run's ``metrics.json`` if it is complete and parseable (every key), else None."""
+    try:
+        with open(path) as f:
+            m = json.load(f)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(m, dict) or any(k not in m for k in METRIC_KEYS):
+        return None
+    return m
+
+
+def write_outputs(result: MissionResult, out_dir) -> Path:
+    """Write a mission's files into ``out_dir``; ``metrics.json`` last, atomically.
+
+    Files: ``map.pgm`` + ``map.yaml`` (world-frame estimate, ROS trinary with thresholds
+    0.3 / 0.7), ``map_prob.npz`` (world-frame probabilities, float32), ``history.npz``
+    (per-step entropy, clusters, pose errors, controls), ``trajectory_est.tum`` and
+    ``trajectory_true.tum`` (world frame, timestamp = step), ``map.png`` (Figure 3),
+    ``decision_<n>.png`` (Figure 1) and ``metrics.json``.
+
+    Returns:
+        The path of ``metrics.json``.
+    """
+    from experiments.mapio import save_map
+    from experiments.tum import write_tum
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    final = out / "metrics.json"
+    if final.exists():
+        final.unlink()  # the folder is being redone: never leave an old, matching metrics.json
+    w = result.world
+    save_map(out / "map", result.prob_world, w.resolution, (w.origin_x, w.origin_y, 0.0),
+             mode="trinary", occupied_thresh=mx.OCCUPIED_ABOVE, free_thresh=mx.FREE_BELOW)
+    np.savez_compressed(out / "map_prob.npz", prob_world=result.prob_world.astype(np.float32))
+    np.savez_compressed(out / "history.npz", entropy=result.entropy,
+                        n_clusters=result.n_clusters, pos_err=result.pos_err,
+                        head_err_deg=result.head_err_deg, controls=result.controls,
+                        collided=result.collided)
+    steps = np.arange(len(result.est_world), dtype=np.float64)
+    label = f"{result.metrics['world']} planner {result.config.planner} seed {result.config.seed}"
+    write_tum(out / "trajectory_est.tum", steps, result.est_world,
+              header=f"estimated trajectory (world frame), {label}")
+    write_tum(out / "trajectory_true.tum", steps, result.true_world,
+              header=f"true trajectory (world frame), {label}")
+    if result.config.figures:
+        from experiments.figures import plot_final_map
+
+        plot_final_map(out / "map.png", result)
+    if result.figure_decisions:
+        from experiments.fig_decision import plot_decision
+
+        for d in result.figure_decisions:
+            plot_decision(out / f"decision_{d.index:03d}.png", d.prob,
+                          result.grid, d.pose, d.candidates, chosen=d.chosen,
+                          robot_radius=result.config.robot_radius,
+                          title=f"decision {d.index} at step {d.step} ({d.trigger}): "
+                                f"{d.candidates.n} candidates, {result.config.planner}")
+    write_json_atomic(final, result.metrics)
+    return final
+

@@ -1,0 +1,274 @@
+"""Choosing among the candidates of a decision: the note's Renyi planner and four baselines.
+
+Every planner sees the same :class:`planning.candidates.Candidates` (same paths, same padded
+controls) and the same filter; only the choice differs. A planner is a callable
+
+    planner(key, state, candidates, prob, params) -> Choice
+
+returning the scores of all ``K`` slots, which slots it may pick (``eligible``) and the index
+it picked (the first maximum of the score among the eligible slots,
+:func:`planning.reward.select`).
+
+* ``renyi`` (the note, default): the expected Renyi divergence reward of each path (eq. 5-7,
+  :func:`planning.reward.make_reward`), over every candidate, exploration and re-visiting.
+* ``nearest`` (Yamauchi 1997): the exploration candidate with the shortest path.
+* ``explore_lite`` (the ROS package's frontier cost): minimise
+  ``potential_scale * path_length - gain_scale * cluster_size * resolution``, i.e. the score is
+  its negative, with explore_lite's defaults ``potential_scale = 3``, ``gain_scale = 1``
+  (explore_lite takes the straight distance to the nearest frontier cell; we take the path
+  length to the destination, which the candidates give and which is what the robot drives).
+* ``shannon``: a map-only information gain. For each exploration path, the cells visible
+  (within ``R_max``, occluded by cells above ``occupied_above``) from its destination and from
+  up to ``view_points - 1`` points spaced along its path are found on the map estimate ``p``;
+  observing a cell is taken to make it certain, so its expected entropy reduction is its
+  binary entropy ``H_b(p_n)`` (bits), and the gain is the sum over the union of those cells.
+  The utility is ``gain * exp(-distance_weight * path_length)`` (Gonzalez-Banos and Latombe
+  2002), so a far frontier must promise proportionally more.
+* ``random``: a uniformly random exploration candidate (drawn from ``key``).
+
+The frontier baselines pick exploration candidates only (re-visiting actions have no frontier
+to score); the Renyi planner may pick either kind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxslam import raycast
+from jaxslam.filter import FilterState
+from jaxslam.spec import FilterSpec, GridSpec, Params, SensorSpec
+from planning.candidates import Candidates
+from planning.reward import RewardSettings, make_reward, select
+
+__all__ = [
+    "PLANNERS",
+    "BaselineSettings",
+    "Choice",
+    "make_planner",
+    "shannon_gains",
+    "view_points",
+]
+
+PLANNERS = ("renyi", "nearest", "explore_lite", "shannon", "random")
+"""The planner names accepted by :func:`make_planner` (and ``--planner``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineSettings:
+    """Numbers of the baseline planners.
+
+    Attributes:
+        potential_scale: explore_lite's weight of the distance (its default 3.0).
+        gain_scale: explore_lite's weight of the frontier size in a.u. (its default 1.0).
+        distance_weight: ``lambda`` of the Shannon utility ``gain * exp(-lambda * length)``,
+            per a.u.
+        view_points: points per path whose visible cells count for the Shannon gain (the
+            destination and ``view_points - 1`` more, evenly spaced along the path).
+        occupied_above: cells above this occupancy stop the Shannon gain's rays.
+        vis_bins: bearing bins of the Shannon gain's depth buffers.
+    """
+
+    potential_scale: float = 3.0
+    gain_scale: float = 1.0
+    distance_weight: float = 0.5
+    view_points: int = 4
+    occupied_above: float = 0.7
+    vis_bins: int = 512
+
+    def __post_init__(self):
+        for name in ("potential_scale", "gain_scale", "distance_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"BaselineSettings.{name} must be finite and >= 0, got {v!r}")
+        if self.view_points < 1:
+            raise ValueError(f"BaselineSettings.view_points must be >= 1, got {self.view_points}")
+        if not 0.0 < self.occupied_above < 1.0:
+            raise ValueError(f"BaselineSettings.occupied_above must be in (0, 1), "
+                             f"got {self.occupied_above}")
+        if self.vis_bins < 4:
+            raise ValueError(f"BaselineSettings.vis_bins must be >= 4, got {self.vis_bins}")
+
+
+class Choice(NamedTuple):
+    """A planner's decision.
+
+    Attributes:
+        scores: the planner's score of every slot (higher is better; -inf where ineligible).
+            shape=(K,), float64
+        eligible: the slots it could pick.                           shape=(K,), bool
+        index: the chosen slot.
+    """
+
+    scores: np.ndarray
+    eligible: np.ndarray
+    index: int
+
+
+def _explore_slots(c: Candidates) -> np.ndarray:
+    """``(K,)`` bool: the valid slots holding exploration candidates."""
+    k = c.valid.shape[0]
+    out = np.zeros(k, dtype=bool)
+    for slot, kind in enumerate(c.kinds):
+        out[slot] = kind == "explore"
+    return out & c.valid
+
+
+def _per_slot(c: Candidates, values) -> np.ndarray:
+    """Pad per-candidate values ``(n,)`` to ``(K,)`` (zeros in padding)."""
+    out = np.zeros(c.valid.shape[0], dtype=np.float64)
+    out[: c.n] = np.asarray(values, dtype=np.float64)[: c.n]
+    return out
+
+
+def _choose(scores, eligible) -> Choice:
+    s = np.where(eligible, np.asarray(scores, dtype=np.float64), -np.inf)
+    return Choice(scores=s, eligible=np.asarray(eligible, bool), index=select(s, eligible))
+
+
+def view_points(c: Candidates, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points whose views count for the Shannon gain, per slot.
+
+    Args:
+        c: the candidates.
+        n_points: P, points per path: the destination first, then ``P - 1`` points evenly
+            spaced by arc length along the path (excluding its start).
+
+    Returns:
+        ``(points (K, P, 2) float32, mask (K, P) bool)``; padding slots are all masked.
+    """
+    k = c.valid.shape[0]
+    pts = np.zeros((k, n_points, 2), dtype=np.float32)
+    mask = np.zeros((k, n_points), dtype=bool)
+    for slot in range(c.n):
+        path = np.asarray(c.paths[slot], dtype=np.float64).reshape(-1, 2)
+        pts[slot, 0] = c.destinations[slot]
+        mask[slot, 0] = True
+        if n_points > 1 and len(path) > 1:
+            seg = np.hypot(*np.diff(path, axis=0).T)
+            arc = np.concatenate([[0.0], np.cumsum(seg)])
+            where = arc[-1] * np.arange(1, n_points) / n_points
+            idx = np.searchsorted(arc, where)
+            pts[slot, 1:] = path[np.clip(idx, 0, len(path) - 1)]
+            mask[slot, 1:] = True
+    return pts, mask
+
+
+@functools.lru_cache(maxsize=8)
+def _gain_fn(grid: GridSpec, sensor: SensorSpec):
+    """Jitted ``(prob (H, W), opaque (H, W), points (K, P, 2), mask (K, P)) -> gains (K,)``."""
+
+    def visible(point, opaque):
+        depth = raycast.depth_buffer(point, opaque, grid, sensor)
+        return raycast.cell_visibility(point, depth, grid, sensor)
+
+    def gains(prob, opaque, points, mask):
+        p = jnp.clip(prob, 1e-7, 1.0 - 1e-7)
+        h = -(p * jnp.log2(p) + (1.0 - p) * jnp.log2(1.0 - p))  # (H, W) bits
+
+        def one(pts, m):
+            vis = jax.vmap(visible, in_axes=(0, None))(pts, opaque)  # (P, H, W)
+            seen = jnp.any(vis & m[:, None, None], axis=0)
+            return jnp.sum(jnp.where(seen, h, 0.0))
+
+        return jax.lax.map(lambda a: one(*a), (points, mask))
+
+    return jax.jit(gains)
+
+
+def shannon_gains(prob, spec: GridSpec, c: Candidates, sensor: SensorSpec,
+                  settings: BaselineSettings = BaselineSettings()) -> np.ndarray:
+    """Expected entropy reduction (bits) of the cells seen along each path (module docstring).
+
+    Args:
+        prob: ``(H, W)`` the map estimate (map frame).
+        spec: its grid.
+        c: the candidates.
+        sensor: provides ``r_max``.
+        settings: ``view_points``, ``occupied_above``, ``vis_bins``.
+
+    Returns:
+        ``(K,)`` float64 gains, 0 in padding slots.
+    """
+    p = np.asarray(prob, dtype=np.float32)
+    if p.shape != spec.shape:
+        raise ValueError(f"map estimate has shape {p.shape} but the grid says {spec.shape}")
+    vis_sensor = dataclasses.replace(sensor, n_vis_bins=settings.vis_bins)
+    pts, mask = view_points(c, settings.view_points)
+    fn = _gain_fn(spec, vis_sensor)
+    g = np.asarray(fn(jnp.asarray(p), jnp.asarray(p > settings.occupied_above),
+                      jnp.asarray(pts), jnp.asarray(mask)), dtype=np.float64)
+    g[~c.valid] = 0.0
+    return g
+
+
+def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings = RewardSettings(),
+                 baseline: BaselineSettings = BaselineSettings(),
+                 reward_fn: Callable | None = None):
+    """Build a planner by name (see the module docstring).
+
+    Args:
+        name: one of :data:`PLANNERS`.
+        spec: the filter's spec (grid, sensor, S).
+        reward_settings: for ``renyi``.
+        baseline: for the baselines.
+        reward_fn: for ``renyi``, an already built :func:`planning.reward.make_reward`
+            function to reuse (so several missions share one compiled reward); built from
+            ``spec`` and ``reward_settings`` when None.
+
+    Returns:
+        ``planner(key, state, candidates, prob, params) -> Choice``; ``key`` a PRNG key,
+        ``state`` the :class:`jaxslam.filter.FilterState` (not consumed), ``candidates`` the
+        decision's :class:`Candidates` (at least one valid; the frontier baselines need one
+        exploration candidate), ``prob`` the ``(H, W)`` map estimate, ``params`` the
+        :class:`jaxslam.spec.Params` (``alpha`` for ``renyi``).
+
+    Raises:
+        ValueError: an unknown name.
+    """
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}")
+    res = spec.grid.resolution
+
+    if name == "renyi":
+        fn = reward_fn if reward_fn is not None else make_reward(spec, reward_settings)
+
+        def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
+            rewards = np.asarray(fn(key, state, c.controls, c.mask, params), dtype=np.float64)
+            return _choose(rewards, c.valid)
+
+        return renyi
+
+    if name == "nearest":
+        def nearest(key, state, c: Candidates, prob, params) -> Choice:
+            return _choose(-_per_slot(c, c.path_lengths), _explore_slots(c))
+
+        return nearest
+
+    if name == "explore_lite":
+        def explore_lite(key, state, c: Candidates, prob, params) -> Choice:
+            cost = (baseline.potential_scale * _per_slot(c, c.path_lengths)
+                    - baseline.gain_scale * _per_slot(c, c.cluster_sizes) * res)
+            return _choose(-cost, _explore_slots(c))
+
+        return explore_lite
+
+    if name == "shannon":
+        def shannon(key, state, c: Candidates, prob, params) -> Choice:
+            gain = shannon_gains(prob, spec.grid, c, spec.sensor, baseline)
+            utility = gain * np.exp(-baseline.distance_weight * _per_slot(c, c.path_lengths))
+            return _choose(utility, _explore_slots(c))
+
+        return shannon
+
+    def random_frontier(key, state, c: Candidates, prob, params) -> Choice:
+        u = np.asarray(jax.random.uniform(key, (c.valid.shape[0],)), dtype=np.float64)
+        return _choose(u, _explore_slots(c))
+
+    return random_frontier
