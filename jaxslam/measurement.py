@@ -141,8 +141,12 @@ def _corners(xy, grid: GridSpec, how: str):
 def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
     """Per-return log-likelihood of eq. 4, ``(M,)`` (0 for padding).
 
-    ``d_n = P_d`` when cell ``n`` lies in the grid, within ``R_max`` and is visible from the
-    pose by the depth buffer ``depth``, else 0 (the return can then only be clutter). With
+    ``d_n = P_d`` when cell ``n`` lies in the grid and within ``R_max`` (and, when
+    ``spec.likelihood_vis_sigmas`` is set, is visible by the depth buffer ``depth`` up to that
+    many ``sigma_r`` behind the first opaque cell), else 0: the return can then only be
+    clutter. :class:`~jaxslam.spec.FilterSpec` explains why the occlusion test is off by
+    default (eq. 3 blurs mapped walls towards the viewer and a strict test hides the true
+    wall cell behind the blur). With
     ``spec.likelihood == "bilinear"`` the bracket of eq. 4 is interpolated bilinearly over the
     four cells around the end point (each with its own ``r``, ``d`` and ``g``).
 
@@ -160,8 +164,12 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     rows, cols, wts = _corners(xy, grid, spec.likelihood)  # (M, C)
     centre = _centre(rows, cols, grid)  # (M, C, 2)
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-    vis = raycast.points_visible(centre[..., 0] - pose[0], centre[..., 1] - pose[1], depth,
-                                 grid, spec.sensor)
+    dx, dy = centre[..., 0] - pose[0], centre[..., 1] - pose[1]
+    if spec.likelihood_vis_sigmas is None:
+        vis = dx * dx + dy * dy <= spec.sensor.r_max ** 2
+    else:
+        vis = raycast.points_visible(dx, dy, depth, grid, spec.sensor,
+                                     slack=spec.likelihood_vis_sigmas * params.sigma_r)
     l = logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)]
     r = jax.nn.sigmoid(l)
     d = jnp.where(vis & inside, params.p_d, 0.0)

@@ -127,10 +127,14 @@ def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec):
     return points_visible(dx, dy, depth, grid, sensor)
 
 
-def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec):
-    """Visibility of cell centres at offsets ``(dx, dy)`` from the ray origin (any shape)."""
+def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0):
+    """Visibility of cell centres at offsets ``(dx, dy)`` from the ray origin (any shape).
+
+    A cell is visible when its centre range is within ``R_max`` and at most
+    ``depth + res / 2 + slack`` (``slack`` may be a traced array).
+    """
     n_bins = sensor.n_vis_bins
     rng = jnp.sqrt(dx * dx + dy * dy)
     b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
                  n_bins - 1)
-    return (rng <= sensor.r_max) & (rng <= depth[b] + 0.5 * grid.resolution)
+    return (rng <= sensor.r_max) & (rng <= depth[b] + 0.5 * grid.resolution + slack)

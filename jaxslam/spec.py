@@ -182,6 +182,16 @@ class FilterSpec:
             wall too, so the first opaque cell on the ray is the free cell before the wall,
             the true wall cell is hidden and never updated, and every wall is mapped one cell
             towards the viewer (``tests/test_filter_reference.py`` shows it).
+        likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
+            no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
+            cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
+            cell in front of a wall has ``S_n >> 1`` too); with a strict test the true wall
+            cell, where the correct pose's returns land, is hidden behind that blur and the
+            correct pose scores *worse* than a displaced one, and recent clutter phantoms
+            (one return lifts a cell to the clamp) hide more. ``None`` (default) drops the
+            occlusion test from eq. 4: ``d_n = P_d`` for every cell within ``R_max``. Measured
+            on the paper-office route, S = 40, first 120 steps, mean position error: strict
+            (0) 0.34, 3 sigma 0.14, 6 sigma 0.10, ``None`` 0.036 (dead reckoning 0.10).
     """
 
     grid: GridSpec
@@ -191,6 +201,7 @@ class FilterSpec:
     map_estimate: str = "mean"
     gate_cells: int = 2
     opaque_from_scan: str = "endpoint"
+    likelihood_vis_sigmas: float | None = None
 
     def __post_init__(self):
         if self.n_particles <= 0:

@@ -117,8 +117,12 @@ def map_update(logodds, vis, S, p):
     return np.clip(lo, -p["clamp"], p["clamp"])
 
 
-def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p):
-    """Eq. 4 with the nearest cell, summed over the returns."""
+def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p, slack=None):
+    """Eq. 4 with the nearest cell, summed over the returns.
+
+    ``slack=None``: d = P_d for every cell within R_max; otherwise the cell must also be no
+    further than its bin's depth + res / 2 + slack.
+    """
     h, w = logodds.shape
     x, y, phi = pose
     n_bins = depth.shape[0]
@@ -138,7 +142,7 @@ def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p)
         cy = oy + (i + 0.5) * res - y
         rn = math.hypot(cx, cy)
         bb = min(int(math.floor(pseudo_angle(cy, cx) * n_bins / 4)), n_bins - 1)
-        visible = rn <= p["r_max"] and rn <= depth[bb] + 0.5 * res
+        visible = rn <= p["r_max"] and (slack is None or rn <= depth[bb] + 0.5 * res + slack)
         d = p["p_d"] if visible else 0.0
         r = 1.0 / (1.0 + math.exp(-logodds[i, j]))
         g = math.exp(log_gauss2(rho, b, rn, math.atan2(cy, cx) - phi, p["sigma_r"], p["sigma_b"]))

@@ -114,8 +114,8 @@ def test_visibility_hides_cells_behind_a_wall():
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("how", ["nearest"])
-def test_log_likelihood_matches_reference(seed, how):
+@pytest.mark.parametrize("vis_sigmas", [None, 0.0, 3.0])
+def test_log_likelihood_matches_reference(seed, vis_sigmas):
     rng = np.random.default_rng(seed)
     params = default_params()
     pose = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(-3, 3)])
@@ -124,12 +124,14 @@ def test_log_likelihood_matches_reference(seed, how):
     opaque = logodds > 1.5
     depth = npref.depth_buffer(pose[0], pose[1], opaque, GRID.resolution, GRID.origin_x,
                                GRID.origin_y, SENSOR.r_max, SENSOR.n_vis_bins)
+    slack = None if vis_sigmas is None else vis_sigmas * 0.01
     want = npref.log_likelihood(pose, logodds, depth, *z, GRID.resolution, GRID.origin_x,
-                                GRID.origin_y, ref_params(params))
+                                GRID.origin_y, ref_params(params), slack=slack)
     d32 = jnp.asarray(np.where(np.isfinite(depth), depth, 1e6), jnp.float32)
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=4, likelihood_vis_sigmas=vis_sigmas)
     got = float(measurement.log_likelihood(jnp.asarray(pose, jnp.float32),
                                            jnp.asarray(logodds, jnp.float32), d32, as_scan(*z),
-                                           params, SPEC))
+                                           params, spec))
     assert abs(got - want) <= 1e-4 * abs(want) + 1e-3
 
 

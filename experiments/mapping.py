@@ -1,0 +1,139 @@
+"""Run the filter over a simulation log (offline, one ``lax.scan``) and score the result.
+
+Used by ``jaxslam map``, the tests and the benchmarks. The log's scan 0 (taken at the start
+pose) is incorporated with a zero control, so the filter sees the same data as the robot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import metrics
+from experiments.world import filter_grid_spec
+from jaxslam import filter as F
+from jaxslam.grid import entropy_bits
+from jaxslam.spec import FilterSpec, Params, Scan
+
+__all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score"]
+
+
+@dataclasses.dataclass
+class MappingResult:
+    """What a filter run over a log produced (host NumPy arrays).
+
+    Attributes:
+        spec: the filter spec used.
+        prob: ``(H, W)`` final map estimate, start frame.
+        prob_world: ``(Hw, Ww)`` the estimate on the world grid.
+        est_world: ``(T+1, 3)`` pose estimates, world frame (row 0: the start).
+        true_world: ``(T+1, 3)`` true poses.
+        ess: ``(T+1,)`` effective sample sizes.
+        resampled: ``(T+1,)`` bool.
+        log_marginal: ``(T+1,)`` log marginal likelihood increments.
+        wall_time_s: filter time, compilation included.
+    """
+
+    spec: FilterSpec
+    prob: np.ndarray
+    prob_world: np.ndarray
+    est_world: np.ndarray
+    true_world: np.ndarray
+    ess: np.ndarray
+    resampled: np.ndarray
+    log_marginal: np.ndarray
+    wall_time_s: float
+
+
+def filter_spec_for_log(log, n_particles: int = 40, **options) -> FilterSpec:
+    """A filter spec whose grid covers the log's world as seen from its start pose."""
+    grid = filter_grid_spec(log.world(), log.start_pose)
+    return FilterSpec(grid=grid, sensor=log.sensor.sensor_spec(), n_particles=n_particles,
+                      **options)
+
+
+def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: bool = False,
+            steps: int | None = None, chunk: int = 25, progress=None) -> MappingResult:
+    """Run the filter over a log.
+
+    Args:
+        key: PRNG key.
+        log: an :class:`experiments.simlog.SimLog`.
+        params: model parameters.
+        spec: the filter spec (see :func:`filter_spec_for_log`).
+        true_pose_controls: feed the *executed* controls instead of the commanded ones
+            (with zero motion noise this is mapping with known poses).
+        steps: use only the first ``steps`` moves.
+        chunk: steps per compiled ``lax.scan`` call; progress is reported between chunks,
+            and a last, shorter remainder runs as scans of length one (a second compile).
+        progress: optional callable ``progress(n_done)`` (e.g. a tqdm ``update``).
+
+    Returns:
+        A :class:`MappingResult`.
+    """
+    t0 = time.perf_counter()
+    n = log.n_steps if steps is None else min(int(steps), log.n_steps)
+    controls = np.asarray(log.executed if true_pose_controls else log.controls, np.float32)[:n]
+    controls = np.concatenate([np.zeros((1, 2), np.float32), controls])  # scan 0: no move
+    scans = log.scans
+    scans = Scan(*[jnp.asarray(np.asarray(a)[: n + 1]) for a in scans])
+    run = jax.jit(F.run, static_argnums=(5,))
+    state = F.init_state(spec)
+    keys = jax.random.split(key, n + 1)
+    infos, ests = [], []
+    total = n + 1
+    start = 0
+    while start < total:
+        stop = min(start + chunk, total)
+        if stop - start == chunk:
+            sl = slice(start, stop)
+            state, info, est = run(keys[start], state, jnp.asarray(controls[sl]),
+                                   Scan(*[a[sl] for a in scans]), params, spec)
+            infos.append(jax.tree_util.tree_map(np.asarray, info))
+            ests.append(np.asarray(est))
+        else:
+            for k in range(start, stop):
+                state, info, est = run(keys[k], state, jnp.asarray(controls[k:k + 1]),
+                                       Scan(*[a[k:k + 1] for a in scans]), params, spec)
+                infos.append(jax.tree_util.tree_map(np.asarray, info))
+                ests.append(np.asarray(est))
+        if progress is not None:
+            progress(stop - start)
+        start = stop
+    info = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *infos)
+    est = np.concatenate(ests)
+    prob = np.asarray(F.map_estimate(state, spec))
+    wall = time.perf_counter() - t0
+    world = log.world()
+    return MappingResult(
+        spec=spec, prob=prob,
+        prob_world=metrics.map_to_world(prob, spec.grid, log.start_pose, world),
+        est_world=metrics.trajectory_to_world(est, log.start_pose),
+        true_world=np.asarray(log.true_poses[: n + 1], np.float64),
+        ess=info.ess, resampled=info.resampled, log_marginal=info.log_marginal,
+        wall_time_s=wall)
+
+
+def score(result: MappingResult, log) -> dict:
+    """The ``metrics.json`` numbers of a mapping run."""
+    pos, head = metrics.pose_errors(result.est_world, result.true_world)
+    world = log.world()
+    return {
+        "steps": int(result.est_world.shape[0] - 1),
+        "mean_position_error": float(np.mean(pos)),
+        "final_position_error": float(pos[-1]),
+        "mean_heading_error_deg": float(np.mean(head)),
+        "final_entropy": float(entropy_bits(jnp.asarray(result.prob))),
+        "final_entropy_observable": metrics.entropy_observable(result.prob_world, world,
+                                                               log.start_pose),
+        "map_accuracy": metrics.map_accuracy(result.prob_world, world, log.start_pose),
+        "coverage": metrics.coverage(result.prob_world, world, log.start_pose),
+        "resample_fraction": float(np.mean(result.resampled)),
+        "mean_ess": float(np.mean(result.ess)),
+        "log_marginal_likelihood": float(np.sum(result.log_marginal)),
+        "wall_time_s": float(result.wall_time_s),
+    }
