@@ -84,7 +84,9 @@ from planning.reward import RewardSettings, make_reward
 from planning.settings import PlannerSettings
 
 __all__ = [
+    "ESTIMATORS",
     "METRIC_KEYS",
+    "REWARD_VARIANTS",
     "Decision",
     "Mission",
     "MissionConfig",

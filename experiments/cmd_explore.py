@@ -1,0 +1,116 @@
+"""``jaxslam explore``: one autonomous exploration mission (:mod:`experiments.mission`).
+
+Writes into ``--out``: ``metrics.json``, ``map.pgm`` + ``map.yaml`` (the estimate in the world
+frame), ``map_prob.npz``, ``history.npz``, ``trajectory_est.tum``, ``trajectory_true.tum``,
+``map.png`` (the note's Figure 3) and ``decision_<n>.png`` (Figure 1).
+"""
+
+from __future__ import annotations
+
+from experiments.cmd_simulate import parse_start
+from experiments.errors import UserError
+from experiments.mission import (
+    ESTIMATORS,
+    REWARD_VARIANTS,
+    MissionConfig,
+    enable_compilation_cache,
+    run_mission,
+)
+from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS
+from planning.planners import PLANNERS
+
+__all__ = ["add_mission_options", "config_from_args", "register", "run"]
+
+_DEFAULTS = MissionConfig()
+
+
+def add_mission_options(p, sweep: bool = False) -> None:
+    """The options shared by ``explore``, ``mc`` and ``sweep`` (``sweep`` takes lists)."""
+    p.add_argument("--scenario", choices=list(SCENARIOS), default=None,
+                   help=f"built-in scenario (default {DEFAULT_SCENARIO})")
+    p.add_argument("--world", metavar="MAP.yaml",
+                   help="a ROS map_server YAML file as the world (needs --start)")
+    p.add_argument("--start", metavar="X,Y,HEADING_DEG", help="start pose (world frame)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    if not sweep:
+        p.add_argument("--alpha", type=float, default=_DEFAULTS.alpha,
+                       help=f"Renyi divergence order, >= 0 (default {_DEFAULTS.alpha})")
+        p.add_argument("--planner", choices=PLANNERS, default=_DEFAULTS.planner,
+                       help=f"how to choose among the candidates (default {_DEFAULTS.planner})")
+    p.add_argument("--particles", type=int, default=_DEFAULTS.particles,
+                   help=f"S, number of particles (default {_DEFAULTS.particles})")
+    p.add_argument("--reward-variant", choices=REWARD_VARIANTS, default=_DEFAULTS.reward_variant,
+                   help="likelihood inside gamma: eq7 (the note) or joint (pose and map)")
+    p.add_argument("--estimator", choices=ESTIMATORS, default=_DEFAULTS.estimator,
+                   help="reward estimator over the draws: mean (default) or eq6 (as printed)")
+    p.add_argument("--draws", type=int, default=_DEFAULTS.draws,
+                   help=f"J, hypothetical scans per evaluated step (default {_DEFAULTS.draws})")
+    p.add_argument("--eval-steps", type=int, default=_DEFAULTS.eval_steps,
+                   help=f"most evaluated steps per path (default {_DEFAULTS.eval_steps})")
+    p.add_argument("--max-steps", type=int, default=_DEFAULTS.max_steps,
+                   help=f"step cap (default {_DEFAULTS.max_steps})")
+    p.add_argument("--replan-every", type=int, default=_DEFAULTS.replan_every,
+                   help=f"re-plan at least every N steps (default {_DEFAULTS.replan_every})")
+    p.add_argument("--return-model", choices=["cell_centre", "exact"],
+                   default=_DEFAULTS.return_model, help="simulated sensor return model")
+
+
+def config_from_args(args, **overrides) -> MissionConfig:
+    """A validated :class:`MissionConfig` from parsed options (raises :class:`UserError`)."""
+    if args.world is not None and args.scenario is not None:
+        raise UserError("give either --scenario or --world, not both")
+    if args.world is not None and args.start is None:
+        raise UserError(f"{args.world}: --world needs --start x,y,heading_deg")
+    start = parse_start(args.start) if args.start is not None else None
+    kw = dict(
+        scenario=args.scenario or DEFAULT_SCENARIO,
+        world=args.world,
+        start=None if start is None else tuple(float(v) for v in start),
+        seed=args.seed,
+        particles=args.particles,
+        reward_variant=args.reward_variant,
+        estimator=args.estimator,
+        draws=args.draws,
+        eval_steps=args.eval_steps,
+        max_steps=args.max_steps,
+        replan_every=args.replan_every,
+        return_model=args.return_model,
+    )
+    for name in ("alpha", "planner", "decision_figures"):
+        if hasattr(args, name):
+            kw[name] = getattr(args, name)
+    if hasattr(args, "no_figures"):
+        kw["figures"] = not args.no_figures
+    kw.update(overrides)
+    cfg = MissionConfig(**kw)
+    cfg.validate()
+    return cfg
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "explore", help="one autonomous exploration mission",
+        description="Explore a built-in scenario or a ROS map with the autonomous RFS-OG-SLAM "
+                    "loop until no frontier cluster is left (or the step cap); write the map, "
+                    "trajectories, figures and metrics.json into --out.")
+    add_mission_options(p)
+    p.add_argument("--decision-figures", type=int, default=_DEFAULTS.decision_figures,
+                   help=f"decision pictures to save (default {_DEFAULTS.decision_figures})")
+    p.add_argument("--no-figures", action="store_true", help="skip the final map figure")
+    p.add_argument("--out", default="runs/explore", help="output folder (default runs/explore)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    cfg = config_from_args(args)
+    enable_compilation_cache()
+    result = run_mission(cfg, args.out, progress=True)
+    m = result.metrics
+    end = "frontier criterion" if m["terminated"] else m["termination_reason"]
+    print(f"{m['world']} ({m['planner']}, seed {m['seed']}): {m['steps']} steps, ended by {end}; "
+          f"entropy {m['final_entropy']:.4f} (observable {m['final_entropy_observable']:.4f}), "
+          f"coverage {100 * m['coverage']:.1f} %, mean position error "
+          f"{m['mean_position_error']:.3f}, heading {m['mean_heading_error_deg']:.2f} deg, "
+          f"{m['collisions']} collisions, {m['decisions']} decisions, {m['wall_time_s']:.1f} s")
+    print(f"wrote {args.out}/metrics.json and the maps, trajectories and figures beside it")
+    return 0
