@@ -51,6 +51,7 @@ __all__ = [
     "PLANNERS",
     "BaselineSettings",
     "Choice",
+    "gains_at_points",
     "make_planner",
     "shannon_gains",
     "view_points",
@@ -182,9 +183,38 @@ def _gain_fn(grid: GridSpec, sensor: SensorSpec):
     return jax.jit(gains)
 
 
+def gains_at_points(prob, spec: GridSpec, points, mask, sensor: SensorSpec,
+                    settings: BaselineSettings = BaselineSettings()) -> np.ndarray:
+    """Entropy (bits) of the union of the cells visible from each row of points.
+
+    Args:
+        prob: ``(H, W)`` the map estimate (map frame).
+        spec: its grid.
+        points: ``(K, P, 2)`` view points (map frame).
+        mask: ``(K, P)`` bool, the real points.
+        sensor: provides ``r_max``.
+        settings: ``occupied_above`` (opaque cells) and ``vis_bins``.
+
+    Returns:
+        ``(K,)`` float64: ``sum_n H_b(p_n)`` over the cells within ``r_max`` of, and visible
+        from, at least one real point of the row.
+    """
+    p = np.asarray(prob, dtype=np.float32)
+    if p.shape != spec.shape:
+        raise ValueError(f"map estimate has shape {p.shape} but the grid says {spec.shape}")
+    pts = np.asarray(points, dtype=np.float32)
+    m = np.asarray(mask, dtype=bool)
+    if pts.ndim != 3 or pts.shape[-1] != 2 or m.shape != pts.shape[:2]:
+        raise ValueError(f"need points (K, P, 2) and mask (K, P), got {pts.shape}, {m.shape}")
+    vis_sensor = dataclasses.replace(sensor, n_vis_bins=settings.vis_bins)
+    fn = _gain_fn(spec, vis_sensor)
+    return np.asarray(fn(jnp.asarray(p), jnp.asarray(p > settings.occupied_above),
+                         jnp.asarray(pts), jnp.asarray(m)), dtype=np.float64)
+
+
 def shannon_gains(prob, spec: GridSpec, c: Candidates, sensor: SensorSpec,
                   settings: BaselineSettings = BaselineSettings()) -> np.ndarray:
-    """Expected entropy reduction (bits) of the cells seen along each path (module docstring).
+    """The Shannon baseline's gain of each candidate path (module docstring).
 
     Args:
         prob: ``(H, W)`` the map estimate (map frame).
@@ -194,16 +224,10 @@ def shannon_gains(prob, spec: GridSpec, c: Candidates, sensor: SensorSpec,
         settings: ``view_points``, ``occupied_above``, ``vis_bins``.
 
     Returns:
-        ``(K,)`` float64 gains, 0 in padding slots.
+        ``(K,)`` float64 gains in bits, 0 in padding slots.
     """
-    p = np.asarray(prob, dtype=np.float32)
-    if p.shape != spec.shape:
-        raise ValueError(f"map estimate has shape {p.shape} but the grid says {spec.shape}")
-    vis_sensor = dataclasses.replace(sensor, n_vis_bins=settings.vis_bins)
     pts, mask = view_points(c, settings.view_points)
-    fn = _gain_fn(spec, vis_sensor)
-    g = np.asarray(fn(jnp.asarray(p), jnp.asarray(p > settings.occupied_above),
-                      jnp.asarray(pts), jnp.asarray(mask)), dtype=np.float64)
+    g = gains_at_points(prob, spec, pts, mask, sensor, settings)
     g[~c.valid] = 0.0
     return g
 

@@ -1,0 +1,200 @@
+"""The autonomous mission loop, its files, its planners and the explore command.
+
+Missions run on ``tests/data/small_room.yaml``: a 2.4 x 1.5 a.u. room with a partition from the
+floor to y = 0.8 at x = 1.2, so that the part behind it is only seen after a move. Eight
+particles and a tiny reward (J = 2, two evaluated steps) keep each mission at a few seconds.
+"""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import cli
+from experiments.mapio import load_map
+from experiments.mission import METRIC_KEYS, Mission, MissionConfig, run_mission
+from experiments.tum import read_tum
+from jaxslam.spec import GridSpec, SensorSpec
+from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
+
+DATA = Path(__file__).parent / "data"
+ROOM = str(DATA / "small_room.yaml")
+SMALL = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=8, draws=2, eval_steps=2,
+                      max_steps=120, decision_figures=2)
+
+FILES = ("metrics.json", "map.pgm", "map.yaml", "map_prob.npz", "history.npz",
+         "trajectory_est.tum", "trajectory_true.tum", "map.png")
+
+
+def _wrap_deg(a):
+    return np.degrees(np.abs((a + np.pi) % (2 * np.pi) - np.pi))
+
+
+def test_short_mission_terminates_and_writes_every_file(tmp_path):
+    out = tmp_path / "m"
+    result = run_mission(SMALL, out)
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(m)
+    assert m["terminated"] is True and m["termination_reason"] == "frontier"
+    assert m["collisions"] == 0
+    assert 1 <= m["steps"] < SMALL.max_steps
+    assert m["decisions"] >= 2  # the partition hides part of the room: at least one move
+    for f in FILES:
+        assert (out / f).is_file(), f
+    assert sorted(p.name for p in out.glob("decision_*.png")) == ["decision_000.png",
+                                                                 "decision_001.png"]
+    assert m["config"] == json.loads(json.dumps(SMALL.to_dict()))
+    assert m["seed"] == SMALL.seed and m["alpha"] == SMALL.alpha and m["planner"] == "renyi"
+    # The map file is the world-frame estimate on the world's grid.
+    occ = load_map(out / "map.yaml")
+    assert occ.shape == result.world.shape
+    assert occ.resolution == pytest.approx(result.world.resolution)
+    # Trajectories: T + 1 poses for T steps; the metrics agree with a recomputation from the
+    # TUM files (float64 NumPy here, independently of the mission's code).
+    _, est = read_tum(out / "trajectory_est.tum")
+    _, true = read_tum(out / "trajectory_true.tum")
+    assert est.shape == true.shape == (m["steps"] + 1, 3)
+    np.testing.assert_allclose(true[0], SMALL.start, atol=1e-9)
+    pos = np.hypot(est[:, 0] - true[:, 0], est[:, 1] - true[:, 1])
+    assert m["mean_position_error"] == pytest.approx(pos.mean(), abs=1e-6)
+    assert m["mean_heading_error_deg"] == pytest.approx(_wrap_deg(est[:, 2] - true[:, 2]).mean(),
+                                                        abs=1e-4)
+    travelled = np.sum(np.hypot(*np.diff(true[:, :2], axis=0).T))
+    assert m["path_length"] == pytest.approx(travelled, rel=1e-6)
+    # The true path never enters a wall: every true pose keeps the robot's clearance.
+    assert np.all(result.world.is_free(true[:, 0], true[:, 1], SMALL.robot_radius))
+    # Most of the room is mapped, and correctly.
+    assert m["coverage"] > 0.8
+    assert m["map_accuracy"] > 0.85
+    assert 0.0 < m["final_entropy"] < 1.0
+    h = np.load(out / "history.npz")
+    assert h["entropy"].shape == (m["steps"] + 1,)
+    assert h["entropy"][-1] == pytest.approx(m["final_entropy"], abs=1e-6)
+    assert h["entropy"][-1] < h["entropy"][0]  # the map gained information
+
+
+def test_same_seed_same_mission():
+    cfg = dataclasses.replace(SMALL, planner="nearest", decision_figures=0, figures=False)
+    a = run_mission(cfg)
+    b = run_mission(cfg)
+    np.testing.assert_array_equal(a.true_world, b.true_world)
+    np.testing.assert_array_equal(a.est_world, b.est_world)
+    np.testing.assert_array_equal(a.prob, b.prob)
+    drop = ("wall_time_s",)
+    assert {k: v for k, v in a.metrics.items() if k not in drop} == \
+        {k: v for k, v in b.metrics.items() if k not in drop}
+    c = run_mission(dataclasses.replace(cfg, seed=cfg.seed + 1))
+    assert c.true_world.shape != a.true_world.shape or not np.array_equal(c.true_world,
+                                                                          a.true_world)
+
+
+def _explore_slots(c):
+    return np.array([k == "explore" for k in c.kinds] + [False] * (len(c.valid) - c.n))
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_each_planner_runs_through_the_loop(planner):
+    """Every planner ends the same small mission by the frontier criterion, and each of its
+    choices is the one its rule gives on the decision's candidates."""
+    cfg = dataclasses.replace(SMALL, planner=planner, decision_figures=0, figures=False)
+    mission = Mission(cfg, keep_decisions=True)
+    result = mission.run()
+    assert result.metrics["termination_reason"] == "frontier"
+    assert result.metrics["collisions"] == 0
+    chosen = [d for d in mission.decisions if d.chosen is not None]
+    assert chosen
+    res = mission.grid.resolution
+    for d in chosen:
+        c, k = d.candidates, d.chosen
+        assert c.valid[k]
+        ok = _explore_slots(c)
+        lengths = np.where(ok[: c.n], c.path_lengths, np.inf)
+        if planner == "renyi":
+            assert d.scores[k] == np.max(d.scores[c.valid])
+        elif planner == "nearest":
+            assert c.path_lengths[k] == lengths.min()
+        elif planner == "explore_lite":
+            cost = 3.0 * c.path_lengths - 1.0 * c.cluster_sizes * res
+            assert cost[k] == np.min(np.where(ok[: c.n], cost, np.inf))
+        else:
+            assert c.kinds[k] == "explore"
+        if planner == "shannon":
+            assert d.scores[k] == np.max(d.scores[ok])
+
+
+def test_shannon_gain_counts_the_visible_unknown_cells():
+    """A hand case: a free room (p = 0) with a 10 x 10 unknown block (p = 0.5, 1 bit per cell)
+    in view gives 100 bits; behind a wall (p = 1) it gives none; out of range none."""
+    grid = GridSpec(height=100, width=160, resolution=0.02)
+    sensor = SensorSpec(r_max=2.5)
+    prob = np.zeros(grid.shape)
+    prob[40:50, 100:110] = 0.5  # cells x in [2.0, 2.2], y in [0.8, 1.0]
+    pts = np.array([[[1.0, 0.9]], [[0.2, 0.9]], [[1.0, 0.9]]], dtype=np.float32)
+    mask = np.ones((3, 1), bool)
+    base = gains_at_points(prob, grid, pts, mask, sensor)
+    walled = prob.copy()
+    walled[:, 80:82] = 1.0  # a full-height wall at x = 1.6 .. 1.64
+    hidden = gains_at_points(walled, grid, pts, mask, sensor)
+    eps = prob.size * 3e-6  # the clip at 1e-7 leaves ~2.5e-6 bits in a certain cell
+    assert base[0] == pytest.approx(100.0, abs=eps)
+    # From x = 0.2 the block's far corner is 2.2 away (inside R_max = 2.5) and its near
+    # corner 1.8: all of it in range.
+    assert base[1] == pytest.approx(100.0, abs=eps)
+    assert hidden[0] == pytest.approx(0.0, abs=eps)
+    far = gains_at_points(prob, grid, np.array([[[0.2, 0.9]]], np.float32), np.ones((1, 1), bool),
+                          SensorSpec(r_max=1.0))
+    assert far[0] == pytest.approx(0.0, abs=eps)
+    # A masked point does not count.
+    assert gains_at_points(prob, grid, pts[:1], np.zeros((1, 1), bool), sensor)[0] == 0.0
+
+
+def test_make_planner_rejects_an_unknown_name():
+    from jaxslam.spec import FilterSpec
+
+    spec = FilterSpec(grid=GridSpec(height=10, width=10))
+    with pytest.raises(ValueError, match="unknown planner 'greedy'"):
+        make_planner("greedy", spec)
+    with pytest.raises(ValueError, match="distance_weight"):
+        BaselineSettings(distance_weight=-1.0)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["explore", "--alpha", "-1"], "--alpha must be a finite number >= 0"),
+    (["explore", "--world", "no/such/map.yaml", "--start", "1,1,0"], "world file not found"),
+    (["explore", "--world", ROOM], "--world needs --start"),
+    (["explore", "--world", ROOM, "--start", "0.05,0.6,0"], "inside a wall"),
+    (["explore", "--particles", "0"], "--particles must be an integer >= 1"),
+    (["mc", "--runs", "0"], "--runs must be >= 1"),
+    (["sweep", "--alpha", "0.5", "-2"], "--alpha values must be finite and >= 0"),
+    (["sweep", "--planner", "renyi", "greedy"], "unknown planner 'greedy'"),
+])
+def test_bad_options_are_clear_errors_with_status_2(argv, message, capsys, tmp_path):
+    assert cli.main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_planner_is_an_argparse_error_with_status_2(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["explore", "--planner", "greedy"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'greedy'" in capsys.readouterr().err
+
+
+def test_explore_command_writes_the_mission(tmp_path, capsys):
+    out = tmp_path / "e"
+    rc = cli.main(["explore", "--world", ROOM, "--start", "0.6,0.6,0", "--particles", "8",
+                   "--planner", "nearest", "--decision-figures", "1", "--seed", "3",
+                   "--out", str(out)])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["seed"] == 3 and m["planner"] == "nearest" and m["terminated"]
+    assert m["config"]["start"] == [0.6, 0.6, 0.0]
+    assert math.isfinite(m["coverage"])
+    assert (out / "decision_000.png").is_file()
+    assert "ended by frontier criterion" in capsys.readouterr().out
