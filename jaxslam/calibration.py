@@ -193,7 +193,7 @@ class CalibrationResult(NamedTuple):
     """What :func:`calibrate` returns.
 
     Attributes:
-        params: the fitted parameters (those of the last iteration).
+        params: the fitted parameters (after the last update).
         losses: ``(iterations,)`` loss ``-log p / T`` at each iteration (before its update).
         history: ``{name: (iterations, ...)}`` constrained value of each fitted field at
             each iteration (before its update).
@@ -221,7 +221,8 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
         init: starting parameters (the unfitted fields stay as given).
         names: fields to fit (:data:`FITTABLE`).
         iterations: Adam steps.
-        lr: Adam learning rate on the unconstrained scale (0.05 = about 5 % per step).
+        lr: initial Adam learning rate on the unconstrained scale (0.05 = about 5 % per
+            step), decayed by a cosine schedule to ``lr / 20`` at the last iteration.
         init_pose: ``(3,)`` initial particle pose.
         poisson_clutter: see :func:`log_marginal_likelihood`.
         callback: ``callback(i, loss, params)`` after each iteration (a progress bar).
@@ -239,7 +240,9 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
     names = _check_names(names)
     value_and_grad = make_loss(controls, scans, spec, init, init_pose, poisson_clutter)
     theta = to_unconstrained(init, names)
-    opt = optax.adam(lr)
+    # Cosine decay to lr / 20: Adam at a constant rate keeps oscillating by about lr around
+    # the optimum; the decay lets the last iterations settle.
+    opt = optax.adam(optax.cosine_decay_schedule(lr, iterations, alpha=0.05))
     opt_state = opt.init(theta)
 
     @jax.jit

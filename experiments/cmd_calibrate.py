@@ -1,0 +1,246 @@
+"""``jaxslam calibrate``: fit the sensor and motion model to a log by maximum likelihood.
+
+Replays the log through the particle filter (one ``lax.scan``), differentiates the log
+marginal likelihood with respect to the chosen parameters (:mod:`jaxslam.calibration`) and
+follows it with Adam, the same key at every iteration (common random numbers). Writes
+``params.json`` (readable by :func:`experiments.params_io.load_params_json`, the other
+commands' ``--params``) and ``loss.png`` (loss curve and parameter traces) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.errors import UserError
+from experiments.params_io import load_params_json, params_to_dict, save_params_json
+from experiments.simlog import load_log
+from experiments.world import filter_grid_spec
+from jaxslam import calibration
+from jaxslam.spec import FilterSpec, Params, Scan
+
+__all__ = ["register", "run", "log_arrays", "parse_fit", "parse_init", "plot_losses"]
+
+DEFAULT_FIT = "p_d,clutter_rate,sigma_r,sigma_b"
+
+
+def parse_fit(text: str) -> tuple[str, ...]:
+    """``"p_d,sigma_r"`` -> ``("p_d", "sigma_r")``; UserError for an unknown name."""
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not names:
+        raise UserError("--fit: give at least one parameter name")
+    unknown = [n for n in names if n not in calibration.FITTABLE]
+    if unknown:
+        raise UserError(f"--fit: cannot fit {', '.join(unknown)}; fittable: "
+                        f"{', '.join(calibration.FITTABLE)}")
+    if len(set(names)) != len(names):
+        raise UserError(f"--fit: a parameter is named twice in {text!r}")
+    return names
+
+
+def parse_init(text: str | None) -> dict:
+    """``"p_d=0.5,motion_noise=0.1:0.02:0.1:0.1"`` -> field values; UserError if malformed.
+
+    ``motion_noise`` takes four numbers separated by ``:`` (or one number for all four).
+    """
+    out = {}
+    if not text:
+        return out
+    for item in text.split(","):
+        item = item.strip()
+        if not item:
+            continue
+        if "=" not in item:
+            raise UserError(f"--init: expected NAME=VALUE, got {item!r}")
+        name, value = (s.strip() for s in item.split("=", 1))
+        if name not in Params._fields:
+            raise UserError(f"--init: unknown parameter {name!r}; known: "
+                            f"{', '.join(Params._fields)}")
+        try:
+            nums = [float(v) for v in value.split(":")]
+        except ValueError:
+            raise UserError(f"--init: {name} must be a number, got {value!r}") from None
+        if not all(math.isfinite(v) for v in nums):
+            raise UserError(f"--init: {name} must be finite, got {value!r}")
+        if name == "motion_noise":
+            if len(nums) == 1:
+                nums = nums * 4
+            if len(nums) != 4:
+                raise UserError(f"--init: motion_noise takes 1 or 4 numbers (a:b:c:d), "
+                                f"got {value!r}")
+            out[name] = tuple(nums)
+        else:
+            if len(nums) != 1:
+                raise UserError(f"--init: {name} takes one number, got {value!r}")
+            out[name] = nums[0]
+    return out
+
+
+def log_arrays(log, steps: int | None):
+    """The filter's input from a log: scan 0 with a zero control, then the first moves.
+
+    Returns:
+        ``(controls (n+1, 2) float32, scans Scan of (n+1, M))`` with ``n = min(steps, T)``.
+    """
+    n = log.n_steps if steps is None else min(int(steps), log.n_steps)
+    controls = np.concatenate([np.zeros((1, 2)), log.controls[:n]]).astype(np.float32)
+    scans = Scan(*(jnp.asarray(np.asarray(a)[: n + 1]) for a in log.scans))
+    return jnp.asarray(controls), scans
+
+
+def plot_losses(path, result: calibration.CalibrationResult, truth: dict | None = None,
+                title: str = "") -> None:
+    """Loss curve and each fitted parameter's trace (dashed: the log's simulator value)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result.history)
+    fig, axes = plt.subplots(1, 1 + len(names), figsize=(3.6 * (1 + len(names)), 3.2))
+    it = np.arange(len(result.losses))
+    axes[0].plot(it, result.losses, color="tab:blue")
+    axes[0].set_xlabel("iteration")
+    axes[0].set_ylabel("-log p(Z | u) / step")
+    axes[0].set_title("loss")
+    for ax, n in zip(axes[1:], names):
+        h = result.history[n].reshape(len(it), -1)
+        for j in range(h.shape[1]):
+            lbl = f"{n}[{j}]" if h.shape[1] > 1 else n
+            ax.plot(it, h[:, j], label=lbl)
+            if truth is not None and n in truth:
+                t = np.asarray(truth[n], dtype=np.float64).reshape(-1)
+                ax.axhline(t[j], ls="--", lw=0.8, color=ax.lines[-1].get_color())
+        ax.set_xlabel("iteration")
+        ax.set_title(n)
+        if h.shape[1] > 1:
+            ax.legend(fontsize=6)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "calibrate", help="fit the sensor and motion model to a log (maximum likelihood)",
+        description="Fit model parameters to a log (from 'jaxslam simulate' or recorded in "
+                    "the same format) by gradient ascent (Adam) on the particle filter's log "
+                    "marginal likelihood. Writes params.json and loss.png.")
+    p.add_argument("--log", required=True, metavar="FILE.npz", help="the log")
+    p.add_argument("--out", default="runs/calibrate", help="output folder "
+                   "(default runs/calibrate)")
+    p.add_argument("--iterations", type=int, default=60, help="Adam steps (default 60)")
+    p.add_argument("--lr", type=float, default=0.05,
+                   help="Adam learning rate on the log/logit scale (default 0.05)")
+    p.add_argument("--particles", type=int, default=16, help="particles S (default 16)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="use only the first N moves of the log (default all)")
+    p.add_argument("--fit", default=DEFAULT_FIT,
+                   help=f"parameters to fit, comma-separated (default {DEFAULT_FIT}; "
+                        f"fittable: {', '.join(calibration.FITTABLE)})")
+    p.add_argument("--init", default=None, metavar="NAME=VALUE,...",
+                   help="starting values, e.g. p_d=0.5,clutter_rate=2,sigma_r=0.03 "
+                        "(motion_noise=a:b:c:d)")
+    p.add_argument("--params", default=None, metavar="FILE.json",
+                   help="starting parameters file (--init overrides its fields)")
+    p.add_argument("--likelihood", choices=["bilinear", "nearest"], default="bilinear",
+                   help="eq. 4 variant (default bilinear: smooth in the pose)")
+    p.add_argument("--eq4-only", action="store_true",
+                   help="maximise the bare sum of eq. 4 normalisers, without the Poisson "
+                        "clutter factor exp(-lambda) per scan")
+    p.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
+    p.set_defaults(func=run)
+
+
+def _check_args(args) -> None:
+    if args.iterations < 1:
+        raise UserError(f"--iterations must be >= 1, got {args.iterations}")
+    if not (args.lr > 0 and math.isfinite(args.lr)):
+        raise UserError(f"--lr must be a positive number, got {args.lr}")
+    if args.particles < 1:
+        raise UserError(f"--particles must be >= 1, got {args.particles}")
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps must be >= 1, got {args.steps}")
+
+
+def run(args) -> int:
+    _check_args(args)
+    names = parse_fit(args.fit)
+    init_values = parse_init(args.init)
+    log = load_log(args.log)
+    base = load_params_json(args.params) if args.params else log.sensor.params(
+        motion_noise=tuple(log.motion_noise))
+    fields = params_to_dict(base)
+    fields.update(init_values)
+    try:
+        init = base._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in init_values.items()})
+        from jaxslam.spec import validate_params
+
+        validate_params(init)
+    except ValueError as exc:
+        raise UserError(f"--init: {exc}") from None
+    if "motion_noise" in names and not np.any(np.asarray(log.controls) != 0):
+        raise UserError(f"{args.log}: the log has no motion, motion_noise cannot be fitted")
+
+    controls, scans = log_arrays(log, args.steps)
+    grid = filter_grid_spec(log.world(), log.start_pose)
+    spec = FilterSpec(grid=grid, sensor=log.sensor.sensor_spec(), n_particles=args.particles,
+                      likelihood=args.likelihood)
+    truth = dict(p_d=log.sensor.p_d, clutter_rate=log.sensor.clutter_rate,
+                 sigma_r=log.sensor.sigma_r, sigma_b=log.sensor.sigma_b,
+                 motion_noise=np.asarray(log.motion_noise))
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=args.iterations, desc="calibrate", unit="it", disable=None)
+    times = []
+    t_last = [time.perf_counter()]
+
+    def callback(i, loss, params):
+        now = time.perf_counter()
+        times.append(now - t_last[0])
+        t_last[0] = now
+        bar.set_postfix(loss=f"{loss:.3f}")
+        bar.update(1)
+
+    key = jax.random.PRNGKey(args.seed)
+    try:
+        result = calibration.calibrate(key, controls, scans, spec, init, names,
+                                       iterations=args.iterations, lr=args.lr,
+                                       poisson_clutter=not args.eq4_only, callback=callback)
+    except FloatingPointError as exc:
+        raise UserError(f"{args.log}: {exc}") from None
+    finally:
+        bar.close()
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    per_it = float(np.median(times[1:])) if len(times) > 1 else float(times[0])
+    meta = dict(log=str(args.log), steps=int(controls.shape[0] - 1), particles=args.particles,
+                iterations=args.iterations, lr=args.lr, fit=list(names), seed=args.seed,
+                likelihood=args.likelihood, poisson_clutter=not args.eq4_only,
+                initial=params_to_dict(init), final_loss=float(result.losses[-1]),
+                seconds_per_iteration=per_it)
+    save_params_json(out / "params.json", result.params, extra={"calibration": meta})
+    plot_losses(out / "loss.png", result, truth=truth,
+                title=f"calibration on {Path(args.log).name}, {meta['steps']} moves, "
+                      f"S = {args.particles}")
+    fitted = params_to_dict(result.params)
+    print(f"{'parameter':<14}{'initial':>12}{'fitted':>12}{'log value':>12}")
+    for n in names:
+        a = np.atleast_1d(fields[n])
+        b = np.atleast_1d(fitted[n])
+        t = np.atleast_1d(truth[n])
+        for j in range(len(b)):
+            lbl = f"{n}[{j}]" if len(b) > 1 else n
+            print(f"{lbl:<14}{a[j]:>12.5g}{b[j]:>12.5g}{t[j]:>12.5g}")
+    print(f"loss {result.losses[0]:.4f} -> {result.losses[-1]:.4f}; "
+          f"{per_it:.3f} s per iteration (median after the first)")
+    print(f"wrote {out / 'params.json'} and {out / 'loss.png'}")
+    return 0
