@@ -6,7 +6,8 @@ makes a real one, on a *drawn* map:
 1. every cell ``n`` of the particle's map is occupied with probability ``r_n = sigmoid(l_n)``,
    independently (one Bernoulli draw per cell, shared by all beams of the scan, so two beams
    that cross the same cell agree about it);
-2. each of the B beams returns the first occupied cell it meets; the return is kept when that
+2. each of the B beams returns the first occupied cell it meets (the robot's own cell
+   excepted: the robot stands there); the return is kept when that
    cell's centre lies within ``R_max`` and it is detected (probability ``P_d``);
 3. a kept return is the cell centre's range and bearing plus Gaussian noise
    (``sigma_r``, ``sigma_b``), as in the simulator and the filter's ``g_n``;
@@ -169,7 +170,12 @@ def _first_returns_flat(pose, thresholds_flat, base, seed, grid: GridSpec, senso
     row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
     inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
     flat = jnp.where(inside, row * grid.width + col, 0)
-    occ = inside & (hash_bits(seed, flat) < thresholds_flat[base + flat])
+    # The robot stands in its own cell, so that cell never returns (the simulator's robot is
+    # never inside an occupied cell).
+    pcol = jnp.floor((pose[0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
+    prow = jnp.floor((pose[1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    own = (row == prow) & (col == pcol)
+    occ = inside & ~own & (hash_bits(seed, flat) < thresholds_flat[base + flat])
     k = jnp.arange(n_samp, dtype=jnp.int32)
     first = _min_two_stage(jnp.where(occ, k[None, :], n_samp), n_samp)  # (B,)
     hit = first < n_samp
