@@ -19,7 +19,7 @@ from jaxslam import filter as F
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec, Params, Scan
 
-__all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score"]
+__all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score", "simulate_log"]
 
 
 @dataclasses.dataclass
@@ -47,6 +47,39 @@ class MappingResult:
     resampled: np.ndarray
     log_marginal: np.ndarray
     wall_time_s: float
+
+
+def simulate_log(path, scenario: str = "paper-office", seed: int = 0, steps: int | None = None,
+                 sensor=None):
+    """Simulate a scenario's built-in route, save the log at ``path`` and load it back.
+
+    Args:
+        path: the ``.npz`` file to write.
+        scenario: built-in scenario name.
+        seed: simulator seed.
+        steps: cap on the number of moves.
+        sensor: a :class:`~experiments.world.SensorConfig` (default: the note's).
+
+    Returns:
+        The :class:`~experiments.simlog.SimLog` as read from the file.
+    """
+    from experiments.cmd_simulate import simulate
+    from experiments.scenarios import load_scenario
+    from experiments.simlog import load_log, save_log
+    from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig
+    from jaxslam.spec import MOTION_NOISE_DEFAULT
+
+    sc = load_scenario(scenario)
+    sensor = SensorConfig() if sensor is None else sensor
+    result = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(seed),
+                      sensor=sensor, max_steps=steps)
+    saved = save_log(path, true_poses=result.true_poses, controls=result.controls,
+                     executed=result.executed, collided=result.collided, scans=result.scans,
+                     start_pose=sc.start_pose, motion_noise=MOTION_NOISE_DEFAULT,
+                     robot_radius=ROBOT_RADIUS_DEFAULT, sensor=sensor, world=sc.world,
+                     world_yaml=str(sc.yaml_path),
+                     seed=seed)
+    return load_log(saved)
 
 
 def filter_spec_for_log(log, n_particles: int = 40, **options) -> FilterSpec:

@@ -39,9 +39,10 @@ What is differentiated, and what is not (and why):
 Caution on what the objective can identify. Eq. 4 is the note's likelihood *up to a
 proportionality constant* (it is the particle weight); its normaliser omits the Poisson
 clutter factor ``exp(-lambda)`` and the missed-detection factor ``prod_n (1 - d_n r_n)`` of
-the RFS model, both of which depend on the parameters. The sum of eq. 4 normalisers therefore
-grows without bound in ``lambda`` and ``P_d`` (measured in ``tests/test_calibration.py``) and
-cannot calibrate them. ``poisson_clutter=True`` adds the exact Poisson factor
+the RFS model, both of which depend on the parameters. The sum of eq. 4 normalisers is
+therefore not maximised at the simulator's values: on a 16-scan log (180 beams, known poses)
+it rose monotonically in ``lambda`` (4 -> 32) and ``P_d`` (0.5 -> 0.97) and preferred
+``sigma_r`` = 0.005 to the true 0.01, so it cannot calibrate them. ``poisson_clutter=True`` adds the exact Poisson factor
 ``-lambda`` per step (the same for every particle, so the filter is unchanged); the
 missed-detection factor would change the weights and belongs in the filter. The sensor's
 spreads (``sigma_b``) and the motion noise have interior maxima and are fitted well.

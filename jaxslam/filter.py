@@ -102,7 +102,8 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
                       spec: FilterSpec):
     """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update."""
     opaque = _opaque(logodds, ratio, nearest, params, spec)
-    depth = raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor)
+    depth = raycast.widen_depth(raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor),
+                                spec.beam_footprint_bins)
     loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
     visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor)
     new = grid_ops.update_logodds(logodds, visible, ratio, params)

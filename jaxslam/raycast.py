@@ -28,7 +28,8 @@ import numpy as np
 
 from jaxslam.spec import GridSpec, SensorSpec
 
-__all__ = ["diamond_angle", "bin_directions", "depth_buffer", "cell_visibility", "n_ray_samples"]
+__all__ = ["diamond_angle", "bin_directions", "depth_buffer", "widen_depth", "cell_visibility",
+           "n_ray_samples", "points_visible"]
 
 _BIG = 1e6
 
@@ -100,6 +101,27 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
         cand = jnp.pad(cand, ((0, 0), (0, pad)), constant_values=_BIG)
         cand = cand.reshape(n_bins, k1, -1).min(axis=2)
     return cand.min(axis=1)
+
+
+def widen_depth(depth, half_width: int):
+    """Minimum of the depth over ``2 half_width + 1`` neighbouring bins (circularly).
+
+    A return occludes the angular footprint of its beam, not only the one bin its cell falls
+    in: the beams are 0.8 deg apart and the bins 0.22-0.45 deg wide, so without this the
+    bins between two returns from the same wall see through it (and mark the space behind
+    the wall free). The cost is a slightly conservative visibility beside depth edges (cells
+    within a beam width past a corner are not updated in that scan).
+
+    Args:
+        depth: ``(n_bins,)``.
+        half_width: bins on each side (0 returns ``depth`` unchanged).
+    """
+    if half_width <= 0:
+        return depth
+    out = depth
+    for k in range(1, half_width + 1):
+        out = jnp.minimum(out, jnp.minimum(jnp.roll(depth, k), jnp.roll(depth, -k)))
+    return out
 
 
 def _split(n: int) -> int:

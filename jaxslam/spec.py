@@ -182,6 +182,10 @@ class FilterSpec:
             wall too, so the first opaque cell on the ray is the free cell before the wall,
             the true wall cell is hidden and never updated, and every wall is mapped one cell
             towards the viewer (``tests/test_filter_reference.py`` shows it).
+        beam_footprint_bins: the depth buffer is min-filtered over this many bins on each
+            side (:func:`jaxslam.raycast.widen_depth`), so a return occludes its beam's
+            angular footprint and a wall is not seen through between two returns or behind
+            one missed detection. 0 is MODEL.md's literal per-bin depth.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
@@ -202,6 +206,7 @@ class FilterSpec:
     gate_cells: int = 2
     opaque_from_scan: str = "endpoint"
     likelihood_vis_sigmas: float | None = None
+    beam_footprint_bins: int = 3
 
     def __post_init__(self):
         if self.n_particles <= 0:

@@ -1,0 +1,213 @@
+"""Median time of one RFS-OG-SLAM filter step, beside a vectorised NumPy reference.
+
+The note's settings: S = 40 particles, 450 beams (+ clutter), the paper-office grid in the
+start frame, 0.02 cells. The scans come from a simulated run of the paper-office route; the
+filter is warmed up on the first scans, then each timed step processes the next scan.
+
+    python benchmarks/filter_step.py [--particles 40] [--repeats 30] [--json]
+
+The NumPy reference is an independent float64 implementation of the same step (a loop over
+particles, vectorised within a particle); ``tests/test_benchmark_reference.py`` checks that
+it computes what the filter computes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import numpy as np
+
+
+def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins):
+    """One filter step in NumPy float64 (same model as jaxslam.filter.step, default spec)."""
+    s, h, w = logodds.shape
+    res, ox, oy, r_max = grid["res"], grid["ox"], grid["oy"], p["r_max"]
+    a = p["motion_noise"]
+    xs = ox + (np.arange(w) + 0.5) * res
+    ys = oy + (np.arange(h) + 0.5) * res
+    q = 4.0 * (np.arange(n_bins) + 0.5) / n_bins
+    qi = np.floor(q)
+    f = q - qi
+    dirs = np.stack([np.select([qi == 0, qi == 1, qi == 2, qi == 3], [1 - f, -f, -(1 - f), f]),
+                     np.select([qi == 0, qi == 1, qi == 2, qi == 3], [f, 1 - f, -f, -(1 - f)])], 1)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    samp = (np.arange(int(math.ceil(r_max / res))) + 0.5) * res
+    rr, bb, mm = ranges[mask], bearings[mask], mask[mask]
+    lam_c = p["clutter_rate"] * np.maximum(rr, 1e-6) / (math.pi * r_max ** 2)
+    offs = np.arange(-2, 3)
+    new_poses = np.empty_like(poses)
+    new_maps = np.empty_like(logodds)
+    loglik = np.empty(s)
+    for i in range(s):
+        d, dphi = control
+        sd = a[0] * abs(d) + a[1] * abs(dphi)
+        sp = a[2] * abs(d) + a[3] * abs(dphi)
+        e = rng.standard_normal(2)
+        d, dphi = d + sd * e[0], dphi + sp * e[1]
+        x, y, phi = poses[i]
+        mid = phi + dphi / 2
+        x, y, phi = x + d * math.cos(mid), y + d * math.sin(mid), phi + dphi
+        new_poses[i] = (x, y, (phi + np.pi) % (2 * np.pi) - np.pi)
+        ex = x + rr * np.cos(phi + bb)
+        ey = y + rr * np.sin(phi + bb)
+        j0 = np.floor((ex - ox) / res).astype(int)
+        i0 = np.floor((ey - oy) / res).astype(int)
+        ii = (i0[:, None, None] + offs[None, :, None]).repeat(5, 2).reshape(len(rr), 25)
+        jj = (j0[:, None, None] + offs[None, None, :]).repeat(5, 1).reshape(len(rr), 25)
+        ok = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
+        cx = ox + (jj + 0.5) * res - x
+        cy = oy + (ii + 0.5) * res - y
+        er = (rr[:, None] - np.hypot(cx, cy)) / p["sigma_r"]
+        eb = ((bb[:, None] - (np.arctan2(cy, cx) - phi) + np.pi) % (2 * np.pi) - np.pi) / p["sigma_b"]
+        g = np.exp(-0.5 * (er ** 2 + eb ** 2)) / (2 * math.pi * p["sigma_r"] * p["sigma_b"])
+        S = np.zeros(h * w)
+        np.add.at(S, (ii * w + jj)[ok], (g / lam_c[:, None])[ok])
+        S = S.reshape(h, w)
+        lo = logodds[i]
+        opaque = lo > 0
+        ok0 = (i0 >= 0) & (i0 < h) & (j0 >= 0) & (j0 < w)
+        opaque[i0[ok0], j0[ok0]] = True
+        # eq. 4, nearest cell, no occlusion test (the filter's default)
+        c0x = ox + (j0 + 0.5) * res - x
+        c0y = oy + (i0 + 0.5) * res - y
+        r0 = np.hypot(c0x, c0y)
+        dn = np.where(ok0 & (r0 <= r_max), p["p_d"], 0.0)
+        occ = 1 / (1 + np.exp(-lo[i0.clip(0, h - 1), j0.clip(0, w - 1)]))
+        g0 = np.exp(-0.5 * (((rr - r0) / p["sigma_r"]) ** 2 + (((bb - (np.arctan2(c0y, c0x) - phi)
+                    + np.pi) % (2 * np.pi) - np.pi) / p["sigma_b"]) ** 2)) / (
+                        2 * math.pi * p["sigma_r"] * p["sigma_b"])
+        loglik[i] = np.sum(np.log((1 - dn * occ) * lam_c + dn * occ * g0))
+        # depth buffer and visibility
+        px = x + dirs[:, :1] * samp[None]
+        py = y + dirs[:, 1:] * samp[None]
+        sj = np.floor((px - ox) / res).astype(int)
+        si = np.floor((py - oy) / res).astype(int)
+        ins = (si >= 0) & (si < h) & (sj >= 0) & (sj < w)
+        hit = ins & opaque[si.clip(0, h - 1), sj.clip(0, w - 1)]
+        rng_c = np.hypot(ox + (sj + 0.5) * res - x, oy + (si + 0.5) * res - y)
+        depth = np.where(hit, rng_c, np.inf).min(axis=1)
+        dxg = xs[None, :] - x
+        dyg = ys[:, None] - y
+        rg = np.hypot(dxg, dyg)
+        den = np.abs(dxg) + np.abs(dyg)
+        den = np.where(den > 0, den, 1.0)
+        pa = np.where(dyg >= 0, np.where(dxg >= 0, dyg / den, 1 - dxg / den),
+                      np.where(dxg < 0, 2 - dyg / den, 3 + dxg / den))
+        b = np.clip(np.floor(np.where(pa >= 4, 0, pa) * n_bins / 4).astype(int), 0, n_bins - 1)
+        vis = (rg <= r_max) & (rg <= depth[b] + 0.5 * res)
+        new = np.where(vis, lo + np.log1p(-p["p_d"] + p["p_d"] * S), lo)
+        new_maps[i] = np.clip(new, -p["clamp"], p["clamp"])
+    lw = log_w + loglik
+    lw -= np.logaddexp.reduce(lw)
+    wts = np.exp(lw)
+    if 1.0 / np.sum(wts ** 2) < p["resample_threshold"] * s:
+        cdf = np.cumsum(wts)
+        idx = np.minimum(np.searchsorted(cdf, (np.arange(s) + rng.random()) / s, side="right"),
+                         s - 1)
+        new_poses, new_maps, lw = new_poses[idx], new_maps[idx], np.full(s, -math.log(s))
+    return lw, new_poses, new_maps, loglik
+
+
+def _setup(n_particles: int):
+    import tempfile
+
+    from experiments.mapping import filter_spec_for_log, simulate_log
+
+    with tempfile.TemporaryDirectory() as d:
+        log = simulate_log(f"{d}/log.npz", "paper-office", seed=0, steps=60)
+    return log, filter_spec_for_log(log, n_particles=n_particles)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--particles", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--numpy-repeats", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxslam import filter as F
+    from jaxslam.spec import Scan
+
+    log, spec = _setup(args.particles)
+    params = log.sensor.params()
+    init, step = F.make_filter(spec)
+    state = init()
+    key = jax.random.PRNGKey(0)
+    n = log.n_steps
+    scans = log.scans
+    ctrl = np.concatenate([np.zeros((1, 2)), log.controls]).astype(np.float32)
+
+    def scan_k(k):
+        return Scan(*[jnp.asarray(np.asarray(a)[k]) for a in scans])
+
+    t0 = time.perf_counter()
+    state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0), params)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    warm = 10
+    for k in range(1, warm):
+        state, info = step(jax.random.fold_in(key, k), state, jnp.asarray(ctrl[k]), scan_k(k),
+                           params)
+    jax.block_until_ready(state)
+    times = []
+    snapshot = None
+    for r in range(args.repeats):
+        k = warm + r % (n - warm)
+        z = scan_k(k)
+        u = jnp.asarray(ctrl[k])
+        jax.block_until_ready(z)
+        if snapshot is None:
+            snapshot = jax.tree_util.tree_map(np.array, state)
+        t = time.perf_counter()
+        state, info = step(jax.random.fold_in(key, 1000 + r), state, u, z, params)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t)
+    jax_ms = 1000 * float(np.median(times))
+
+    p = {k: np.asarray(v, np.float64) for k, v in params._asdict().items()}
+    pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
+              sigma_r=float(p["sigma_r"]), sigma_b=float(p["sigma_b"]),
+              motion_noise=p["motion_noise"], clamp=float(p["logodds_clamp"]),
+              resample_threshold=float(p["resample_threshold"]), r_max=spec.sensor.r_max)
+    g = spec.grid
+    grid = dict(res=g.resolution, ox=g.origin_x, oy=g.origin_y)
+    lw, poses, maps = (np.asarray(snapshot.log_weights, np.float64),
+                       np.asarray(snapshot.poses, np.float64),
+                       np.asarray(snapshot.logodds, np.float64))
+    rng = np.random.default_rng(0)
+    np_times = []
+    for r in range(args.numpy_repeats):
+        k = warm + r % (n - warm)
+        z = [np.asarray(a)[k] for a in scans]
+        t = time.perf_counter()
+        numpy_step(rng, lw, poses, maps, ctrl[k].astype(np.float64), z[0].astype(np.float64),
+                   z[1].astype(np.float64), z[2], pd, grid, spec.sensor.n_vis_bins)
+        np_times.append(time.perf_counter() - t)
+    np_ms = 1000 * float(np.median(np_times))
+
+    rows = [("jaxslam step (jit, donated)", jax_ms, args.repeats),
+            ("NumPy float64 reference", np_ms, args.numpy_repeats)]
+    print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
+          f"{spec.sensor.n_beams} beams, M={spec.sensor.max_returns}, "
+          f"{spec.sensor.n_vis_bins} visibility bins; compile {compile_s:.2f} s")
+    print(f"{'implementation':32s} {'median ms':>10s} {'repeats':>8s}")
+    for name, ms, rep in rows:
+        print(f"{name:32s} {ms:10.2f} {rep:8d}")
+    print(f"speed-up over NumPy: {np_ms / jax_ms:.1f}x")
+    if args.json:
+        print(json.dumps({"median_ms": jax_ms, "numpy_median_ms": np_ms,
+                          "particles": spec.n_particles, "cells": g.n_cells,
+                          "compile_s": compile_s}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
