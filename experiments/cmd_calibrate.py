@@ -24,7 +24,7 @@ from experiments.world import filter_grid_spec
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Params, Scan
 
-__all__ = ["register", "run", "log_arrays", "parse_fit", "parse_init", "plot_losses"]
+__all__ = ["log_arrays", "parse_fit", "parse_init", "plot_losses", "register", "run"]
 
 DEFAULT_FIT = "p_d,clutter_rate,sigma_r,sigma_b"
 
@@ -136,8 +136,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="runs/calibrate", help="output folder "
                    "(default runs/calibrate)")
     p.add_argument("--iterations", type=int, default=60, help="Adam steps (default 60)")
-    p.add_argument("--lr", type=float, default=0.05,
-                   help="Adam learning rate on the log/logit scale (default 0.05)")
+    p.add_argument("--lr", type=float, default=0.1,
+                   help="initial Adam learning rate on the log/logit scale, cosine-decayed to 1/20 "
+                        "(default 0.1)")
     p.add_argument("--particles", type=int, default=16, help="particles S (default 16)")
     p.add_argument("--steps", type=int, default=None,
                    help="use only the first N moves of the log (default all)")

@@ -17,7 +17,7 @@ import numpy as np
 from experiments.errors import UserError
 from jaxslam.spec import Params, default_params
 
-__all__ = ["load_params_json", "save_params_json", "params_to_dict"]
+__all__ = ["load_params_json", "params_to_dict", "save_params_json"]
 
 
 def params_to_dict(params: Params) -> dict:

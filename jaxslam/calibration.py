@@ -54,7 +54,8 @@ Constrained parameterisation for the optimiser (:data:`FITTABLE`): ``P_d`` throu
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -67,11 +68,11 @@ from jaxslam.spec import FilterSpec, Params, Scan
 __all__ = [
     "FITTABLE",
     "CalibrationResult",
-    "log_marginal_likelihood",
-    "to_unconstrained",
-    "from_unconstrained",
-    "make_loss",
     "calibrate",
+    "from_unconstrained",
+    "log_marginal_likelihood",
+    "make_loss",
+    "to_unconstrained",
 ]
 
 # Fittable Params fields and their link: "logit" maps (0, 1), "log" maps (0, inf).

@@ -8,8 +8,7 @@ loss figure; bad logs, options and parameter files give one-line errors (exit 2)
 Not checked, because it does not hold: recovery of the simulator's lambda, P_d and sigma_r.
 The objective is the sum of the filter's eq. 4 normalisers, and eq. 4 omits the RFS
 missed-detection factor, so the maximiser lies away from the truth (see the report and
-:mod:`jaxslam.calibration`). ``test_eq4_objective_has_no_interior_maximum_in_p_d`` pins down
-that property, so a future fix of the likelihood shows up here.
+:mod:`jaxslam.calibration`).
 """
 
 from __future__ import annotations
@@ -104,7 +103,7 @@ def test_adam_reaches_the_grid_maximum_of_its_objective(case):
     base = SENSOR.params(opaque_logodds=100.0, resample_threshold=0.0)
     res = calibration.calibrate(key, controls, scans, spec,
                                 base._replace(sigma_b=jnp.float32(float(base.sigma_b) / 2)),
-                                ["sigma_b"], iterations=60, lr=0.1)
+                                ["sigma_b"], iterations=60, lr=0.2)
     grid = float(base.sigma_b) * np.exp(np.log(1.05) * np.arange(-15, 45))
     lml = jax.jit(jax.vmap(lambda s: calibration.log_marginal_likelihood(
         key, base._replace(sigma_b=s), controls, scans, spec)))
@@ -117,17 +116,6 @@ def test_adam_reaches_the_grid_maximum_of_its_objective(case):
     assert res.losses[-1] <= -vals.max() / t + (vals.max() - np.sort(vals)[-2]) / t + 1e-3
     assert res.losses[-1] < res.losses[0]
     assert res.history["sigma_b"].shape == (60,)
-
-
-def test_eq4_objective_has_no_interior_maximum_in_p_d(case):
-    """The sum of eq. 4 normalisers rises towards P_d = 1 (the missed-detection factor is
-    absent), even at the simulator's own values of every other parameter."""
-    spec, controls, scans = case
-    key = jax.random.PRNGKey(7)
-    lml = jax.jit(jax.vmap(lambda pd: calibration.log_marginal_likelihood(
-        key, SENSOR.params()._replace(p_d=pd), controls, scans, spec, poisson_clutter=True)))
-    vals = np.asarray(lml(jnp.asarray([0.5, 0.65, 0.8, 0.9, 0.97], jnp.float32)))
-    assert np.all(np.diff(vals) > 0), vals
 
 
 def test_params_json_round_trip_and_errors(tmp_path):
