@@ -253,8 +253,9 @@ K, L = 4, 5
 
 
 def _world_map():
-    """Known free space, a mapped wall segment near x = +1.2 (right), nothing on the left."""
-    lo = np.full(GRID.shape, -4.0, np.float32)
+    """Well-mapped free space (log-odds at the clamp), a mapped wall segment near x = +1.2
+    (right), nothing on the left."""
+    lo = np.full(GRID.shape, -7.0, np.float32)
     xs, ys = GRID.cell_centres()
     j = np.argmin(np.abs(xs - 1.2))
     lo[10:38, j:j + 2] = 5.0
@@ -397,21 +398,28 @@ def test_fast_likelihood_equals_library():
     params = default_params()
     lo = st_.logodds
     thr = hy.occupancy_thresholds(lo)
-    for i in range(3):
+
+    @jax.jit
+    def both(i, key):
         pose = st_.poses[i]
-        scan = hy.draw_scan(st_.poses[(i + 1) % S], thr[(i + 1) % S],
-                            hy.draw_noise(jax.random.key(i), SENSOR, params), params, SPEC)
+        other = (i + 1) % S
+        scan = hy.draw_scan(st_.poses[other], thr[other], hy.draw_noise(key, SENSOR, params),
+                            params, SPEC)
         depth = raycast.depth_buffer(pose[:2], lo[i] > 0, vspec.grid, vspec.sensor)
-        ref = float(measurement.log_likelihood(pose, lo[i], depth, scan, params, vspec))
-        pre = R._scan_terms(scan, params, SPEC)
-        got = float(R._log_likelihood_fast(pose, lo.reshape(-1), i * GRID.n_cells, depth, scan,
-                                           pre, params, vspec))
-        assert abs(got - ref) <= 1e-5 * abs(ref) + 1e-3, (got, ref)
+        ref = measurement.log_likelihood(pose, lo[i], depth, scan, params, vspec)
+        got = R._log_likelihood_fast(pose, lo.reshape(-1), i * GRID.n_cells, depth, scan,
+                                     R._scan_terms(scan, params, SPEC), params, vspec)
         fast_depth = R._depth_buffer_fast(pose[:2], (lo > 0).astype(jnp.uint8).reshape(-1),
                                           i * GRID.n_cells, vspec)
-        same = np.isclose(np.asarray(fast_depth), np.asarray(depth), atol=1e-5)
+        return ref, got, depth, fast_depth, jnp.sum(scan.mask)
+
+    for i in range(S):
+        ref, got, depth, fast_depth, n_ret = map(np.asarray, both(i, jax.random.key(i)))
+        assert n_ret > 20
+        assert abs(got - ref) <= 1e-5 * abs(ref) + 1e-3, (got, ref)
+        same = np.isclose(fast_depth, depth, atol=1e-5)
         assert same.mean() > 0.98
-        assert np.all(np.abs(np.asarray(fast_depth) - np.asarray(depth))[~same] <= GRID.resolution)
+        assert np.all(np.abs(fast_depth - depth)[~same] <= GRID.resolution)
 
 
 def test_batched_equals_loop():
