@@ -394,6 +394,7 @@ def test_bad_inputs(reward_fn):
 
 def test_fast_likelihood_equals_library():
     st_ = _state(0.05, seed=9)
+    st_ = st_._replace(poses=st_.poses + jnp.asarray([0.5, 0.0, 0.0]))  # the wall in range
     vspec = R.reward_spec(SPEC, SETTINGS)
     params = default_params()
     lo = st_.logodds
