@@ -153,8 +153,9 @@ def test_gradients_finite_with_defaults_and_nearest():
     sensor, spec, controls, scans = small_case(6)
     for lik in ("nearest", "bilinear"):
         sp = type(spec)(grid=spec.grid, sensor=spec.sensor, n_particles=6, likelihood=lik)
-        g = jax.grad(lambda prm: log_marginal_likelihood(jax.random.PRNGKey(2), prm, controls,
-                                                         scans, sp))(sensor.params())
+        g = jax.grad(lambda prm, sp=sp: log_marginal_likelihood(jax.random.PRNGKey(2), prm,
+                                                                controls, scans, sp))(
+            sensor.params())
         for k, v in g._asdict().items():
             assert np.all(np.isfinite(np.asarray(v))), (lik, k, v)
         assert float(g.sigma_b) != 0.0 and float(g.p_d) != 0.0
