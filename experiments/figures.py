@@ -104,7 +104,7 @@ def plot_errors_over_time(path, pos_errs: list, head_errs: list, title: str = ""
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for ax, series, label in ((axes[0], pos_errs, "position error (a.u.)"),
                               (axes[1], head_errs, "heading error (deg)")):
-        mean, std, count = mean_over_runs(series)
+        mean, std, _ = mean_over_runs(series)
         k = np.arange(len(mean))
         for s in series:
             ax.plot(np.arange(len(s)), s, color="0.8", lw=0.5)

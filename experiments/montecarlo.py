@@ -98,11 +98,12 @@ def finished_metrics(folder, config: MissionConfig) -> dict | None:
 
 def _worker_init(cores) -> None:
     if cores is not None and hasattr(os, "sched_setaffinity"):
+        import queue
+
         try:
-            core = cores.get_nowait()
-            os.sched_setaffinity(0, {core})
-        except Exception:  # an empty queue or a refused affinity: run unpinned
-            pass
+            os.sched_setaffinity(0, {cores.get_nowait()})
+        except (queue.Empty, OSError):  # no core left or a refused affinity: run unpinned
+            cores = None
     enable_compilation_cache()
 
 

@@ -35,7 +35,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -232,16 +233,15 @@ def shannon_gains(prob, spec: GridSpec, c: Candidates, sensor: SensorSpec,
     return g
 
 
-def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings = RewardSettings(),
-                 baseline: BaselineSettings = BaselineSettings(),
-                 reward_fn: Callable | None = None):
+def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | None = None,
+                 baseline: BaselineSettings | None = None, reward_fn: Callable | None = None):
     """Build a planner by name (see the module docstring).
 
     Args:
         name: one of :data:`PLANNERS`.
         spec: the filter's spec (grid, sensor, S).
-        reward_settings: for ``renyi``.
-        baseline: for the baselines.
+        reward_settings: for ``renyi`` (default ``RewardSettings()``).
+        baseline: for the baselines (default ``BaselineSettings()``).
         reward_fn: for ``renyi``, an already built :func:`planning.reward.make_reward`
             function to reuse (so several missions share one compiled reward); built from
             ``spec`` and ``reward_settings`` when None.
@@ -259,6 +259,8 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings = 
     if name not in PLANNERS:
         raise ValueError(f"unknown planner {name!r}; known: {', '.join(PLANNERS)}")
     res = spec.grid.resolution
+    reward_settings = RewardSettings() if reward_settings is None else reward_settings
+    baseline = BaselineSettings() if baseline is None else baseline
 
     if name == "renyi":
         fn = reward_fn if reward_fn is not None else make_reward(spec, reward_settings)
