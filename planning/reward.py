@@ -37,11 +37,15 @@ Likelihood inside gamma (``likelihood=``):
   ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as ``log1p(r L expm1(eps log L) / (1 - r + r L))``.
   It costs a scatter of eq. 3 per (particle, draw): about 20x the default.
 
-Visibility inside the reward (``d_n`` of eq. 4) comes from a polar depth buffer of each
-particle's *prior* map at its predicted pose (opaque: log-odds above ``params.opaque_logodds``),
-cast once per (step, particle) and shared by all draws, with its own, coarser resolution
-(:class:`RewardSettings` ``vis_bins``, ``vis_ray_step``). The scan-dependent opacity of the
-filter (``FilterSpec.opaque_from_scan``) is not applied to hypothetical scans.
+Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
+by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
+within ``R_max``, and no depth buffer is cast at all. With an occlusion test, and for the
+``joint`` form's visible cells (with the update's slack ``update_vis_sigmas``), a polar depth
+buffer of each particle's *prior* map at its predicted pose (opaque: log-odds above
+``params.opaque_logodds``, widened by the beam footprint) is cast once per (step, particle)
+and shared by all draws, with its own, coarser resolution (:class:`RewardSettings`
+``vis_bins``, ``vis_ray_step``). The scan-dependent opacity of the filter
+(``FilterSpec.opaque_from_scan``) is not applied to hypothetical scans.
 
 Which steps are evaluated (``eval_every``, ``max_eval_steps``): a path of ``n`` real controls is
 evaluated at steps ``n-1, n-1-s, n-1-2s, ...`` (0-based, counted back from the last real step,
@@ -94,6 +98,7 @@ __all__ = [
     "make_reward",
     "select",
     "reward_spec",
+    "footprint_bins",
 ]
 
 _TINY_EPS = 1e-5
@@ -324,6 +329,11 @@ def canonical_order(state: FilterState):
     return jnp.lexsort(keys)
 
 
+def footprint_bins(spec: FilterSpec, settings: RewardSettings) -> int:
+    """The filter's ``beam_footprint_bins`` rescaled to the reward's ``vis_bins``."""
+    return int(round(spec.beam_footprint_bins * settings.vis_bins / spec.sensor.n_vis_bins))
+
+
 def reward_spec(spec: FilterSpec, settings: RewardSettings) -> FilterSpec:
     """The filter spec with the reward's own visibility resolution."""
     sensor = dataclasses.replace(spec.sensor, n_vis_bins=settings.vis_bins,
@@ -401,8 +411,12 @@ def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Par
     r = jax.nn.sigmoid(logodds_flat[base + flat])
     dx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
     dy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]
-    vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor)
     rho = jnp.sqrt(dx * dx + dy * dy)
+    if vspec.likelihood_vis_sigmas is None:  # the library's default: no occlusion test
+        vis = dx * dx + dy * dy <= vspec.sensor.r_max ** 2
+    else:
+        vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor,
+                                     slack=vspec.likelihood_vis_sigmas * params.sigma_r)
     eb = atan2(dx * uy - dy * ux, dx * ux + dy * uy) / params.sigma_b
     er = (scan.ranges - rho) / params.sigma_r
     lg = (-0.5 * (er * er + eb * eb) - math.log(2.0 * math.pi) - jnp.log(params.sigma_r)
@@ -426,6 +440,11 @@ def _predict_path(poses0, controls, mask, normals, motion_noise):
     return out
 
 
+def _update_slack(vspec: FilterSpec, params: Params):
+    """The map update's visibility slack behind the depth (``update_vis_sigmas * sigma_r``)."""
+    return getattr(vspec, "update_vis_sigmas", 0.0) * params.sigma_r
+
+
 def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, eps):
     """``A_i(1)``, ``A_i(alpha) - A_i(1)`` and its ``eps -> 0`` slope for one particle and draw,
     without the visible cells' scan-independent part (added by :func:`_joint_base`)."""
@@ -443,7 +462,8 @@ def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, 
     row, col = flat // grid.width, flat % grid.width
     cx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution
     cy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution
-    vis = raycast.points_visible(cx - pose[0], cy - pose[1], depth, grid, vspec.sensor)
+    vis = raycast.points_visible(cx - pose[0], cy - pose[1], depth, grid, vspec.sensor,
+                                 slack=_update_slack(vspec, params))
     r = jax.nn.sigmoid(logodds.reshape(-1)[flat])
     d = jnp.where(vis & ok, params.p_d, 0.0)
     a1, da, da0 = _cell_terms(r, d, s_n, eps)
@@ -467,7 +487,8 @@ def _cell_terms(r, d, s_n, eps):
 
 def _joint_base(pose, logodds, depth, params: Params, vspec: FilterSpec, eps):
     """Scan-independent part of the joint terms, over every visible cell (``S_n = 0``)."""
-    vis = raycast.cell_visibility(pose[:2], depth, vspec.grid, vspec.sensor)
+    vis = raycast.cell_visibility(pose[:2], depth, vspec.grid, vspec.sensor,
+                                  slack=_update_slack(vspec, params))
     r = jax.nn.sigmoid(logodds)
     d = jnp.where(vis, params.p_d, 0.0)
     a1, da, da0 = _cell_terms(r, d, jnp.zeros_like(r), eps)
@@ -485,8 +506,13 @@ def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, nois
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
-    depth = jax.vmap(_depth_buffer_fast, in_axes=(0, None, 0, None))(
-        poses[:, :2], opaque_flat, bases, vspec)  # (S, N)
+    if vspec.likelihood_vis_sigmas is None and settings.likelihood == "eq7":
+        depth = jnp.zeros((spec.n_particles, 1), jnp.float32)  # eq. 4 without occlusion
+    else:
+        depth = jax.vmap(_depth_buffer_fast, in_axes=(0, None, 0, None))(
+            poses[:, :2], opaque_flat, bases, vspec)  # (S, N)
+        depth = jax.vmap(raycast.widen_depth, in_axes=(0, None))(
+            depth, footprint_bins(spec, settings))
     scans = jax.vmap(hypothetical.draw_scan_in_stack,
                      in_axes=(0, None, 0, 0, None, None, None))(
         poses[chosen], thr_flat, chosen, noise, params, spec, settings.scan_ray_step)

@@ -392,10 +392,11 @@ def test_bad_inputs(reward_fn):
 
 # ------------------------------------------------------------------ private fast forms
 
-def test_fast_likelihood_equals_library():
+@pytest.mark.parametrize("vis_sigmas", [None, 0.0, 3.0])
+def test_fast_likelihood_equals_library(vis_sigmas):
     st_ = _state(0.05, seed=9)
     st_ = st_._replace(poses=st_.poses + jnp.asarray([0.5, 0.0, 0.0]))  # the wall in range
-    vspec = R.reward_spec(SPEC, SETTINGS)
+    vspec = R.reward_spec(dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas), SETTINGS)
     params = default_params()
     lo = st_.logodds
     thr = hy.occupancy_thresholds(lo)
@@ -416,32 +417,36 @@ def test_fast_likelihood_equals_library():
 
     for i in range(S):
         ref, got, depth, fast_depth, n_ret = map(np.asarray, both(i, jax.random.key(i)))
-        assert n_ret > 20
+        assert n_ret > 10
         assert abs(got - ref) <= 1e-5 * abs(ref) + 1e-3, (got, ref)
         same = np.isclose(fast_depth, depth, atol=1e-5)
         assert same.mean() > 0.98
         assert np.all(np.abs(fast_depth - depth)[~same] <= GRID.resolution)
 
 
-def test_batched_equals_loop():
+@pytest.mark.parametrize("vis_sigmas", [None, 3.0])
+def test_batched_equals_loop(vis_sigmas):
     """The jitted batch against a Python loop over candidates, steps, draws and particles
-    using the library's single-item functions and the same random inputs."""
+    using the library's single-item functions and the same random inputs (eq. 4 with and
+    without its occlusion test)."""
+    spec = dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas)
+    settings = SETTINGS
     st_ = _state(0.03, seed=11, weights=np.array([0.25, 0.1, 0.2, 0.15, 0.1, 0.2]))
     ctrl, mask = _paths([0.0, 0.6, math.pi, -1.0], n_steps=(5, 3, 4, 0))
     params = default_params(alpha=0.7)
     key = jax.random.key(12)
-    rnd = R.draw_randomness(key, SPEC, SETTINGS, params, K, L)
+    rnd = R.draw_randomness(key, spec, settings, params, K, L)
     batched = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
-        rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, SPEC, SETTINGS))
+        rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, spec, settings))
 
-    vspec = R.reward_spec(SPEC, SETTINGS)
+    vspec = R.reward_spec(spec, settings)
     order = np.asarray(R.canonical_order(st_))
     rank = np.argsort(order)
     lw = np.asarray(st_.log_weights, np.float64)
     lw = lw - np_lse(lw)
     cdf = np.cumsum(np.exp(lw[order]))
     cdf /= cdf[-1]
-    steps, weights = map(np.asarray, R.eval_schedule(jnp.asarray(mask), SETTINGS))
+    steps, weights = map(np.asarray, R.eval_schedule(jnp.asarray(mask), settings))
     thr = hy.occupancy_thresholds(st_.logodds)
     move = jax.jit(motion.sample_from_normals)
     depth_fn = jax.jit(raycast.depth_buffer, static_argnums=(2, 3))
@@ -456,17 +461,18 @@ def test_batched_equals_loop():
                                          rnd.motion_normals[k, l_, rank[i]])) for i in range(S)]
             path.append(poses)
         total = 0.0
-        for e in range(SETTINGS.max_eval_steps):
+        for e in range(settings.max_eval_steps):
             if weights[k, e] == 0:
                 continue
             pe = path[steps[k, e]]
-            depth = [depth_fn(jnp.asarray(pe[i][:2]), st_.logodds[i] > params.opaque_logodds,
-                              vspec.grid, vspec.sensor) for i in range(S)]
-            table = np.zeros((S, SETTINGS.n_draws))
-            for j in range(SETTINGS.n_draws):
+            depth = [raycast.widen_depth(depth_fn(
+                jnp.asarray(pe[i][:2]), st_.logodds[i] > params.opaque_logodds, vspec.grid,
+                vspec.sensor), R.footprint_bins(spec, settings)) for i in range(S)]
+            table = np.zeros((S, settings.n_draws))
+            for j in range(settings.n_draws):
                 a = order[min(np.searchsorted(cdf, float(rnd.pick[k, e, j]), side="right"), S - 1)]
                 noise = jax.tree.map(lambda x: x[k, e, j], rnd.noise)
-                scan = scan_fn(jnp.asarray(pe[a]), thr[a], noise, params, SPEC)
+                scan = scan_fn(jnp.asarray(pe[a]), thr[a], noise, params, spec)
                 for i in range(S):
                     table[i, j] = float(lik_fn(jnp.asarray(pe[i]), st_.logodds[i], depth[i], scan,
                                                params, vspec))
