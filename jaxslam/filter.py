@@ -103,9 +103,10 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
     """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update."""
     opaque = _opaque(logodds, ratio, nearest, params, spec)
     depth = raycast.widen_depth(raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor),
-                                spec.beam_footprint_bins)
+                                spec.footprint_bins)
     loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
-    visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor)
+    visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor,
+                                      slack=spec.update_vis_sigmas * params.sigma_r)
     new = grid_ops.update_logodds(logodds, visible, ratio, params)
     return new, loglik
 
@@ -127,7 +128,7 @@ def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
     """
     new_pose = motion.sample_from_normals(pose, control, params.motion_noise, normals)
     flat, value, nearest = measurement.ratio_stencil(new_pose, scan, params, spec)
-    ratio = jnp.zeros((spec.grid.n_cells,), jnp.float32).at[flat.reshape(-1)].add(
+    ratio = jnp.zeros((spec.grid.n_cells,), value.dtype).at[flat.reshape(-1)].add(
         value.reshape(-1)).reshape(spec.grid.shape)
     new_map, loglik = _weigh_and_update(new_pose, logodds, ratio, nearest, scan, params, spec)
     return new_pose, new_map, loglik
@@ -162,7 +163,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     # The barrier stops XLA from fusing the stencil's arithmetic into the (serial) scatter
     # loop, which made the scatter ~5x slower on the CPU.
     index, value = jax.lax.optimization_barrier(((flat + offset).reshape(-1), value.reshape(-1)))
-    ratio = jnp.zeros((s * hw,), jnp.float32).at[index].add(value, mode="promise_in_bounds")
+    ratio = jnp.zeros((s * hw,), value.dtype).at[index].add(value, mode="promise_in_bounds")
     ratio = ratio.reshape((s,) + spec.grid.shape)
 
     logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(

@@ -131,7 +131,7 @@ def _split(n: int) -> int:
     return 1
 
 
-def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec):
+def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0):
     """Cells visible from ``position`` given its depth buffer.
 
     Args:
@@ -139,6 +139,8 @@ def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec):
         depth: ``(n_vis_bins,)`` from :func:`depth_buffer`.
         grid: grid geometry.
         sensor: sensor geometry.
+        slack: extra range behind the depth that still counts as visible (see
+            :func:`points_visible`).
 
     Returns:
         ``(H, W)`` bool.
@@ -146,7 +148,7 @@ def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec):
     xs, ys = grid.cell_centres()
     dx = jnp.asarray(xs, dtype=jnp.float32)[None, :] - position[0]
     dy = jnp.asarray(ys, dtype=jnp.float32)[:, None] - position[1]
-    return points_visible(dx, dy, depth, grid, sensor)
+    return points_visible(dx, dy, depth, grid, sensor, slack)
 
 
 def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0):

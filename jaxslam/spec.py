@@ -185,7 +185,15 @@ class FilterSpec:
         beam_footprint_bins: the depth buffer is min-filtered over this many bins on each
             side (:func:`jaxslam.raycast.widen_depth`), so a return occludes its beam's
             angular footprint and a wall is not seen through between two returns or behind
-            one missed detection. 0 is MODEL.md's literal per-bin depth.
+            one missed detection. ``None`` (default): one beam spacing in mean bin widths,
+            rounded up (3 for 450 beams and 1024 bins). 0 is MODEL.md's literal per-bin depth.
+        update_vis_sigmas: in the map update (eq. 2), a cell is visible up to this many
+            ``sigma_r`` (plus half a cell) behind the first opaque cell of its bearing bin.
+            The range noise blurs a wall over the cell in front of it (``S_n >> 1`` there too,
+            so it turns occupied and opaque after one scan); with a strict test (0) the true
+            wall cell behind that blur is hidden from then on and stays unknown. With 2 sigma
+            (one more cell at the note's values) the whole blurred band is updated, while the
+            space behind a wall of three or more cells stays hidden.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
@@ -206,7 +214,8 @@ class FilterSpec:
     gate_cells: int = 2
     opaque_from_scan: str = "endpoint"
     likelihood_vis_sigmas: float | None = None
-    beam_footprint_bins: int = 3
+    beam_footprint_bins: int | None = None
+    update_vis_sigmas: float = 2.0
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -218,6 +227,14 @@ class FilterSpec:
         if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
             raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "
                              f"got {self.opaque_from_scan!r}")
+
+    @property
+    def footprint_bins(self) -> int:
+        """The depth buffer's min-filter half-width in bins (see ``beam_footprint_bins``)."""
+        if self.beam_footprint_bins is not None:
+            return int(self.beam_footprint_bins)
+        spacing = self.sensor.fov / self.sensor.n_beams
+        return int(math.ceil(spacing / (2.0 * math.pi / self.sensor.n_vis_bins) - 1e-9))
 
 
 # Motion-noise coefficients [a_dd, a_dphi_to_d, a_d_to_phi, a_phiphi]:

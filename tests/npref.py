@@ -62,8 +62,28 @@ def depth_buffer(x, y, opaque, res, ox, oy, r_max, n_bins, ray_step=1.0):
     return depth
 
 
-def visibility(x, y, depth, shape, res, ox, oy, r_max):
-    """Cells whose centre is within R_max and not beyond its bin's depth + res / 2."""
+def widen(depth, half_width):
+    """Circular minimum over 2 half_width + 1 neighbouring bins."""
+    n = len(depth)
+    return np.array([min(depth[(b + k) % n] for k in range(-half_width, half_width + 1))
+                     for b in range(n)])
+
+
+def endpoint_cells(pose, ranges, bearings, mask, shape, res, ox, oy):
+    """Cells holding the end point of a return."""
+    out = np.zeros(shape, bool)
+    x, y, phi = pose
+    for rho, b, m in zip(ranges, bearings, mask):
+        if m:
+            j = int(math.floor((x + rho * math.cos(phi + b) - ox) / res))
+            i = int(math.floor((y + rho * math.sin(phi + b) - oy) / res))
+            if 0 <= i < shape[0] and 0 <= j < shape[1]:
+                out[i, j] = True
+    return out
+
+
+def visibility(x, y, depth, shape, res, ox, oy, r_max, slack=0.0):
+    """Cells whose centre is within R_max and not beyond its bin's depth + res / 2 + slack."""
     h, w = shape
     n_bins = depth.shape[0]
     vis = np.zeros(shape, bool)
@@ -73,7 +93,7 @@ def visibility(x, y, depth, shape, res, ox, oy, r_max):
             dy = oy + (i + 0.5) * res - y
             r = math.hypot(dx, dy)
             b = min(int(math.floor(pseudo_angle(dy, dx) * n_bins / 4)), n_bins - 1)
-            vis[i, j] = r <= r_max and r <= depth[b] + 0.5 * res
+            vis[i, j] = r <= r_max and r <= depth[b] + 0.5 * res + slack
     return vis
 
 
@@ -175,12 +195,20 @@ def move(pose, control, normals, a):
 
 
 def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, ox, oy, p,
-                  n_bins, opaque_logodds=0.0):
-    """Move, S_n, visibility (opaque: prior > threshold or S_n > 1), eq. 4, eq. 2."""
+                  n_bins, opaque_logodds=0.0, footprint=3, update_sigmas=2.0):
+    """Move, S_n, visibility, eq. 4, eq. 2 with the filter's default options.
+
+    Opaque: prior log-odds above the threshold or holding a return's end point; the depth
+    buffer min-widened over ``footprint`` bins; eq. 4 without the occlusion test; the update
+    in cells up to ``update_sigmas * sigma_r`` behind the depth.
+    """
     new_pose = move(pose, control, normals, p["motion_noise"])
     S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p)
-    opaque = (logodds > opaque_logodds) | (S > 1.0)
-    depth = depth_buffer(new_pose[0], new_pose[1], opaque, res, ox, oy, p["r_max"], n_bins)
+    opaque = (logodds > opaque_logodds) | endpoint_cells(new_pose, ranges, bearings, mask,
+                                                         logodds.shape, res, ox, oy)
+    depth = widen(depth_buffer(new_pose[0], new_pose[1], opaque, res, ox, oy, p["r_max"],
+                               n_bins), footprint)
     ll = log_likelihood(new_pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p)
-    vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"])
+    vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"],
+                     slack=update_sigmas * p["sigma_r"])
     return new_pose, map_update(logodds, vis, S, p), ll

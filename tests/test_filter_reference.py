@@ -16,7 +16,7 @@ from jaxslam import measurement, raycast, resampling
 from jaxslam.spec import FilterSpec, GridSpec, Scan, SensorSpec, default_params
 
 GRID = GridSpec(height=36, width=44, resolution=0.02, origin_x=-0.44, origin_y=-0.36)
-SENSOR = SensorSpec(n_beams=90, r_max=0.6, max_clutter=6, n_vis_bins=96)
+SENSOR = SensorSpec(n_beams=90, r_max=0.6, max_clutter=6, n_vis_bins=256)
 SPEC = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=4)
 
 
@@ -268,7 +268,11 @@ def test_static_robot_map_converges_at_the_eq2_rate():
 
 
 def _static_map(mode, n_scans=5):
-    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan=mode)
+    if mode == "ratio":  # MODEL.md to the letter
+        spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan="ratio",
+                          beam_footprint_bins=0, update_vis_sigmas=0.0)
+    else:
+        spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan=mode)
     params = default_params(motion_noise=(0.0, 0.0, 0.0, 0.0))
     rng = np.random.default_rng(6)
     init, step = F.make_filter(spec)
@@ -280,7 +284,8 @@ def _static_map(mode, n_scans=5):
 
 
 def test_literal_ratio_opacity_hides_the_true_wall():
-    """MODEL.md's 'opaque when S_n > 1' hides true wall cells behind the cell in front.
+    """MODEL.md's literal visibility ('opaque when S_n > 1', per-bin depth, strict range test)
+    hides true wall cells behind the cell in front; the default options do not.
 
     The box wall occupies the column of cells with centre x = 0.31, seen from the origin. The
     endpoint rule marks most of that column occupied after five scans. The literal rule leaves

@@ -1,0 +1,152 @@
+"""The filter on simulated scenarios: known-pose mapping, clutter, and SLAM on the loop."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import metrics
+from experiments.mapping import filter_spec_for_log, map_log, score, simulate_log
+from experiments.world import SensorConfig, World, apply_control_np
+from jaxslam import filter as F
+from jaxslam.spec import FilterSpec, GridSpec, Scan
+
+
+@pytest.fixture(scope="module")
+def office_log(tmp_path_factory):
+    return simulate_log(tmp_path_factory.mktemp("office") / "log.npz", "paper-office", seed=3)
+
+
+def wall_band(world, cells: int) -> np.ndarray:
+    """Cells within ``cells`` cells of an occupied cell (occupied ones included)."""
+    k = np.ones((2 * cells + 1, 2 * cells + 1), np.uint8)
+    return cv2.dilate(world.occupied.astype(np.uint8), k) > 0
+
+
+def test_known_pose_mapping_of_paper_office(office_log):
+    """S = 1, no motion noise, executed controls: the map is the sensor model's alone.
+
+    Eq. 3 with sigma_r = half a cell gives the free cell in front of a wall S_n >> 1 too (a
+    return at the wall cell's centre is only 2 sigma_r from it), so the first free layer along
+    every wall is mapped occupied. That costs about 4-5 % of the observed cells; away from the
+    two-cell band along the walls the map is essentially exact.
+    """
+    log = office_log
+    spec = filter_spec_for_log(log, n_particles=1)
+    params = log.sensor.params(motion_noise=(0.0, 0.0, 0.0, 0.0))
+    result = map_log(jax.random.PRNGKey(0), log, params, spec, true_pose_controls=True)
+    m = score(result, log)
+    assert m["mean_position_error"] < 1e-4
+    assert m["map_accuracy"] >= 0.94
+    world = log.world()
+    p = result.prob_world
+    cells = metrics.observable_cells(world, log.start_pose) & ~wall_band(world, 2)
+    decided = cells & ((p < metrics.FREE_BELOW) | (p > metrics.OCCUPIED_ABOVE))
+    assert decided.sum() > 0.9 * cells.sum()
+    assert np.mean((p[decided] > 0.5) == world.occupied[decided]) >= 0.995
+    # and the errors near walls are on the free side (inflation), not holes in the walls
+    occ_obs = metrics.observable_cells(world, log.start_pose) & world.occupied
+    assert np.mean(p[occ_obs] > metrics.OCCUPIED_ABOVE) > 0.65
+
+
+def _room(size=2.0, res=0.02):
+    n = int(round(size / res))
+    occ = np.zeros((n, n), bool)
+    occ[:3, :] = occ[-3:, :] = occ[:, :3] = occ[:, -3:] = True
+    return World(occ, res, (0.0, 0.0), name="room")
+
+
+def _clutter_cells(z, cfg, start, g):
+    """Cells within the +-2 stencil of the clutter returns of a scan (map frame)."""
+    out = np.zeros(g.shape, bool)
+    sel = np.asarray(z.mask)[cfg.n_beams:]
+    r = np.asarray(z.ranges)[cfg.n_beams:][sel]
+    b = np.asarray(z.bearings)[cfg.n_beams:][sel]
+    col = np.floor((r * np.cos(b) - g.origin_x) / g.resolution).astype(int)
+    row = np.floor((r * np.sin(b) - g.origin_y) / g.resolution).astype(int)
+    for i, j in zip(row, col):
+        out[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3] = True
+    return out
+
+
+def test_clutter_phantoms_do_not_survive():
+    """lambda = 8: one clutter return lifts its cell to the clamp (+7), then each scan that
+    sees the cell without a return takes log(1 - P_d) = -1.6 off. After ten scans from a
+    standing robot, no phantom made by the clutter of the first five scans survives in the
+    free space (unless later clutter fell on the same spot), although such phantoms existed."""
+    world = _room()
+    cfg = SensorConfig()
+    start = np.array([1.0, 1.0, 0.3])
+    spec = FilterSpec(grid=GridSpec.centred((-1.1, 1.1), (-1.1, 1.1)),
+                      sensor=cfg.sensor_spec(), n_particles=1)
+    g = spec.grid
+    params = cfg.params(motion_noise=(0.0, 0.0, 0.0, 0.0))
+    init, step = F.make_filter(spec)
+    state = init()
+    rng = np.random.default_rng(0)
+    early = np.zeros(g.shape, bool)
+    late = np.zeros(g.shape, bool)
+    # map-frame cell centres in the world: the start frame is rotated by start[2]
+    xs, ys = g.cell_centres()
+    lx, ly = np.meshgrid(xs, ys)
+    c, s = np.cos(start[2]), np.sin(start[2])
+    wx, wy = start[0] + c * lx - s * ly, start[1] + s * lx + c * ly
+    inside = (wx > 0.15) & (wx < 1.85) & (wy > 0.15) & (wy < 1.85) & (np.hypot(lx, ly) < 2.3)
+    for k in range(10):
+        z = world.simulate_scan(rng, start, cfg)
+        state, _ = step(jax.random.PRNGKey(k), state, jnp.zeros(2),
+                        Scan(*[jnp.asarray(a) for a in z]), params)
+        if k < 5:
+            early |= _clutter_cells(z, cfg, start, g)
+        else:
+            late |= _clutter_cells(z, cfg, start, g)
+        if k == 4:
+            assert (np.asarray(F.map_estimate(state, spec)) > 0.5)[inside & early].sum() >= 5
+    prob = np.asarray(F.map_estimate(state, spec))
+    assert not (inside & early & ~late & (prob > 0.5)).any()
+    assert np.mean(prob[inside & ~early & ~late] < 0.2) > 0.999
+
+
+@pytest.fixture(scope="module")
+def loop_logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("loop")
+    return [simulate_log(d / f"loop{s}.npz", "loop", seed=s) for s in range(1, 6)]
+
+
+def dead_reckoning(log):
+    poses = [log.true_poses[0]]
+    for u in log.controls:
+        poses.append(apply_control_np(poses[-1], u))
+    return np.array(poses)
+
+
+def test_dead_reckoning_drifts_on_the_loop(loop_logs):
+    """The default motion noise is realistic: dead reckoning ends the loop >= 0.2 a.u. off."""
+    ends = [np.hypot(*(dead_reckoning(log)[-1, :2] - log.true_poses[-1, :2]))
+            for log in loop_logs]
+    assert np.mean(ends) >= 0.2
+
+
+def _slam_errors(log, seed, steps=None):
+    spec = filter_spec_for_log(log, n_particles=40)
+    r = map_log(jax.random.PRNGKey(seed), log, log.sensor.params(), spec, steps=steps)
+    pos, _ = metrics.pose_errors(r.est_world, r.true_world)
+    dr, _ = metrics.pose_errors(dead_reckoning(log)[: len(pos)], r.true_world)
+    return float(np.mean(pos)), float(np.mean(dr))
+
+
+def test_slam_beats_dead_reckoning_short(loop_logs):
+    """Default-run version: one seed, the loop route."""
+    slam, dr = _slam_errors(loop_logs[0], 1)
+    assert slam <= 0.5 * dr
+
+
+@pytest.mark.slow
+def test_slam_on_the_loop_five_seeds(loop_logs):
+    errs = np.array([_slam_errors(log, s) for s, log in enumerate(loop_logs, 1)])
+    slam, dr = errs.mean(axis=0)
+    assert slam <= 0.5 * dr
+    assert slam <= 0.05
