@@ -6,7 +6,7 @@
 * ``03_alpha_sweep.ipynb``: missions over a few alpha values, a table and a figure.
 
 Each notebook's first cell reads ``JAXSLAM_NOTEBOOK_SMALL``: when it is ``1`` (the tests) the
-notebook runs on a small room written to a temporary folder, with 8 particles and a tiny
+notebook runs on a small room written to a temporary folder, with 16 particles and a tiny
 reward; otherwise on the ``paper-office`` scenario with the note's settings.
 """
 
@@ -38,7 +38,7 @@ if SMALL:
     rects = ((0, 0, 2.4, 0.1), (0, 1.4, 2.4, 1.5), (0, 0, 0.1, 1.5), (2.3, 0, 2.4, 1.5),
              (1.16, 0.1, 1.24, 0.8))
     world_yaml = save_map(WORK / "room", rasterise((2.4, 1.5), rects), 0.02)
-    BASE = MissionConfig(world=str(world_yaml), start=(0.6, 0.6, 0.0), particles=8, draws=2,
+    BASE = MissionConfig(world=str(world_yaml), start=(0.6, 0.6, 0.0), particles=16, draws=2,
                          eval_steps=2, max_steps=120, decision_figures=0)
 else:
     BASE = MissionConfig(scenario="paper-office", particles=40, alpha=0.5, decision_figures=0)

@@ -15,7 +15,7 @@ from experiments.montecarlo import derive_seed, finished_metrics, run_batch, sta
 
 DATA = Path(__file__).parent / "data"
 ROOM = str(DATA / "small_room.yaml")
-BASE = ["--world", ROOM, "--start", "0.6,0.6,0", "--particles", "8", "--planner", "nearest",
+BASE = ["--world", ROOM, "--start", "0.6,0.6,0", "--particles", "16", "--planner", "nearest",
         "--no-figures"]
 
 
@@ -62,7 +62,7 @@ def test_mc_resumes_without_losing_or_redoing_runs(tmp_path, capsys):
 
 
 def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
-    base = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=8, planner="nearest",
+    base = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, planner="nearest",
                          seed=11, decision_figures=0, figures=False)
     runs = mc_runs(base, 4)
     good = run_batch(runs, tmp_path, progress=False)
@@ -72,7 +72,7 @@ def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
     (r0 / "metrics.json").write_text(text[: len(text) // 2])           # truncated JSON
     (r1 / "metrics.json").unlink()                                     # killed before the end
     m2 = json.loads((r2 / "metrics.json").read_text())
-    m2["config"]["particles"] = 16                                     # another configuration
+    m2["config"]["particles"] = 32                                     # another configuration
     (r2 / "metrics.json").write_text(json.dumps(m2))
     (r1 / "stale.txt").write_text("left over")
     for i, r in enumerate((r0, r1, r2)):
@@ -91,7 +91,7 @@ def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
 
 
 def test_two_spawned_workers_give_the_in_process_results(tmp_path):
-    base = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=8, planner="random",
+    base = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, planner="random",
                          seed=5, decision_figures=0, figures=False)
     runs = mc_runs(base, 2)
     par = run_batch(runs, tmp_path / "par", workers=2, progress=False)
@@ -123,7 +123,7 @@ def test_derive_seed_is_stable_and_distinct():
 
 def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
     out = tmp_path / "sw"
-    argv = ["sweep", "--world", ROOM, "--start", "0.6,0.6,0", "--particles", "8", "--draws",
+    argv = ["sweep", "--world", ROOM, "--start", "0.6,0.6,0", "--particles", "16", "--draws",
             "2", "--eval-steps", "2", "--alpha", "0.5", "2", "--planner", "renyi", "nearest",
             "--runs", "1", "--no-figures", "--out", str(out)]
     assert cli.main(argv) == 0
@@ -137,7 +137,7 @@ def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
     assert json.loads((out / "renyi/alpha_2/run_000/metrics.json").read_text())["alpha"] == 2.0
     assert (out / "sweep.png").is_file()
     # Both alphas went through one trace of the reward (alpha is a traced parameter).
-    cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=8, draws=2, eval_steps=2)
+    cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2)
     spec = Mission(cfg).spec
     assert _reward_engine(spec, cfg.reward_settings()).trace_count() == 1
     stamp = {p: p.stat().st_mtime_ns for p in out.rglob("metrics.json")}

@@ -1,7 +1,7 @@
 """The autonomous mission loop, its files, its planners and the explore command.
 
 Missions run on ``tests/data/small_room.yaml``: a 2.4 x 1.5 a.u. room with a partition from the
-floor to y = 0.8 at x = 1.2, so that the part behind it is only seen after a move. Eight
+floor to y = 0.8 at x = 1.2, so that the part behind it is only seen after a move. Sixteen
 particles and a tiny reward (J = 2, two evaluated steps) keep each mission at a few seconds.
 """
 
@@ -22,7 +22,7 @@ from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_
 
 DATA = Path(__file__).parent / "data"
 ROOM = str(DATA / "small_room.yaml")
-SMALL = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=8, draws=2, eval_steps=2,
+SMALL = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2,
                       max_steps=120, decision_figures=2)
 
 FILES = ("metrics.json", "map.pgm", "map.yaml", "map_prob.npz", "history.npz",
@@ -188,7 +188,7 @@ def test_unknown_planner_is_an_argparse_error_with_status_2(capsys):
 
 def test_explore_command_writes_the_mission(tmp_path, capsys):
     out = tmp_path / "e"
-    rc = cli.main(["explore", "--world", ROOM, "--start", "0.6,0.6,0", "--particles", "8",
+    rc = cli.main(["explore", "--world", ROOM, "--start", "0.6,0.6,0", "--particles", "16",
                    "--planner", "nearest", "--decision-figures", "1", "--seed", "3",
                    "--out", str(out)])
     assert rc == 0
