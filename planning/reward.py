@@ -330,8 +330,17 @@ def canonical_order(state: FilterState):
 
 
 def footprint_bins(spec: FilterSpec, settings: RewardSettings) -> int:
-    """The filter's ``beam_footprint_bins`` rescaled to the reward's ``vis_bins``."""
-    return int(round(spec.beam_footprint_bins * settings.vis_bins / spec.sensor.n_vis_bins))
+    """The filter's depth-buffer widening (``FilterSpec.beam_footprint_bins``, in bins of the
+    filter's ``n_vis_bins``) at the reward's ``vis_bins``: one beam spacing when unset, else
+    the same angle rescaled."""
+    bins = getattr(spec, "beam_footprint_bins", None)
+    if bins is None:
+        vspec = reward_spec(spec, settings)
+        if hasattr(vspec, "footprint_bins"):
+            return int(vspec.footprint_bins)
+        spacing = vspec.sensor.fov / vspec.sensor.n_beams
+        return int(math.ceil(spacing / (2.0 * math.pi / settings.vis_bins) - 1e-9))
+    return int(round(bins * settings.vis_bins / spec.sensor.n_vis_bins))
 
 
 def reward_spec(spec: FilterSpec, settings: RewardSettings) -> FilterSpec:
