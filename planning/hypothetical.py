@@ -43,13 +43,13 @@ from jaxslam.spec import FilterSpec, GridSpec, Params, Scan, SensorSpec
 
 __all__ = [
     "ScanNoise",
-    "hash_bits",
     "bits_to_uniform",
-    "occupancy_thresholds",
     "draw_noise",
-    "first_returns",
     "draw_scan",
     "draw_scan_in_stack",
+    "first_returns",
+    "hash_bits",
+    "occupancy_thresholds",
     "sample_scan",
 ]
 

@@ -86,19 +86,19 @@ from jaxslam.spec import FilterSpec, Params, validate_params
 from planning import hypothetical
 
 __all__ = [
-    "RewardSettings",
     "Randomness",
-    "divergence",
-    "divergence_per_draw",
-    "divergence_from_terms",
-    "eval_schedule",
-    "draw_randomness",
+    "RewardSettings",
     "canonical_order",
-    "reward_from_randomness",
-    "make_reward",
-    "select",
-    "reward_spec",
+    "divergence",
+    "divergence_from_terms",
+    "divergence_per_draw",
+    "draw_randomness",
+    "eval_schedule",
     "footprint_bins",
+    "make_reward",
+    "reward_from_randomness",
+    "reward_spec",
+    "select",
 ]
 
 _TINY_EPS = 1e-5

@@ -8,7 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings as hsettings, strategies as st
+from hypothesis import given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 from scipy import stats
 from scipy.special import logsumexp as np_lse
 
@@ -256,7 +258,7 @@ def _world_map():
     """Well-mapped free space (log-odds at the clamp), a mapped wall segment near x = +1.2
     (right), nothing on the left."""
     lo = np.full(GRID.shape, -7.0, np.float32)
-    xs, ys = GRID.cell_centres()
+    xs, _ = GRID.cell_centres()
     j = np.argmin(np.abs(xs - 1.2))
     lo[10:38, j:j + 2] = 5.0
     return lo
@@ -471,7 +473,7 @@ def test_batched_equals_loop(vis_sigmas):
             table = np.zeros((S, settings.n_draws))
             for j in range(settings.n_draws):
                 a = order[min(np.searchsorted(cdf, float(rnd.pick[k, e, j]), side="right"), S - 1)]
-                noise = jax.tree.map(lambda x: x[k, e, j], rnd.noise)
+                noise = jax.tree.map(lambda x, k=k, e=e, j=j: x[k, e, j], rnd.noise)
                 scan = scan_fn(jnp.asarray(pe[a]), thr[a], noise, params, spec)
                 for i in range(S):
                     table[i, j] = float(lik_fn(jnp.asarray(pe[i]), st_.logodds[i], depth[i], scan,
