@@ -527,9 +527,17 @@ def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, nois
         poses[chosen], thr_flat, chosen, noise, params, spec, settings.scan_ray_step)
     pre = jax.vmap(_scan_terms, in_axes=(0, None, None))(scans, params, spec)
     lo_flat = logodds.reshape(-1)
-    per_draw = jax.vmap(_log_likelihood_fast, in_axes=(None, None, None, None, 0, 0, None, None))
-    log_lik = jax.vmap(per_draw, in_axes=(0, None, 0, 0, None, None, None, None))(
-        poses, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
+    if spec.likelihood == "nearest":
+        per_draw = jax.vmap(_log_likelihood_fast,
+                            in_axes=(None, None, None, None, 0, 0, None, None))
+        log_lik = jax.vmap(per_draw, in_axes=(0, None, 0, 0, None, None, None, None))(
+            poses, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
+    else:  # the library's eq. 4 (bilinear), vmapped
+        depth_l = depth if depth.shape[-1] == vspec.sensor.n_vis_bins else jnp.full(
+            (spec.n_particles, vspec.sensor.n_vis_bins), 1e6, jnp.float32)
+        per_draw = jax.vmap(measurement.log_likelihood, in_axes=(None, None, None, 0, None, None))
+        log_lik = jax.vmap(per_draw, in_axes=(0, 0, 0, None, None, None))(
+            poses, logodds, depth_l, scans, params, vspec)
     alpha = params.alpha
     if settings.likelihood == "eq7":
         d, lam = divergence_per_draw(log_lik, log_w, alpha)
