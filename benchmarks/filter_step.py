@@ -14,6 +14,7 @@ it computes what the filter computes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -127,6 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--particles", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--numpy-repeats", type=int, default=3)
+    ap.add_argument("--refine-steps", type=int, default=0,
+                    help="gradient-refined proposal steps (FilterSpec.refine_steps)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -137,6 +140,7 @@ def main(argv=None) -> int:
     from jaxslam.spec import Scan
 
     log, spec = _setup(args.particles)
+    spec = dataclasses.replace(spec, refine_steps=args.refine_steps)
     params = log.sensor.params()
     init, step = F.make_filter(spec)
     state = init()
@@ -193,7 +197,7 @@ def main(argv=None) -> int:
         np_times.append(time.perf_counter() - t)
     np_ms = 1000 * float(np.median(np_times))
 
-    rows = [("jaxslam step (jit, donated)", jax_ms, args.repeats),
+    rows = [(f"jaxslam step (jit, refine={args.refine_steps})", jax_ms, args.repeats),
             ("NumPy float64 reference", np_ms, args.numpy_repeats)]
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
           f"{spec.sensor.n_beams} beams, M={spec.sensor.max_returns}, "

@@ -53,6 +53,12 @@ def add_mission_options(p, sweep: bool = False) -> None:
                    help=f"re-plan at least every N steps (default {_DEFAULTS.replan_every})")
     p.add_argument("--return-model", choices=["cell_centre", "exact"],
                    default=_DEFAULTS.return_model, help="simulated sensor return model")
+    p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
+                   help="gradient-refined proposal steps per filter step; 0 = the note's "
+                        f"plain proposal (default {_DEFAULTS.refine_steps})")
+    p.add_argument("--step-weights", choices=["one", "stride"], default=_DEFAULTS.step_weights,
+                   help="reward sum over evaluated steps: one (each once, default) or stride "
+                        "(each for the steps it stands for: the note's sum over the path)")
 
 
 def config_from_args(args, **overrides) -> MissionConfig:
@@ -75,6 +81,8 @@ def config_from_args(args, **overrides) -> MissionConfig:
         max_steps=args.max_steps,
         replan_every=args.replan_every,
         return_model=args.return_model,
+        refine_steps=args.refine_steps,
+        step_weights=args.step_weights,
     )
     for name in ("alpha", "planner", "decision_figures"):
         if hasattr(args, name):

@@ -143,7 +143,10 @@ class MissionConfig:
         draws: J, hypothetical scans per evaluated step of the reward.
         eval_steps: the most evaluated steps of a path in the reward.
         max_steps: step cap.
-        replan_every: N, re-plan at least every N steps.
+        replan_every: N, re-plan at least every N steps. Default 100: re-planning often
+            makes the robot dither between frontiers that tie (measured on paper-office, seed
+            0: with N = 20 it oscillated at a door until the step cap, with a large N it
+            ended by the frontier criterion in 373 steps).
         robot_radius: the true robot's radius (collisions).
         plan_margin: extra clearance of the planner's thinning beyond ``robot_radius``
             (the robot drives on its estimated pose, a few cm off).
@@ -153,6 +156,15 @@ class MissionConfig:
         decision_figures: how many decision pictures to save (Figure 1).
         figures: whether to save the final map figure (Figure 3).
         return_model: the simulated sensor's return model.
+        refine_steps: the filter's gradient-refined proposal (``FilterSpec.refine_steps``);
+            0 is the note's plain motion-model proposal. Default 3: on the loop route (five
+            seeds) it brings the mean position error from 0.086 to 0.052 a.u.
+        step_weights: how the reward sums a path's evaluated steps
+            (``RewardSettings.step_weights``). Default ``"one"``: with the note's sensor one
+            scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every
+            step that sees a mapped wall, and ``"stride"`` (the sum over all steps) then just
+            prefers the longest path; with ``"one"`` every path is scored on the same number
+            of evaluated steps.
     """
 
     scenario: str = DEFAULT_SCENARIO
@@ -166,8 +178,8 @@ class MissionConfig:
     estimator: str = "mean"
     draws: int = 10
     eval_steps: int = 10
-    max_steps: int = 400
-    replan_every: int = 20
+    max_steps: int = 600
+    replan_every: int = 100
     robot_radius: float = ROBOT_RADIUS_DEFAULT
     plan_margin: float = 0.05
     step_length: float = 0.1
@@ -176,6 +188,8 @@ class MissionConfig:
     decision_figures: int = 3
     figures: bool = True
     return_model: str = "cell_centre"
+    refine_steps: int = 3
+    step_weights: str = "one"
 
     def __post_init__(self):
         if self.start is not None:
@@ -207,6 +221,10 @@ class MissionConfig:
         for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every"):
             if int(getattr(self, name)) < 1:
                 bad(name, "an integer >= 1")
+        if int(self.refine_steps) < 0:
+            bad("refine_steps", "an integer >= 0")
+        if self.step_weights not in ("one", "stride"):
+            bad("step_weights", "one of one, stride")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
                      "frontier_gone_radius"):
             v = getattr(self, name)
@@ -242,7 +260,8 @@ class MissionConfig:
 
     def reward_settings(self) -> RewardSettings:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
-                              estimator=self.estimator, likelihood=self.reward_variant)
+                              estimator=self.estimator, likelihood=self.reward_variant,
+                              step_weights=self.step_weights)
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(return_model=self.return_model)
@@ -391,7 +410,8 @@ class Mission:
         self.sensor = config.sensor()
         self.grid = filter_grid_spec(self.world, self.start_pose)
         self.spec = FilterSpec(grid=self.grid, sensor=self.sensor.sensor_spec(),
-                               n_particles=int(config.particles))
+                               n_particles=int(config.particles),
+                               refine_steps=int(config.refine_steps))
         self.params = self.sensor.params(alpha=float(config.alpha))
         self.settings = config.planner_settings()
         self.baseline = BaselineSettings()

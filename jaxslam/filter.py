@@ -20,6 +20,7 @@ replays a whole log as one ``lax.scan``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -111,6 +112,39 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
     return new, loglik
 
 
+_REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
+
+
+def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
+    """Damped Newton ascent of the bilinear eq. 4 in the pose (``spec.refine_steps`` steps).
+
+    Each step solves ``(-H + mu diag|H| + eps) delta = grad`` for the 3 x 3 Hessian ``H`` of
+    the log-likelihood, clips ``delta`` to :data:`_REFINE_MAX_STEP`, and keeps it only if
+    the likelihood rises. Returns the refined ``(3,)`` pose.
+    """
+    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
+    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+
+    def f(p):
+        return measurement.log_likelihood(p, logodds, depth, scan, params, smooth)
+
+    vg = jax.value_and_grad(f)
+    hess = jax.hessian(f)
+    cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
+
+    def body(_, p):
+        val, g = vg(p)
+        h = hess(p)
+        a = -h + 0.1 * jnp.diag(jnp.abs(jnp.diag(h))) + 1e-3 * jnp.eye(3)
+        delta = jnp.linalg.solve(a, g)
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        delta = jnp.clip(delta, -cap, cap)
+        q = p + delta
+        return jnp.where(f(q) > val, q, p)
+
+    return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
+
+
 def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
                   spec: FilterSpec):
     """One particle's move, weight and map update (the single-item form; tests use it).
@@ -153,7 +187,9 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     normals = jax.random.normal(key_motion, (s, 2), jnp.float32)
     poses = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
         state.poses, control, params.motion_noise, normals)
-
+    if spec.refine_steps > 0:
+        poses = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
+            poses, state.logodds, scan, params, spec)
     hw = spec.grid.n_cells
 
     # Eq. 3 sums: one flat scatter over all particles (faster than a vmapped scatter).

@@ -194,6 +194,11 @@ class FilterSpec:
             wall cell behind that blur is hidden from then on and stays unknown. With 2 sigma
             (one more cell at the note's values) the whole blurred band is updated, while the
             space behind a wall of three or more cells stays hidden.
+        refine_steps: a gradient-refined proposal (in the spirit of GMapping's scan-matched
+            proposal): after sampling from the motion model, each particle's pose takes this
+            many damped Newton steps up the bilinear eq. 4 against its own prior map before it
+            is weighted. 0 (default) is the note's plain proposal. The weights are not
+            corrected for the changed proposal (as in GMapping), so this is an approximation.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
@@ -216,6 +221,7 @@ class FilterSpec:
     likelihood_vis_sigmas: float | None = None
     beam_footprint_bins: int | None = None
     update_vis_sigmas: float = 2.0
+    refine_steps: int = 0
 
     def __post_init__(self):
         if self.n_particles <= 0:

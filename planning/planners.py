@@ -267,7 +267,18 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
 
         def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
             rewards = np.asarray(fn(key, state, c.controls, c.mask, params), dtype=np.float64)
-            return _choose(rewards, c.valid)
+            choice = _choose(rewards, c.valid)
+            # Ties (eq. 7 saturates at log S per step with a sharp sensor) go to the
+            # shortest exploration path (a re-visit only if no exploration path ties), not to
+            # whichever slot comes first.
+            best = choice.scores[choice.index]
+            tied = c.valid & (choice.scores >= best - 1e-4 * max(abs(best), 1.0))
+            if tied.sum() > 1:
+                explore = tied & _explore_slots(c)
+                pool = explore if explore.any() else tied
+                lengths = np.where(pool, _per_slot(c, c.path_lengths), np.inf)
+                choice = choice._replace(index=int(np.argmin(lengths)))
+            return choice
 
         return renyi
 
