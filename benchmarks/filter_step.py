@@ -37,7 +37,7 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
                      np.select([qi == 0, qi == 1, qi == 2, qi == 3], [f, 1 - f, -f, -(1 - f)])], 1)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     samp = (np.arange(int(math.ceil(r_max / res))) + 0.5) * res
-    rr, bb, mm = ranges[mask], bearings[mask], mask[mask]
+    rr, bb = ranges[mask], bearings[mask]
     lam_c = p["clutter_rate"] * np.maximum(rr, 1e-6) / (math.pi * r_max ** 2)
     offs = np.arange(-2, 3)
     new_poses = np.empty_like(poses)
@@ -63,7 +63,8 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
         cx = ox + (jj + 0.5) * res - x
         cy = oy + (ii + 0.5) * res - y
         er = (rr[:, None] - np.hypot(cx, cy)) / p["sigma_r"]
-        eb = ((bb[:, None] - (np.arctan2(cy, cx) - phi) + np.pi) % (2 * np.pi) - np.pi) / p["sigma_b"]
+        db = bb[:, None] - (np.arctan2(cy, cx) - phi)
+        eb = ((db + np.pi) % (2 * np.pi) - np.pi) / p["sigma_b"]
         g = np.exp(-0.5 * (er ** 2 + eb ** 2)) / (2 * math.pi * p["sigma_r"] * p["sigma_b"])
         S = np.zeros(h * w)
         np.add.at(S, (ii * w + jj)[ok], (g / lam_c[:, None])[ok])

@@ -19,7 +19,7 @@ from experiments.mission import (
 from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS
 from planning.planners import PLANNERS
 
-__all__ = ["add_mission_options", "config_from_args", "register", "run"]
+__all__ = ["add_batch_options", "add_mission_options", "config_from_args", "register", "run"]
 
 _DEFAULTS = MissionConfig()
 
@@ -59,6 +59,16 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--step-weights", choices=["one", "stride"], default=_DEFAULTS.step_weights,
                    help="reward sum over evaluated steps: one (each once, default) or stride "
                         "(each for the steps it stands for: the note's sum over the path)")
+
+
+def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
+    """The options shared by the batch commands ``mc`` and ``sweep``."""
+    p.add_argument("--runs", type=int, default=runs, help=f"{runs_help} (default {runs})")
+    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
+    p.add_argument("--decision-figures", type=int, default=0,
+                   help="decision pictures per run (default 0)")
+    p.add_argument("--no-figures", action="store_true", help="skip each run's map figure")
+    p.add_argument("--out", default=out, help=f"output folder (default {out})")
 
 
 def config_from_args(args, **overrides) -> MissionConfig:

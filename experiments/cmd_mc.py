@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from experiments.cmd_explore import add_mission_options, config_from_args
+from experiments.cmd_explore import add_batch_options, add_mission_options, config_from_args
 from experiments.errors import UserError
 from experiments.mission import resolve_world
 from experiments.montecarlo import (
@@ -44,12 +44,7 @@ def register(subparsers) -> None:
                     "each run writes its own folder; rerunning skips finished runs. Writes "
                     "summary.json, summary.csv and the note's Figures 4a, 4b, 5a, 5b.")
     add_mission_options(p)
-    p.add_argument("--runs", type=int, default=30, help="number of runs (default 30)")
-    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
-    p.add_argument("--decision-figures", type=int, default=0,
-                   help="decision pictures per run (default 0)")
-    p.add_argument("--no-figures", action="store_true", help="skip each run's map figure")
-    p.add_argument("--out", default="runs/mc", help="output folder (default runs/mc)")
+    add_batch_options(p, 30, "number of runs", "runs/mc")
     p.set_defaults(func=run)
 
 

@@ -18,7 +18,7 @@ import math
 import os
 from pathlib import Path
 
-from experiments.cmd_explore import add_mission_options, config_from_args
+from experiments.cmd_explore import add_batch_options, add_mission_options, config_from_args
 from experiments.cmd_mc import mc_runs
 from experiments.errors import UserError
 from experiments.figures import SWEEP_METRICS, plot_sweep
@@ -64,12 +64,7 @@ def register(subparsers) -> None:
                    help=f"Renyi orders, each >= 0 (default {' '.join(map(str, DEFAULT_ALPHAS))})")
     p.add_argument("--planner", nargs="+", default=["renyi"],
                    help=f"planners, from {', '.join(PLANNERS)} (default renyi)")
-    p.add_argument("--runs", type=int, default=10, help="runs per grid point (default 10)")
-    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
-    p.add_argument("--decision-figures", type=int, default=0,
-                   help="decision pictures per run (default 0)")
-    p.add_argument("--no-figures", action="store_true", help="skip each run's map figure")
-    p.add_argument("--out", default="runs/sweep", help="output folder (default runs/sweep)")
+    add_batch_options(p, 10, "runs per grid point", "runs/sweep")
     p.set_defaults(func=run)
 
 

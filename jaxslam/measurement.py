@@ -170,8 +170,7 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     else:
         vis = raycast.points_visible(dx, dy, depth, grid, spec.sensor,
                                      slack=spec.likelihood_vis_sigmas * params.sigma_r)
-    l = logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)]
-    r = jax.nn.sigmoid(l)
+    r = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
     d = jnp.where(vis & inside, params.p_d, 0.0)
     lg = log_g(pose, centre, scan.ranges[:, None], scan.bearings[:, None], params)
     lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]

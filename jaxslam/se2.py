@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["atan2", "wrap_angle", "compose", "inverse", "between", "transform_points", "apply_control"]
+__all__ = ["atan2", "wrap_angle", "compose", "inverse", "between", "transform_points",
+           "apply_control"]
 
 
 # Odd polynomial for atan(t) on [0, 1] (least squares on Chebyshev nodes, fitted for this

@@ -229,7 +229,8 @@ class FilterSpec:
         if self.likelihood not in ("nearest", "bilinear"):
             raise ValueError(f"likelihood must be 'nearest' or 'bilinear', got {self.likelihood!r}")
         if self.map_estimate not in ("mean", "weighted"):
-            raise ValueError(f"map_estimate must be 'mean' or 'weighted', got {self.map_estimate!r}")
+            raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
+                             f"got {self.map_estimate!r}")
         if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
             raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "
                              f"got {self.opaque_from_scan!r}")
