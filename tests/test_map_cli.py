@@ -1,0 +1,61 @@
+"""``jaxslam map``: outputs, their consistency, and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments.cli import main
+from experiments.mapio import load_map
+from experiments.tum import read_tum
+
+KEYS = ["steps", "mean_position_error", "mean_heading_error_deg", "final_entropy",
+        "map_accuracy", "wall_time_s", "coverage", "final_entropy_observable"]
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory):
+    out = tmp_path_factory.mktemp("map")
+    rc = main(["map", "--scenario", "paper-office", "--steps", "12", "--particles", "4",
+               "--seed", "2", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_map_writes_every_file(mapped):
+    for name in ("map.pgm", "map.yaml", "trajectory_est.tum", "trajectory_true.tum", "map.png",
+                 "metrics.json", "log.npz"):
+        assert (mapped / name).is_file(), name
+    m = json.loads((mapped / "metrics.json").read_text())
+    for k in KEYS:
+        assert k in m, k
+    assert m["steps"] == 12
+
+
+def test_map_outputs_agree_with_each_other(mapped):
+    m = json.loads((mapped / "metrics.json").read_text())
+    _, est = read_tum(mapped / "trajectory_est.tum")
+    _, true = read_tum(mapped / "trajectory_true.tum")
+    assert est.shape == true.shape == (13, 3)
+    # the mean position error of metrics.json, recomputed from the two TUM files
+    err = np.hypot(est[:, 0] - true[:, 0], est[:, 1] - true[:, 1])
+    assert abs(err.mean() - m["mean_position_error"]) < 1e-5
+    # the start of the estimate is the true start (the map frame is the start frame)
+    np.testing.assert_allclose(est[0, :2], true[0, :2], atol=1e-5)
+    # the ROS map is the world's size and frame and holds the mapped surroundings
+    occ = load_map(mapped / "map.yaml")
+    assert occ.occupancy.shape == (250, 350)
+    assert occ.resolution == pytest.approx(0.02)
+    assert np.mean(occ.occupancy < 0.3) > 0.05
+
+
+def test_map_bad_input_exits_2(tmp_path, capsys):
+    assert main(["map", "--log", str(tmp_path / "missing.npz"), "--out", str(tmp_path)]) == 2
+    assert main(["map", "--scenario", "loop", "--particles", "0", "--out", str(tmp_path)]) == 2
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip file")
+    assert main(["map", "--log", str(bad), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("jaxslam map: error:") for line in err)
