@@ -256,7 +256,7 @@ class MissionConfig:
     # derived settings ------------------------------------------------------------------------
     def planner_settings(self) -> PlannerSettings:
         return PlannerSettings(robot_radius=self.robot_radius + self.plan_margin,
-                               step_length=self.step_length)
+                               step_length=self.step_length, occupied_clearance=3)
 
     def reward_settings(self) -> RewardSettings:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),

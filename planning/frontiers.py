@@ -86,7 +86,9 @@ def frontier_cells(classes: np.ndarray, settings: PlannerSettings = DEFAULT_SETT
     unknown = (classes == UNKNOWN).astype(np.uint8)
     occupied = (classes == OCCUPIED).astype(np.uint8)
     next_to_unknown = cv2.dilate(unknown, _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    next_to_occupied = cv2.dilate(occupied, _SQUARE, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    k = 2 * int(settings.occupied_clearance) + 1
+    next_to_occupied = cv2.dilate(occupied, np.ones((k, k), np.uint8),
+                                  borderType=cv2.BORDER_CONSTANT, borderValue=0)
     return (classes == FREE) & (next_to_unknown > 0) & near_edge & (next_to_occupied == 0)
 
 

@@ -41,6 +41,11 @@ class PlannerSettings:
         canny_high: upper hysteresis threshold of ``cv2.Canny``.
         min_cluster_size: clusters of frontier cells with at most this many cells are
             dropped (the note: 14); the mission ends when no cluster has more.
+        occupied_clearance: a frontier cell lies more than this many cells (Chebyshev) from
+            every occupied cell (1: "not next to an occupied cell"). The filter's walls are
+            a blurred band two or three cells thick with an unobservable unknown interior;
+            where the band has a gap, free cells touch that interior and look like a
+            frontier that no viewpoint can clear. Missions use 3 for that reason.
         robot_radius: free space is eroded by a disc of this radius (a.u.) before path
             search (the note: "thinned accordingly"); every path cell then keeps all cells
             within this distance free.
@@ -72,6 +77,7 @@ class PlannerSettings:
     canny_low: float = 100.0
     canny_high: float = 200.0
     min_cluster_size: int = 14
+    occupied_clearance: int = 1
     robot_radius: float = 0.15
     reach_margin: float = 0.05
     step_length: float = 0.1
@@ -102,6 +108,8 @@ class PlannerSettings:
             bad("canny_low", "in [0, canny_high]")
         if self.min_cluster_size < 0:
             bad("min_cluster_size", ">= 0")
+        if self.occupied_clearance < 0:
+            bad("occupied_clearance", ">= 0")
         if self.robot_radius < 0:
             bad("robot_radius", ">= 0")
         if self.reach_margin < 0:

@@ -177,3 +177,23 @@ def test_disc_and_erosion_by_hand():
     want[2:5, 2:5] = True  # 2 cells away from the grid edge ...
     want[2, 3] = False  # ... and more than 2 from (0, 3)
     np.testing.assert_array_equal(thin, want)
+
+
+def test_occupied_clearance_drops_frontier_cells_near_walls():
+    # A free room whose top row borders unknown space; a wall stub of occupied cells sits in
+    # the top row at columns 0-1. With clearance 1 the frontier cells start at column 3 (two
+    # away from the stub); with clearance 3 at column 5.
+    rows = ["??????????????????",
+            "##..............",
+            "................",
+            "................"]
+    rows = [r.ljust(18, ".")[:18] for r in rows]
+    rows = rows[::-1]  # row 0 of the list is grid row 0: put the unknown row on top
+    prob = draw(rows)
+    top_free = len(rows) - 2
+    for clearance, first in ((1, 3), (3, 5)):
+        fr = find_frontiers(prob, PlannerSettings(min_cluster_size=0,
+                                                  occupied_clearance=clearance))
+        cols = np.nonzero(fr.frontier[top_free])[0]
+        assert cols.min() == first, (clearance, cols)
+        assert not fr.frontier[:top_free].any()
