@@ -29,7 +29,10 @@ Re-planning triggers, checked after every step, in this order:
 
 When a plan ends with ``path_done`` or ``stalled`` while its target is still a frontier, the
 target is blacklisted (:class:`planning.candidates.Blacklist`): it could not be cleared from
-there, and choosing it again would loop.
+there, and choosing it again would loop. A target that ends with ``frontier_gone`` for the
+second time (an earlier plan's target lay within the blacklist radius: its frontier went
+away and came back) is blacklisted too: frontier cells that flicker around the free
+threshold at the edge of an unobservable patch would otherwise hold the robot forever.
 
 The mission ends when the termination test holds at a decision or at the step cap
 ``max_steps``. ``termination_reason`` is
@@ -433,6 +436,7 @@ class Mission:
         self._figure_slots = _figure_slots(config.decision_figures)
         self.replans: dict[str, int] = {}
         self.n_blacklisted = 0
+        self._gone_targets: list[np.ndarray] = []
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
         self.finished = False
         self.reason = ""
@@ -575,10 +579,17 @@ class Mission:
         return None
 
     def _end_plan(self, trigger: str) -> None:
-        if trigger in ("path_done", "stalled") and self.plan["kind"] == "explore" \
-                and self._target_is_frontier():
-            self.blacklist.add(self.plan["target"], now=self.t)
-            self.n_blacklisted += 1
+        plan = self.plan
+        if plan["kind"] == "explore":
+            target = plan["target"]
+            radius = self.settings.blacklist_radius
+            ban = trigger in ("path_done", "stalled") and self._target_is_frontier()
+            if trigger == "frontier_gone":
+                ban = any(math.hypot(*(target - t)) <= radius for t in self._gone_targets)
+                self._gone_targets.append(np.asarray(target, dtype=np.float64))
+            if ban:
+                self.blacklist.add(target, now=self.t)
+                self.n_blacklisted += 1
         self.plan = None
 
     def run(self) -> MissionResult:
