@@ -107,7 +107,7 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
                                 spec.footprint_bins)
     loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
     visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor,
-                                      slack=spec.update_vis_sigmas * params.sigma_r)
+                                      slack=spec.update_vis_slack)
     new = grid_ops.update_logodds(logodds, visible, ratio, params)
     return new, loglik
 

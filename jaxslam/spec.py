@@ -187,8 +187,10 @@ class FilterSpec:
             angular footprint and a wall is not seen through between two returns or behind
             one missed detection. ``None`` (default): one beam spacing in mean bin widths,
             rounded up (3 for 450 beams and 1024 bins). 0 is MODEL.md's literal per-bin depth.
-        update_vis_sigmas: in the map update (eq. 2), a cell is visible up to this many
-            ``sigma_r`` (plus half a cell) behind the first opaque cell of its bearing bin.
+        update_vis_slack: in the map update (eq. 2), a cell is visible up to this far (a.u.,
+            plus half a cell) behind the first opaque cell of its bearing bin; default 0.02,
+            two ``sigma_r`` at the note's values. A fixed length (not a multiple of the traced
+            ``sigma_r``), so that gradients in ``sigma_r`` meet no visibility jumps.
             The range noise blurs a wall over the cell in front of it (``S_n >> 1`` there too,
             so it turns occupied and opaque after one scan); with a strict test (0) the true
             wall cell behind that blur is hidden from then on and stays unknown. With 2 sigma
@@ -220,7 +222,7 @@ class FilterSpec:
     opaque_from_scan: str = "endpoint"
     likelihood_vis_sigmas: float | None = None
     beam_footprint_bins: int | None = None
-    update_vis_sigmas: float = 2.0
+    update_vis_slack: float = 0.02
     refine_steps: int = 0
 
     def __post_init__(self):

@@ -40,7 +40,7 @@ Likelihood inside gamma (``likelihood=``):
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
 within ``R_max``, and no depth buffer is cast at all. With an occlusion test, and for the
-``joint`` form's visible cells (with the update's slack ``update_vis_sigmas``), a polar depth
+``joint`` form's visible cells (with the update's slack ``update_vis_slack``), a polar depth
 buffer of each particle's *prior* map at its predicted pose (opaque: log-odds above
 ``params.opaque_logodds``, widened by the beam footprint) is cast once per (step, particle)
 and shared by all draws, with its own, coarser resolution (:class:`RewardSettings`
@@ -450,8 +450,8 @@ def _predict_path(poses0, controls, mask, normals, motion_noise):
 
 
 def _update_slack(vspec: FilterSpec, params: Params):
-    """The map update's visibility slack behind the depth (``update_vis_sigmas * sigma_r``)."""
-    return getattr(vspec, "update_vis_sigmas", 0.0) * params.sigma_r
+    """The map update's visibility slack behind the depth (``FilterSpec.update_vis_slack``)."""
+    return vspec.update_vis_slack
 
 
 def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, eps):

@@ -195,12 +195,12 @@ def move(pose, control, normals, a):
 
 
 def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, ox, oy, p,
-                  n_bins, opaque_logodds=0.0, footprint=3, update_sigmas=2.0):
+                  n_bins, opaque_logodds=0.0, footprint=3, update_slack=0.02):
     """Move, S_n, visibility, eq. 4, eq. 2 with the filter's default options.
 
     Opaque: prior log-odds above the threshold or holding a return's end point; the depth
     buffer min-widened over ``footprint`` bins; eq. 4 without the occlusion test; the update
-    in cells up to ``update_sigmas * sigma_r`` behind the depth.
+    in cells up to ``update_slack`` behind the depth.
     """
     new_pose = move(pose, control, normals, p["motion_noise"])
     S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p)
@@ -210,5 +210,5 @@ def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, 
                                n_bins), footprint)
     ll = log_likelihood(new_pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p)
     vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"],
-                     slack=update_sigmas * p["sigma_r"])
+                     slack=update_slack)
     return new_pose, map_update(logodds, vis, S, p), ll

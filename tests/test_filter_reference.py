@@ -177,9 +177,10 @@ def test_particle_step_matches_reference(seed):
     p_ref, m_ref, ll_ref = npref.particle_step(pose, logodds, normals, control, *z,
                                                GRID.resolution, GRID.origin_x, GRID.origin_y,
                                                ref_params(params), SENSOR.n_vis_bins)
-    p, m, ll = F.particle_step(jnp.asarray(pose, jnp.float32), jnp.asarray(logodds, jnp.float32),
-                               jnp.asarray(normals, jnp.float32), jnp.asarray(control, jnp.float32),
-                               as_scan(*z), params, SPEC)
+    p, m, ll = jax.jit(F.particle_step, static_argnums=(6,))(
+        jnp.asarray(pose, jnp.float32), jnp.asarray(logodds, jnp.float32),
+        jnp.asarray(normals, jnp.float32), jnp.asarray(control, jnp.float32), as_scan(*z),
+        params, SPEC)
     np.testing.assert_allclose(np.asarray(p), p_ref, atol=2e-6)
     assert abs(float(ll) - ll_ref) <= 1e-4 * abs(ll_ref) + 1e-3
     m = np.asarray(m)
@@ -198,11 +199,11 @@ def test_vmapped_step_equals_single_particle_steps():
     control = jnp.array([0.03, 0.05])
     scan = as_scan(*box_scan(rng, np.zeros(3)))
     key = jax.random.PRNGKey(3)
-    new, info = F.step(key, state, control, scan, params, SPEC)
+    new, info = jax.jit(F.step, static_argnums=(5,))(key, state, control, scan, params, SPEC)
     normals = jax.random.normal(jax.random.split(key)[0], (4, 2), jnp.float32)
+    one = jax.jit(F.particle_step, static_argnums=(6,))
     for i in range(4):
-        p, m, ll = F.particle_step(state.poses[i], state.logodds[i], normals[i], control, scan,
-                                   params, SPEC)
+        p, m, ll = one(state.poses[i], state.logodds[i], normals[i], control, scan, params, SPEC)
         np.testing.assert_allclose(np.asarray(new.poses[i]), np.asarray(p), atol=1e-6)
         np.testing.assert_allclose(np.asarray(new.logodds[i]), np.asarray(m), atol=1e-5)
         np.testing.assert_allclose(float(info.log_likelihoods[i]), float(ll), rtol=1e-5)
@@ -270,7 +271,7 @@ def test_static_robot_map_converges_at_the_eq2_rate():
 def _static_map(mode, n_scans=5):
     if mode == "ratio":  # MODEL.md to the letter
         spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan="ratio",
-                          beam_footprint_bins=0, update_vis_sigmas=0.0)
+                          beam_footprint_bins=0, update_vis_slack=0.0)
     else:
         spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan=mode)
     params = default_params(motion_noise=(0.0, 0.0, 0.0, 0.0))

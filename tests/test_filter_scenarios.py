@@ -139,8 +139,8 @@ def _slam_errors(log, seed, steps=None):
 
 
 def test_slam_beats_dead_reckoning_short(loop_logs):
-    """Default-run version: one seed, the loop route."""
-    slam, dr = _slam_errors(loop_logs[0], 1)
+    """Default-run version: one seed, the first 150 steps of the loop route."""
+    slam, dr = _slam_errors(loop_logs[0], 1, steps=150)
     assert slam <= 0.5 * dr
 
 

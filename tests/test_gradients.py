@@ -129,8 +129,9 @@ def test_gradient_with_resampling_matches_averaged_finite_differences(resampling
 
     Per key, the same key on both sides of the difference (common random numbers); step 2 %
     of the value (large enough to average over the resampling jumps). Passes if the paired
-    mean difference is within 4 standard errors; for P_d and sigma_b, whose gradients are
-    far from 0, the signs must also agree.
+    mean difference is within 4 standard errors; for sigma_b, whose gradient is far from 0
+    in this case, the signs must also agree (P_d's mean gradient, -19 +- 8 here since the
+    map update sees the blurred wall band, is too close to 0 for a sign test).
     """
     p, keys, f, grads = resampling_case
     v = float(getattr(p, name))
@@ -142,7 +143,7 @@ def test_gradient_with_resampling_matches_averaged_finite_differences(resampling
     diff = g - fd
     se = np.std(diff, ddof=1) / np.sqrt(len(diff))
     assert abs(diff.mean()) <= 4 * se, (name, g.mean(), fd.mean(), se)
-    if name in ("p_d", "sigma_b"):
+    if name == "sigma_b":
         assert np.sign(g.mean()) == np.sign(fd.mean())
         assert abs(g.mean()) > 4 * np.std(g, ddof=1) / np.sqrt(len(g))
 
