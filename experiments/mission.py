@@ -29,10 +29,11 @@ Re-planning triggers, checked after every step, in this order:
 
 When a plan ends with ``path_done`` or ``stalled`` while its target is still a frontier, the
 target is blacklisted (:class:`planning.candidates.Blacklist`): it could not be cleared from
-there, and choosing it again would loop. A target that ends with ``frontier_gone`` for the
-second time (an earlier plan's target lay within the blacklist radius: its frontier went
-away and came back) is blacklisted too: frontier cells that flicker around the free
-threshold at the edge of an unobservable patch would otherwise hold the robot forever.
+there, and choosing it again would loop. A target that ends with ``frontier_gone`` again
+after the robot went elsewhere in between (an earlier plan's target within the blacklist
+radius also ended so, and the previous plan's target did not) is blacklisted too: frontier
+cells that flicker around the free threshold at the edge of an unobservable patch would
+otherwise draw the robot back forever.
 
 The mission ends when the termination test holds at a decision or at the step cap
 ``max_steps``. ``termination_reason`` is
@@ -181,7 +182,7 @@ class MissionConfig:
     estimator: str = "mean"
     draws: int = 10
     eval_steps: int = 10
-    max_steps: int = 600
+    max_steps: int = 400
     replan_every: int = 100
     robot_radius: float = ROBOT_RADIUS_DEFAULT
     plan_margin: float = 0.05
@@ -436,7 +437,7 @@ class Mission:
         self._figure_slots = _figure_slots(config.decision_figures)
         self.replans: dict[str, int] = {}
         self.n_blacklisted = 0
-        self._gone_targets: list[np.ndarray] = []
+        self._gone_targets: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
         self.finished = False
         self.reason = ""
@@ -584,9 +585,14 @@ class Mission:
             target = plan["target"]
             radius = self.settings.blacklist_radius
             ban = trigger in ("path_done", "stalled") and self._target_is_frontier()
-            if trigger == "frontier_gone":
-                ban = any(math.hypot(*(target - t)) <= radius for t in self._gone_targets)
-                self._gone_targets.append(np.asarray(target, dtype=np.float64))
+            hist = self._gone_targets
+            if trigger == "frontier_gone" and hist:
+                near = [math.hypot(*(target - t)) <= radius for t, _ in hist]
+                # the robot went elsewhere in between, then came back to a frontier that
+                # had gone away: not a frontier receding as the robot advances
+                ban = (not near[-1]) and any(n and tr == "frontier_gone"
+                                             for n, (_, tr) in zip(near[:-1], hist[:-1]))
+            hist.append((np.asarray(target, dtype=np.float64), trigger))
             if ban:
                 self.blacklist.add(target, now=self.t)
                 self.n_blacklisted += 1
