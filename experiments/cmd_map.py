@@ -66,10 +66,8 @@ def _params(args, log):
     if args.params is None:
         overrides = {"motion_noise": (0.0, 0.0, 0.0, 0.0)} if args.known_poses else {}
         return log.sensor.params(**overrides)
-    try:
-        from experiments.params_io import load_params_json
-    except ModuleNotFoundError:
-        from jaxslam.params_io import load_params_json
+    from experiments.params_io import load_params_json
+
     params = load_params_json(args.params)
     if args.known_poses:
         params = params._replace(motion_noise=params.motion_noise * 0.0)

@@ -21,6 +21,8 @@ from jaxslam.spec import FilterSpec, Params, Scan
 
 __all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score", "simulate_log"]
 
+_RUN = jax.jit(F.run, static_argnums=(5,))  # one compiled replay per spec and chunk shape
+
 
 @dataclasses.dataclass
 class MappingResult:
@@ -114,7 +116,7 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
     controls = np.concatenate([np.zeros((1, 2), np.float32), controls])  # scan 0: no move
     scans = log.scans
     scans = Scan(*[jnp.asarray(np.asarray(a)[: n + 1]) for a in scans])
-    run = jax.jit(F.run, static_argnums=(5,))
+    run = _RUN
     state = F.init_state(spec)
     keys = jax.random.split(key, n + 1)
     infos, ests = [], []

@@ -437,7 +437,7 @@ class Mission:
         self._figure_slots = _figure_slots(config.decision_figures)
         self.replans: dict[str, int] = {}
         self.n_blacklisted = 0
-        self._gone_targets: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
+        self._explore_ends: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
         self.finished = False
         self.reason = ""
@@ -585,7 +585,7 @@ class Mission:
             target = plan["target"]
             radius = self.settings.blacklist_radius
             ban = trigger in ("path_done", "stalled") and self._target_is_frontier()
-            hist = self._gone_targets
+            hist = self._explore_ends
             if trigger == "frontier_gone" and hist:
                 near = [math.hypot(*(target - t)) <= radius for t, _ in hist]
                 # the robot went elsewhere in between, then came back to a frontier that

@@ -162,8 +162,7 @@ def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
     """
     new_pose = motion.sample_from_normals(pose, control, params.motion_noise, normals)
     flat, value, nearest = measurement.ratio_stencil(new_pose, scan, params, spec)
-    ratio = jnp.zeros((spec.grid.n_cells,), value.dtype).at[flat.reshape(-1)].add(
-        value.reshape(-1)).reshape(spec.grid.shape)
+    ratio = measurement.scatter_ratio(flat, value, spec.grid)
     new_map, loglik = _weigh_and_update(new_pose, logodds, ratio, nearest, scan, params, spec)
     return new_pose, new_map, loglik
 

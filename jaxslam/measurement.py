@@ -27,6 +27,7 @@ __all__ = [
     "log_g",
     "ratio_stencil",
     "ratio_sum",
+    "scatter_ratio",
     "log_likelihood",
     "log_likelihood_terms",
 ]
@@ -106,12 +107,17 @@ def ratio_stencil(pose, scan: Scan, params: Params, spec: FilterSpec):
     return flat, value, nearest
 
 
-def ratio_sum(pose, scan: Scan, params: Params, spec: FilterSpec):
-    """``S_n`` of eq. 3 for every cell, ``(H, W)`` float32 (scatter-add of the stencils)."""
-    flat, value, _ = ratio_stencil(pose, scan, params, spec)
-    out = jnp.zeros((spec.grid.n_cells,), jnp.float32)
+def scatter_ratio(flat, value, grid: GridSpec):
+    """Sum the stencil values of :func:`ratio_stencil` into ``S_n``, ``(H, W)``."""
+    out = jnp.zeros((grid.n_cells,), value.dtype)
     out = out.at[flat.reshape(-1)].add(value.reshape(-1), mode="promise_in_bounds")
-    return out.reshape(spec.grid.shape)
+    return out.reshape(grid.shape)
+
+
+def ratio_sum(pose, scan: Scan, params: Params, spec: FilterSpec):
+    """``S_n`` of eq. 3 for every cell, ``(H, W)`` (scatter-add of the stencils)."""
+    flat, value, _ = ratio_stencil(pose, scan, params, spec)
+    return scatter_ratio(flat, value, spec.grid)
 
 
 def _corners(xy, grid: GridSpec, how: str):

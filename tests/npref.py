@@ -72,11 +72,9 @@ def widen(depth, half_width):
 def endpoint_cells(pose, ranges, bearings, mask, shape, res, ox, oy):
     """Cells holding the end point of a return."""
     out = np.zeros(shape, bool)
-    x, y, phi = pose
     for rho, b, m in zip(ranges, bearings, mask):
         if m:
-            j = int(math.floor((x + rho * math.cos(phi + b) - ox) / res))
-            i = int(math.floor((y + rho * math.sin(phi + b) - oy) / res))
+            i, j = end_cell(pose, rho, b, res, ox, oy)
             if 0 <= i < shape[0] and 0 <= j < shape[1]:
                 out[i, j] = True
     return out
@@ -103,6 +101,18 @@ def log_gauss2(rho, b, rho_n, b_n, sr, sb):
     return -0.5 * (er * er + eb * eb) - math.log(2 * math.pi * sr * sb)
 
 
+def end_cell(pose, rho, b, res, ox, oy):
+    """(row, col) of the cell holding the end point of a return."""
+    x, y, phi = pose
+    return (int(math.floor((y + rho * math.sin(phi + b) - oy) / res)),
+            int(math.floor((x + rho * math.cos(phi + b) - ox) / res)))
+
+
+def clutter_density(rho, p):
+    """lambda c(z) with c uniform over the disc: rho / (pi R_max^2)."""
+    return p["clutter_rate"] * max(rho, 1e-6) / (math.pi * p["r_max"] ** 2)
+
+
 def ratio_sum(pose, ranges, bearings, mask, shape, res, ox, oy, p, gate=2):
     """S_n = sum_z g_n(z) / (lambda c(z)) over the (2 gate + 1)^2 cells around each return."""
     h, w = shape
@@ -111,11 +121,8 @@ def ratio_sum(pose, ranges, bearings, mask, shape, res, ox, oy, p, gate=2):
     for rho, b, m in zip(ranges, bearings, mask):
         if not m:
             continue
-        ex = x + rho * math.cos(phi + b)
-        ey = y + rho * math.sin(phi + b)
-        j0 = int(math.floor((ex - ox) / res))
-        i0 = int(math.floor((ey - oy) / res))
-        lam_c = p["clutter_rate"] * max(rho, 1e-6) / (math.pi * p["r_max"] ** 2)
+        i0, j0 = end_cell(pose, rho, b, res, ox, oy)
+        lam_c = clutter_density(rho, p)
         for i in range(i0 - gate, i0 + gate + 1):
             for j in range(j0 - gate, j0 + gate + 1):
                 if not (0 <= i < h and 0 <= j < w):
@@ -150,11 +157,8 @@ def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p,
     for rho, b, m in zip(ranges, bearings, mask):
         if not m:
             continue
-        ex = x + rho * math.cos(phi + b)
-        ey = y + rho * math.sin(phi + b)
-        j = int(math.floor((ex - ox) / res))
-        i = int(math.floor((ey - oy) / res))
-        lam_c = p["clutter_rate"] * max(rho, 1e-6) / (math.pi * p["r_max"] ** 2)
+        i, j = end_cell(pose, rho, b, res, ox, oy)
+        lam_c = clutter_density(rho, p)
         if not (0 <= i < h and 0 <= j < w):
             total += math.log(lam_c)
             continue
