@@ -2,8 +2,12 @@
 
 Measures, as the median of repeats after one warm-up call:
 
-* ``search``: :func:`planning.paths.shortest_paths` (edge weights + SciPy Dijkstra) from one
-  start to all cells, which serves every destination of a decision;
+* ``full``: :func:`planning.paths.shortest_paths` (edge weights + SciPy Dijkstra) from one
+  start to every reachable cell;
+* ``goals``: the goal-bounded search the planner runs, from the same start to the destinations
+  of the decision on that map (connected components, then Dijkstra up to the farthest
+  destination's cost), with a check that its costs equal the full search's at every
+  destination;
 * ``decision``: :func:`planning.candidates.plan_candidates` (classes, frontiers, thinning,
   search, destinations, string pulling, controls, padding);
 * beside them, once, a plain ``heapq`` Dijkstra in Python/NumPy over the same grid (the
@@ -115,6 +119,11 @@ def main(argv=None):
                 classify(prob, settings), start, settings.robot_radius, spec.resolution
             )
         search = median_ms(lambda t=trav: shortest_paths(t, start), args.repeats)
+        cand = plan_candidates(prob, spec, pose, None, settings)
+        col, row = spec.world_to_cell(*cand.destinations.T)
+        dests = np.rint(np.stack([row, col], axis=1)).astype(np.int64)
+        bounded = median_ms(lambda t=trav, g=dests: shortest_paths(t, start, goals=g),
+                            args.repeats)
         decision = median_ms(
             lambda p=prob: plan_candidates(p, spec, pose, None, settings), max(3, args.repeats // 3)
         )
@@ -123,21 +132,29 @@ def main(argv=None):
         ref_ms = 1e3 * (time.perf_counter() - t)
         got = shortest_paths(trav, start).cost
         agree = bool(np.allclose(got, ref, rtol=1e-12, atol=1e-9))
+        part = shortest_paths(trav, start, goals=dests).cost[dests[:, 0], dests[:, 1]]
+        agree &= bool(np.allclose(part, ref[dests[:, 0], dests[:, 1]], rtol=1e-12, atol=1e-9))
+        searched = int(np.isfinite(shortest_paths(trav, start, goals=dests).cost).sum())
         reached = int(np.isfinite(got).sum())
         results[name] = {
             "search_ms": search,
+            "goal_search_ms": bounded,
+            "destinations": int(len(dests)),
+            "goal_search_cells": searched,
             "decision_ms": decision,
             "heapq_ms": ref_ms,
             "reached_cells": reached,
             "costs_agree": agree,
         }
-        rows.append((name, reached, search, decision, ref_ms, agree))
+        rows.append((name, reached, search, len(dests), searched, bounded, decision, ref_ms,
+                     agree))
     print(
-        f"{'map':6s} {'reached':>8s} {'search ms':>10s} {'decision ms':>12s} "
-        f"{'heapq ms':>9s} {'agree':>6s}"
+        f"{'map':6s} {'reached':>8s} {'full ms':>8s} {'dests':>6s} {'searched':>9s} "
+        f"{'goals ms':>9s} {'decision ms':>12s} {'heapq ms':>9s} {'agree':>6s}"
     )
-    for name, reached, search, decision, ref_ms, agree in rows:
-        print(f"{name:6s} {reached:8d} {search:10.1f} {decision:12.1f} {ref_ms:9.0f} {agree!s:>6s}")
+    for name, reached, search, nd, searched, bounded, decision, ref_ms, agree in rows:
+        print(f"{name:6s} {reached:8d} {search:8.1f} {nd:6d} {searched:9d} {bounded:9.1f} "
+              f"{decision:12.1f} {ref_ms:9.0f} {agree!s:>6s}")
     if args.json:
         print(json.dumps({"grid": [500, 500], "repeats": args.repeats, **results}))
 

@@ -41,6 +41,7 @@ from planning.paths import (
     cells_to_points,
     controls_toward,
     extract_path,
+    reachable_from,
     shortest_paths,
     simplify_path,
     traversable_space,
@@ -144,7 +145,8 @@ class Candidates:
         skipped: clusters and places left out, with reasons.
         frontiers: the :class:`planning.frontiers.FrontierResult` of this map.
         termination: the termination test, counting only plannable clusters.
-        field: the shortest-path field from the robot (for plots and diagnostics).
+        field: the goal-bounded shortest-path field from the robot (exact up to the farthest
+            destination's cost; for plots and diagnostics).
         traversable: ``(H, W)`` bool, the space the paths were searched on.
     """
 
@@ -278,8 +280,7 @@ def plan_candidates(
     res = spec.resolution
     fr = find_frontiers(p, settings)
     trav, _ = traversable_space(fr.classes, start, settings.robot_radius, res)
-    field = shortest_paths(trav, start)
-    reachable = np.isfinite(field.cost)
+    reachable = reachable_from(trav, start)
     near_dist, near_idx = _nearest_reachable(reachable)
     tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
 
@@ -313,8 +314,7 @@ def plan_candidates(
             if tuple(dest) == start:
                 skipped.append(Skipped("explore", int(lab), size, to_point(centre), "no_motion"))
                 continue
-            explore.append((float(field.cost[dest[0], dest[1]]), int(lab), size, target, dest))
-    explore.sort(key=lambda e: e[0])
+            explore.append([0.0, int(lab), size, target, dest])
     # --- place re-visiting
     revisit = []  # (cost, 0, 0, target_point, dest_cell)
     if trajectory is not None:
@@ -332,7 +332,13 @@ def plan_candidates(
             if tuple(dest) == start:
                 skipped.append(Skipped("revisit", 0, 0, point, "no_motion"))
                 continue
-            revisit.append((float(field.cost[dest[0], dest[1]]), 0, 0, point, dest))
+            revisit.append([0.0, 0, 0, point, dest])
+    # One goal-bounded search serves every destination (exact costs, planning.paths).
+    dests = np.array([e[4] for e in explore + revisit], dtype=np.int64).reshape(-1, 2)
+    field = shortest_paths(trav, start, goals=dests)
+    for e in explore + revisit:
+        e[0] = float(field.cost[e[4][0], e[4][1]])
+    explore.sort(key=lambda e: e[0])
     n_explore = min(len(explore), settings.k_max - min(len(revisit), settings.n_revisit))
     for e in explore[n_explore:]:
         skipped.append(Skipped("explore", e[1], e[2], to_point(fr.centres[e[1] - 1]), "over_k_max"))

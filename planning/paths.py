@@ -4,12 +4,25 @@ Search. All destinations of a decision are served by **one** single-source Dijks
 from the robot's cell on the 8-connected grid graph of the traversable cells, with exact
 Euclidean step costs (1 cell for a side step, sqrt(2) for a diagonal one), using
 ``scipy.sparse.csgraph.dijkstra`` (SciPy is already a dependency; its Dijkstra is compiled
-code). A* with an admissible heuristic returns optimal paths, so the costs it gives for each
+code; scikit-image's ``MCP_Geometric``, the other well-kept grid search, took 70 ms against
+SciPy's 50 ms on the open 500 x 500 grid here, so SciPy stays). A* with an admissible heuristic returns optimal paths, so the costs it gives for each
 destination are exactly the single-source Dijkstra distances: one search replaces one A* per
 destination. The graph topology of an ``H x W`` grid (CSR ``indptr`` / ``indices`` of every
 in-bounds 8-neighbour) is built once per grid shape and cached; a decision only writes the edge
 weights, ``inf`` for an edge into a non-traversable cell (never relaxed, so such cells are
 never reached).
+
+Goal-bounded search. A decision needs the costs of a handful of destinations, not of every
+cell. With ``goals`` given, :func:`shortest_paths` first drops the goals outside the start's
+8-connected component of the traversable cells (OpenCV connected components: exactly the cells
+a search would reach, since both use the same 8-neighbourhood with corner cutting), then runs
+the same Dijkstra with SciPy's ``limit`` set to a bound ``L`` on the path cost, starting from
+the largest octile distance to a goal (a lower bound of every path cost, so never too high).
+Dijkstra settles cells in order of cost, so every cell of cost ``<= L`` gets its exact cost
+and predecessor, and cells beyond are left at ``inf``; if a reachable goal is still at ``inf``
+the bound doubles and the search reruns. The result is exact for every goal, and the search
+stops at the farthest goal's cost instead of sweeping the whole free space (see
+``benchmarks/paths.py``).
 
 Controls. A path (cells) is first simplified by string pulling: from each waypoint the path
 jumps to the farthest later path cell in straight line of sight over traversable cells (the
@@ -48,6 +61,8 @@ __all__ = [
     "extract_path",
     "grid_topology",
     "line_of_sight",
+    "octile_distance",
+    "reachable_from",
     "shortest_paths",
     "simplify_path",
     "traversable_space",
@@ -99,20 +114,46 @@ def grid_topology(height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.n
     return indptr, indices, lens
 
 
-def shortest_paths(traversable: np.ndarray, start: tuple[int, int]) -> PathField:
-    """Costs and predecessors of the shortest 8-connected paths from one cell to all cells.
+def reachable_from(traversable: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """Cells joined to ``start`` by an 8-connected walk over traversable cells, ``(H, W)`` bool.
 
-    The start cell is always treated as traversable.
+    The same cells a search from ``start`` reaches (the start itself counts as traversable).
+    """
+    trav = np.asarray(traversable, dtype=bool).copy()
+    r, c = int(start[0]), int(start[1])
+    trav[r, c] = True
+    _, labels = cv2.connectedComponents(trav.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+    return labels == labels[r, c]
+
+
+def octile_distance(a, b) -> np.ndarray:
+    """8-connected grid distance without obstacles, ``max + (sqrt 2 - 1) min`` of the offsets.
+
+    A lower bound of the shortest-path cost between two cells on any mask. ``a``, ``b``:
+    ``(..., 2)`` cells; returns ``(...)`` float64.
+    """
+    d = np.abs(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
+    return d.max(axis=-1) + (math.sqrt(2.0) - 1.0) * d.min(axis=-1)
+
+
+def shortest_paths(traversable: np.ndarray, start: tuple[int, int], goals=None) -> PathField:
+    """Costs and predecessors of the shortest 8-connected paths from one cell.
+
+    The start cell is always treated as traversable. Without ``goals`` the search covers every
+    reachable cell. With ``goals`` it is goal-bounded (module docstring): the costs and
+    predecessors are exact for every goal and for every cell no farther than the farthest
+    reachable goal; farther cells may be left at ``inf``. An unreachable goal is ``inf``.
 
     Args:
         traversable: ``(H, W)`` bool, the cells a path may use.
         start: ``(row, col)`` of the start.
+        goals: optional ``(n, 2)`` cells whose costs are needed.
 
     Returns:
         :class:`PathField` with costs in cells (multiply by the resolution for a.u.).
 
     Raises:
-        ValueError: if the mask is not 2-D or the start lies outside it.
+        ValueError: if the mask is not 2-D, or the start or a goal lies outside it.
     """
     trav = np.asarray(traversable, dtype=bool)
     if trav.ndim != 2:
@@ -121,13 +162,26 @@ def shortest_paths(traversable: np.ndarray, start: tuple[int, int]) -> PathField
     r, c = int(start[0]), int(start[1])
     if not (0 <= r < h and 0 <= c < w):
         raise ValueError(f"start cell {(r, c)} outside the {h} x {w} grid")
+    limit = np.inf
+    if goals is not None:
+        goals = np.asarray(goals, dtype=np.int64).reshape(-1, 2)
+        if goals.size and (goals.min() < 0 or goals[:, 0].max() >= h or goals[:, 1].max() >= w):
+            raise ValueError(f"a goal cell lies outside the {h} x {w} grid")
+        goals = goals[reachable_from(trav, (r, c))[goals[:, 0], goals[:, 1]]]
+        limit = float(octile_distance(goals, (r, c)).max()) if goals.size else 0.0
     trav = trav.copy()
     trav[r, c] = True
     indptr, indices, lens = grid_topology(h, w)
     data = np.where(trav.reshape(-1)[indices], lens, np.inf)
     graph = sp.csr_matrix((data, indices, indptr), shape=(h * w, h * w))
     graph.has_sorted_indices = True
-    cost, pred = dijkstra(graph, directed=True, indices=r * w + c, return_predecessors=True)
+    while True:
+        # The 1e-6 keeps a goal whose cost equals the bound inside it despite rounding.
+        cost, pred = dijkstra(graph, directed=True, indices=r * w + c, return_predecessors=True,
+                              limit=limit + 1e-6)
+        if goals is None or np.isfinite(cost[goals[:, 0] * w + goals[:, 1]]).all():
+            break
+        limit = 2.0 * limit + 1.0
     pred = pred.astype(np.int64)
     pred[pred < 0] = -1
     return PathField(cost.reshape(h, w), pred.reshape(h, w), (r, c))

@@ -13,6 +13,8 @@ from planning.paths import (
     controls_toward,
     extract_path,
     line_of_sight,
+    octile_distance,
+    reachable_from,
     shortest_paths,
     simplify_path,
     traversable_space,
@@ -140,6 +142,68 @@ def test_robot_off_the_thinned_space_is_connected():
     on_thin = trav[p[:, 0], p[:, 1]] & ~escape[p[:, 0], p[:, 1]]
     first = int(np.argmax(on_thin))
     assert on_thin[first:].all()
+
+
+def test_goal_bounded_search_is_exact_at_every_goal():
+    """Goal-bounded costs and paths equal the plain Dijkstra's, including around detours."""
+    rng = np.random.default_rng(11)
+    bounded_fewer = 0
+    for trial in range(12):
+        h, w = (int(v) for v in rng.integers(8, 45, size=2))
+        trav = rng.uniform(size=(h, w)) > rng.uniform(0.1, 0.4)
+        if trial % 3 == 0:  # a wall with one gap forces detours far beyond the octile bound
+            trav[:, w // 2] = False
+            trav[int(rng.integers(h)), w // 2] = True
+        start = (int(rng.integers(h)), int(rng.integers(w)))
+        ref = heapq_dijkstra(
+            np.where(np.arange(h * w).reshape(h, w) == start[0] * w + start[1], True, trav), start
+        )
+        goals = np.stack([rng.integers(h, size=5), rng.integers(w, size=5)], axis=1)
+        f = shortest_paths(trav, start, goals=goals)
+        np.testing.assert_allclose(f.cost[goals[:, 0], goals[:, 1]],
+                                   ref[goals[:, 0], goals[:, 1]], rtol=1e-12, atol=1e-12)
+        for g in goals:
+            p = extract_path(f, tuple(g))
+            if not np.isfinite(ref[tuple(g)]):
+                assert p is None
+                continue
+            assert np.hypot(*np.diff(p, axis=0).T).sum() == pytest.approx(ref[tuple(g)], abs=1e-9)
+        # every cell it did settle carries the exact cost
+        done = np.isfinite(f.cost)
+        np.testing.assert_allclose(f.cost[done], ref[done], rtol=1e-12, atol=1e-12)
+        bounded_fewer += int(done.sum() < np.isfinite(ref).sum())
+    assert bounded_fewer > 0  # the bound does cut the search short
+
+
+def test_reachable_and_octile_bound():
+    trav = parse(
+        [
+            "..#..",
+            "..#..",
+            "###..",
+            "....#",
+        ]
+    )
+    got = reachable_from(trav, (0, 0))
+    assert got.sum() == 4 and got[:2, :2].all()
+    assert reachable_from(trav, (3, 0))[0, 3]  # along the bottom row and up the right side
+    # diagonal steps between two blocked side cells count, as in the search's graph
+    diag = np.array([[True, False], [False, True]])
+    assert reachable_from(diag, (0, 0))[1, 1]
+    assert shortest_paths(diag, (0, 0)).cost[1, 1] == pytest.approx(SQ2)
+    assert octile_distance((0, 0), (3, 5)) == pytest.approx(5 + 3 * (SQ2 - 1))
+    rng = np.random.default_rng(2)
+    trav = rng.uniform(size=(30, 30)) > 0.3
+    ref = heapq_dijkstra(np.where(np.arange(900).reshape(30, 30) == 0, True, trav), (0, 0))
+    ok = np.isfinite(ref)
+    np.testing.assert_array_equal(reachable_from(trav, (0, 0)), ok)
+    cells = np.argwhere(ok)
+    assert np.all(octile_distance(cells, (0, 0)) <= ref[ok] + 1e-12)
+
+
+def test_goal_outside_grid_is_named():
+    with pytest.raises(ValueError, match="goal cell lies outside"):
+        shortest_paths(np.ones((3, 3), bool), (0, 0), goals=[(0, 3)])
 
 
 def test_start_outside_grid_is_named():
