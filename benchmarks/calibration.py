@@ -3,11 +3,17 @@
 One iteration of ``jaxslam calibrate`` is one ``jax.value_and_grad`` of the filter replay
 (:func:`jaxslam.calibration.make_loss`). Beside it: the forward replay alone (jitted) and a
 NumPy float64 reference of the forward quantity it differentiates at its simplest, the
-eq. 4 log-likelihood of one scan for every particle at fixed poses and maps (a Python loop
-over particles, as a plain implementation would write it). Median of repeats after compile;
+log-likelihood of every scan for every particle at fixed poses and maps (a Python loop over
+particles, as a plain implementation would write it). Median of repeats after compile;
 ``--json`` prints one JSON object on the last line.
 
-    python benchmarks/calibration.py [--steps 10] [--particles 8] [--beams 180] [--json]
+``--likelihood rfs`` (default, what ``jaxslam calibrate`` runs): the particles localise in the
+known world map with the normalised RFS likelihood, the NumPy reference evaluating the same
+Poisson formula on the simulator's own beam traversal. ``--likelihood bilinear``: the SLAM
+filter with eq. 4, the NumPy reference eq. 4 with the nearest cell.
+
+    python benchmarks/calibration.py [--likelihood rfs] [--steps 10] [--particles 8]
+        [--beams 180] [--json]
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.cmd_simulate import simulate
-from experiments.world import SensorConfig, World, filter_grid_spec
+from experiments.world import SensorConfig, World, filter_grid_spec, known_map_logodds
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Scan
 
@@ -67,8 +73,23 @@ def _numpy_eq4(poses, prob, ranges, bearings, mask, grid, p_d, lam, sr, sb, r_ma
     return np.array(out)
 
 
+def _numpy_rfs(world, poses_w, ranges, bearings, mask, sensor, p_d, lam, sr, sb):
+    """float64 NumPy RFS log-likelihood on the simulator's beam hits, loop over particles."""
+    out = []
+    for pose in poses_w:
+        valid, _, _, rho_b, brg_b, _ = world.visible_cells(pose, sensor)
+        rho_b, brg_b = rho_b[valid], brg_b[valid]
+        r, b = ranges[mask][:, None], bearings[mask][:, None]
+        eb = (b - brg_b[None] + np.pi) % (2 * np.pi) - np.pi
+        g = np.exp(-0.5 * (((r - rho_b[None]) / sr) ** 2 + (eb / sb) ** 2)) / (2 * np.pi * sr * sb)
+        c = lam * np.maximum(ranges[mask], 1e-6) / (math.pi * sensor.r_max ** 2)
+        out.append(-lam - p_d * valid.sum() + np.sum(np.log(c + p_d * g.sum(axis=1))))
+    return np.array(out)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--likelihood", choices=["rfs", "bilinear"], default="rfs")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--particles", type=int, default=8)
     ap.add_argument("--beams", type=int, default=180)
@@ -82,16 +103,19 @@ def main():
     res = simulate(world, start, np.array([[1.8, 0.5], [1.8, 1.5], [0.6, 1.5]]),
                    np.random.default_rng(1), sensor=sensor, max_steps=a.steps, max_step=0.2)
     grid = filter_grid_spec(world, start)
+    rfs = a.likelihood == "rfs"
     spec = FilterSpec(grid=grid, sensor=sensor.sensor_spec(), n_particles=a.particles,
-                      likelihood="bilinear")
+                      likelihood=a.likelihood, update_map=not rfs)
+    known = known_map_logodds(world, start, grid) if rfs else None
     controls = jnp.asarray(np.concatenate([np.zeros((1, 2)), res.controls]), jnp.float32)
     scans = Scan(*[jnp.asarray(x) for x in res.scans])
     params = sensor.params()
     names = ["p_d", "clutter_rate", "sigma_r", "sigma_b", "motion_noise"]
     theta = calibration.to_unconstrained(params, names)
     key = jax.random.PRNGKey(0)
-    vg = calibration.make_loss(controls, scans, spec, params)
-    fwd = jax.jit(lambda p: calibration.log_marginal_likelihood(key, p, controls, scans, spec))
+    vg = calibration.make_loss(controls, scans, spec, params, init_logodds=known)
+    fwd = jax.jit(lambda p: calibration.log_marginal_likelihood(key, p, controls, scans, spec,
+                                                                init_logodds=known))
 
     t0 = time.perf_counter()
     jax.block_until_ready(vg(theta, key))
@@ -108,25 +132,32 @@ def main():
     for _ in range(a.repeats):
         t = time.perf_counter()
         for k in range(controls.shape[0]):
-            _numpy_eq4(poses, prob, sc.ranges[k].astype(np.float64),
-                       sc.bearings[k].astype(np.float64), sc.mask[k], grid, 0.8, 8.0, 0.01,
-                       math.radians(0.3), 1.5)
+            zr, zb = sc.ranges[k].astype(np.float64), sc.bearings[k].astype(np.float64)
+            if rfs:
+                _numpy_rfs(world, res.true_poses[k] + poses, zr, zb, sc.mask[k], sensor, 0.8,
+                           8.0, 0.01, math.radians(0.3))
+            else:
+                _numpy_eq4(poses, prob, zr, zb, sc.mask[k], grid, 0.8, 8.0, 0.01,
+                           math.radians(0.3), 1.5)
         t_np.append(time.perf_counter() - t)
     t_np = float(np.median(t_np))
 
     rows = [("value_and_grad (one calibration iteration)", t_iter),
             ("forward replay (jit)", t_fwd),
-            ("NumPy float64 eq. 4 only, loop over particles", t_np)]
-    print(f"T = {controls.shape[0]} scans, S = {a.particles}, {a.beams} beams, grid "
+            (f"NumPy float64 {'RFS' if rfs else 'eq. 4'} likelihood only, loop over particles",
+             t_np)]
+    print(f"likelihood {a.likelihood}, T = {controls.shape[0]} scans, S = {a.particles}, "
+          f"{a.beams} beams, grid "
           f"{grid.height} x {grid.width}; compile {compile_s:.1f} s")
-    print(f"{'what':<50}{'median s':>10}")
+    print(f"{'what':<58}{'median s':>10}")
     for name, t in rows:
-        print(f"{name:<50}{t:>10.4f}")
+        print(f"{name:<58}{t:>10.4f}")
     if a.json:
-        print(json.dumps({"steps": int(controls.shape[0]), "particles": a.particles,
+        print(json.dumps({"likelihood": a.likelihood, "steps": int(controls.shape[0]),
+                          "particles": a.particles,
                           "beams": a.beams, "grid": list(grid.shape),
                           "compile_s": compile_s, "iteration_s": t_iter, "forward_s": t_fwd,
-                          "numpy_eq4_only_s": t_np, "grad_over_forward": t_iter / t_fwd}))
+                          "numpy_likelihood_only_s": t_np, "grad_over_forward": t_iter / t_fwd}))
 
 
 if __name__ == "__main__":

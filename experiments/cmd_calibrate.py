@@ -2,7 +2,11 @@
 
 Replays the log through the particle filter (one ``lax.scan``), differentiates the log
 marginal likelihood with respect to the chosen parameters (:mod:`jaxslam.calibration`) and
-follows it with Adam, the same key at every iteration (common random numbers). Writes
+follows it with Adam, the same key at every iteration (common random numbers). By default the
+particles localise in the log's true world map with the normalised RFS likelihood
+(``FilterSpec(likelihood="rfs", update_map=False)``), the set-up in which the sensor's
+``lambda``, ``P_d`` and ``sigma_r`` are identifiable; ``--map build --likelihood bilinear`` is
+the note's SLAM filter with eq. 4, whose maximum lies elsewhere. Writes
 ``params.json`` (readable by :func:`experiments.params_io.load_params_json`, the other
 commands' ``--params``) and ``loss.png`` (loss curve and parameter traces) to ``--out``.
 """
@@ -20,7 +24,7 @@ import numpy as np
 from experiments.errors import UserError
 from experiments.params_io import load_params_json, params_to_dict, save_params_json
 from experiments.simlog import load_log
-from experiments.world import filter_grid_spec
+from experiments.world import filter_grid_spec, known_map_logodds
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Params, Scan
 
@@ -150,11 +154,17 @@ def register(subparsers) -> None:
                         "(motion_noise=a:b:c:d)")
     p.add_argument("--params", default=None, metavar="FILE.json",
                    help="starting parameters file (--init overrides its fields)")
-    p.add_argument("--likelihood", choices=["bilinear", "nearest"], default="bilinear",
-                   help="eq. 4 variant (default bilinear: smooth in the pose)")
+    p.add_argument("--map", choices=["known", "build"], default="known", dest="map_source",
+                   help="known (default): the particles localise in the log's true world map, "
+                        "which is not updated; build: SLAM, every particle builds its own map "
+                        "from an unknown start")
+    p.add_argument("--likelihood", choices=["rfs", "bilinear", "nearest"], default="rfs",
+                   help="rfs (default): the normalised RFS likelihood, whose maximum lies at the "
+                        "true lambda, P_d and sigma_r when the map is right; bilinear/nearest: "
+                        "the note's eq. 4, which is only proportional and cannot identify them")
     p.add_argument("--eq4-only", action="store_true",
-                   help="maximise the bare sum of eq. 4 normalisers, without the Poisson "
-                        "clutter factor exp(-lambda) per scan")
+                   help="with an eq. 4 likelihood, maximise the bare sum of its normalisers, "
+                        "without the Poisson clutter factor exp(-lambda) per scan")
     p.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
     p.set_defaults(func=run)
 
@@ -168,6 +178,8 @@ def _check_args(args) -> None:
         raise UserError(f"--particles must be >= 1, got {args.particles}")
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
+    if args.eq4_only and args.likelihood == "rfs":
+        raise UserError("--eq4-only applies to --likelihood bilinear or nearest, not rfs")
 
 
 def run(args) -> int:
@@ -190,9 +202,22 @@ def run(args) -> int:
         raise UserError(f"{args.log}: the log has no motion, motion_noise cannot be fitted")
 
     controls, scans = log_arrays(log, args.steps)
-    grid = filter_grid_spec(log.world(), log.start_pose)
+    world = log.world()
+    init_logodds = init_pose = None
+    if args.map_source == "known":
+        # Localise in the world frame on the world's own raster from the true start pose: the
+        # map is then the world cell for cell. A rotated start frame would resample the walls,
+        # and the hit cells' centres would move by up to 0.7 of a cell from the simulator's,
+        # which inflated the fitted sigma_r by 25 % on paper-office.
+        grid = world.grid_spec
+        init_logodds = known_map_logodds(world, (0.0, 0.0, 0.0), grid,
+                                         value=float(init.logodds_clamp))
+        init_pose = jnp.asarray(log.start_pose, jnp.float32)
+    else:
+        grid = filter_grid_spec(world, log.start_pose)
     spec = FilterSpec(grid=grid, sensor=log.sensor.sensor_spec(), n_particles=args.particles,
-                      likelihood=args.likelihood)
+                      likelihood=args.likelihood, update_map=args.map_source == "build")
+    poisson = args.likelihood != "rfs" and not args.eq4_only
     truth = dict(p_d=log.sensor.p_d, clutter_rate=log.sensor.clutter_rate,
                  sigma_r=log.sensor.sigma_r, sigma_b=log.sensor.sigma_b,
                  motion_noise=np.asarray(log.motion_noise))
@@ -214,7 +239,9 @@ def run(args) -> int:
     try:
         result = calibration.calibrate(key, controls, scans, spec, init, names,
                                        iterations=args.iterations, lr=args.lr,
-                                       poisson_clutter=not args.eq4_only, callback=callback)
+                                       init_pose=init_pose, poisson_clutter=poisson,
+                                       init_logodds=init_logodds,
+                                       callback=callback)
     except FloatingPointError as exc:
         raise UserError(f"{args.log}: {exc}") from None
     finally:
@@ -225,7 +252,7 @@ def run(args) -> int:
     per_it = float(np.median(times[1:])) if len(times) > 1 else float(times[0])
     meta = dict(log=str(args.log), steps=int(controls.shape[0] - 1), particles=args.particles,
                 iterations=args.iterations, lr=args.lr, fit=list(names), seed=args.seed,
-                likelihood=args.likelihood, poisson_clutter=not args.eq4_only,
+                likelihood=args.likelihood, map=args.map_source, poisson_clutter=poisson,
                 initial=params_to_dict(init), final_loss=float(result.losses[-1]),
                 seconds_per_iteration=per_it)
     save_params_json(out / "params.json", result.params, extra={"calibration": meta})

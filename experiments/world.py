@@ -537,3 +537,37 @@ def filter_grid_spec(world: World, start_pose, resolution: float = 0.02,
     ly = -s * cx + c * cy
     return GridSpec.centred((lx.min(), lx.max()), (ly.min(), ly.max()), resolution=resolution,
                             margin=margin)
+
+
+def known_map_logodds(world: World, start_pose, grid: GridSpec, value: float = 7.0) -> np.ndarray:
+    """The true world as a filter map: log-odds in the start frame of ``grid``.
+
+    Each filter cell takes the class of the world cell under its centre (carried into the
+    world frame through the true start pose): ``+value`` occupied, ``-value`` free, 0 (unknown)
+    outside the world raster. With the start on a world cell corner and heading 0 the two
+    grids coincide cell for cell; otherwise the rotation resamples the walls.
+
+    Args:
+        world: the ground truth.
+        start_pose: ``(3,)`` true start pose (world frame), the filter's map-frame origin.
+        grid: the filter's grid (e.g. :func:`filter_grid_spec`).
+        value: the magnitude of the log-odds (default 7, the filter's clamp).
+
+    Returns:
+        ``(H, W)`` float32 log-odds.
+    """
+    sx, sy, sphi = np.asarray(start_pose, dtype=np.float64)
+    xs, ys = np.meshgrid(*grid.cell_centres())  # (H, W) each
+    c, s = math.cos(sphi), math.sin(sphi)
+    wx = sx + c * xs - s * ys
+    wy = sy + s * xs + c * ys
+    col = np.floor((wx - world.origin_x) / world.resolution).astype(np.int64)
+    row = np.floor((wy - world.origin_y) / world.resolution).astype(np.int64)
+    h, w = world.shape
+    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    occ = np.zeros(xs.shape, dtype=bool)
+    occ[inside] = world.occupied[row[inside], col[inside]]
+    out = np.where(occ, value, -value).astype(np.float32)
+    out[~inside] = 0.0
+    return out
+

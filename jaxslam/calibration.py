@@ -47,6 +47,17 @@ it rose monotonically in ``lambda`` (4 -> 32) and ``P_d`` (0.5 -> 0.97) and pref
 missed-detection factor would change the weights and belongs in the filter. The sensor's
 spreads (``sigma_b``) and the motion noise have interior maxima and are fitted well.
 
+What does identify them: ``FilterSpec(likelihood="rfs", update_map=False)`` with the known
+map as ``init_logodds`` (``jaxslam calibrate``'s default). The particles localise in the fixed
+map and are weighted by the normalised Poisson likelihood of
+:func:`jaxslam.measurement.rfs_log_likelihood` (clutter ``exp(-lambda)``, expected detections
+``exp(-P_d N)``, returns scored against the cells the beams meet). On simulated logs it lands on
+the realised clutter rate and detection fraction with the true poses, and within 20 % of the
+true ``lambda``, ``P_d`` and ``sigma_r`` with 32 particles under the default motion noise
+(``tests/test_rfs_calibration.py``). With the map unknown (SLAM from an empty map) the
+likelihood of a return from a not-yet-mapped wall is the clutter's, which biases ``lambda``
+upward; that set-up is not a calibration this library supports.
+
 Constrained parameterisation for the optimiser (:data:`FITTABLE`): ``P_d`` through a logit,
 ``lambda``, ``sigma_r``, ``sigma_b`` and the motion-noise coefficients through logs.
 """
@@ -90,7 +101,7 @@ _MOTION_FLOOR = 1e-6
 
 
 def log_marginal_likelihood(key, params: Params, controls, scans: Scan, spec: FilterSpec,
-                            init_pose=None, poisson_clutter: bool = False):
+                            init_pose=None, poisson_clutter: bool = False, init_logodds=None):
     """Particle estimate of ``log p(Z_{1:T} | u_{1:T}; params)``: the summed log normalisers.
 
     Runs :func:`jaxslam.filter.run` (one ``lax.scan``) from equal weights, every particle at
@@ -110,13 +121,21 @@ def log_marginal_likelihood(key, params: Params, controls, scans: Scan, spec: Fi
         spec: filter spec.
         init_pose: ``(3,)`` initial pose of every particle (default the zero pose).
         poisson_clutter: add the Poisson clutter factor ``-lambda`` per step, which eq. 4's
-            normaliser omits.
+            normaliser omits (the ``"rfs"`` likelihood already has it).
+        init_logodds: ``(H, W)`` initial map of every particle (default all 0, unknown); a
+            known map for ``FilterSpec(update_map=False)``.
 
     Returns:
         Scalar log marginal likelihood.
     """
+    if poisson_clutter and spec.likelihood == "rfs":
+        raise ValueError("poisson_clutter would count -lambda twice: the 'rfs' likelihood "
+                         "already contains it")
     dtype = jnp.result_type(params.p_d)
     state = F.init_state(spec, init_pose)
+    if init_logodds is not None:
+        state = state._replace(logodds=jnp.broadcast_to(
+            jnp.asarray(init_logodds, jnp.float32), state.logodds.shape))
     state = jax.tree_util.tree_map(lambda a: a.astype(dtype), state)
     controls = jnp.asarray(controls, dtype)
     _, infos, _ = F.run(key, state, controls, scans, params, spec)
@@ -170,11 +189,11 @@ def from_unconstrained(theta: dict, base: Params) -> Params:
 
 
 def make_loss(controls, scans: Scan, spec: FilterSpec, base: Params, init_pose=None,
-              poisson_clutter: bool = False) -> Callable:
+              poisson_clutter: bool = False, init_logodds=None) -> Callable:
     """``loss(theta, key) = -log_marginal_likelihood / T`` on the unconstrained scale (jitted).
 
     Args:
-        controls, scans, spec, init_pose, poisson_clutter: as
+        controls, scans, spec, init_pose, poisson_clutter, init_logodds: as
             :func:`log_marginal_likelihood`.
         base: the parameters not being fitted.
 
@@ -186,7 +205,7 @@ def make_loss(controls, scans: Scan, spec: FilterSpec, base: Params, init_pose=N
     def loss(theta, key):
         params = from_unconstrained(theta, base)
         return -log_marginal_likelihood(key, params, controls, scans, spec, init_pose,
-                                        poisson_clutter) / t
+                                        poisson_clutter, init_logodds) / t
 
     return jax.jit(jax.value_and_grad(loss))
 
@@ -208,7 +227,7 @@ class CalibrationResult(NamedTuple):
 
 def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
               names: Sequence[str], iterations: int = 100, lr: float = 0.05,
-              init_pose=None, poisson_clutter: bool = False,
+              init_pose=None, poisson_clutter: bool = False, init_logodds=None,
               callback: Callable[[int, float, Params], None] | None = None) -> CalibrationResult:
     """Fit ``names`` by maximising the log marginal likelihood with Adam.
 
@@ -226,7 +245,7 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
         lr: initial Adam learning rate on the unconstrained scale (0.05 = about 5 % per
             step), decayed by a cosine schedule to ``lr / 20`` at the last iteration.
         init_pose: ``(3,)`` initial particle pose.
-        poisson_clutter: see :func:`log_marginal_likelihood`.
+        poisson_clutter, init_logodds: see :func:`log_marginal_likelihood`.
         callback: ``callback(i, loss, params)`` after each iteration (a progress bar).
 
     Returns:
@@ -240,7 +259,8 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be a positive number, got {lr}")
     names = _check_names(names)
-    value_and_grad = make_loss(controls, scans, spec, init, init_pose, poisson_clutter)
+    value_and_grad = make_loss(controls, scans, spec, init, init_pose, poisson_clutter,
+                               init_logodds)
     theta = to_unconstrained(init, names)
     # Cosine decay to lr / 20: Adam at a constant rate keeps oscillating by about lr around
     # the optimum; the decay lets the last iterations settle.

@@ -112,6 +112,16 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
     return new, loglik
 
 
+def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
+    """The weight of one particle against its fixed map (``spec.update_map`` False)."""
+    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+    if spec.likelihood != "rfs" and spec.likelihood_vis_sigmas is not None:
+        opaque = logodds > params.opaque_logodds
+        depth = raycast.widen_depth(
+            raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor), spec.footprint_bins)
+    return measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
+
+
 _REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
 
 
@@ -189,6 +199,11 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     if spec.refine_steps > 0:
         poses = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)
+    if not spec.update_map:
+        loglik = jax.vmap(_weigh_only, in_axes=(0, 0, None, None, None))(
+            poses, state.logodds, scan, params, spec)
+        return _reweigh_and_resample(key_resample, state.log_weights, poses, state.logodds,
+                                     loglik, params, spec)
     hw = spec.grid.n_cells
 
     # Eq. 3 sums: one flat scatter over all particles (faster than a vmapped scatter).
@@ -203,8 +218,15 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
 
     logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
         poses, state.logodds, ratio, nearest, scan, params, spec)
+    return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, loglik,
+                                 params, spec)
 
-    log_w, log_marginal = resampling.normalise(state.log_weights + loglik)
+
+def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, params: Params,
+                          spec: FilterSpec):
+    """Step 6: new normalised weights, and systematic resampling when the ESS is low."""
+    s = spec.n_particles
+    log_w, log_marginal = resampling.normalise(log_weights + loglik)
     ess = resampling.effective_sample_size(log_w)
     threshold = params.resample_threshold
     do_resample = (ess < threshold * s) | (threshold >= 1.0)

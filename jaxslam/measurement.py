@@ -8,6 +8,9 @@ Single-particle, single-scan functions; callers ``vmap`` them across particles a
 * ``S_n = sum_z g_n(z | theta) / (lambda c(z))`` (eq. 3), gated to a small stencil of cells
   around each return, where ``g_n`` is not negligible (sigma_r is half a cell).
 * eq. 4: ``log f(Z | r, theta) = sum_z log([1 - d r_nz] lambda c(z) + d r_nz g_nz(z | theta))``.
+
+Eq. 4 is the note's weight "up to proportionality"; :func:`rfs_log_likelihood` is the
+normalised alternative (``FilterSpec(likelihood="rfs")``) that calibration needs.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ __all__ = [
     "scatter_ratio",
     "log_likelihood",
     "log_likelihood_terms",
+    "rfs_log_likelihood",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -164,6 +168,9 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
         params: model parameters.
         spec: filter spec.
     """
+    if spec.likelihood == "rfs":
+        raise ValueError("log_likelihood_terms is eq. 4's per-return form; the 'rfs' likelihood "
+                         "is not a sum over returns (use log_likelihood)")
     grid = spec.grid
     h, w = grid.shape
     xy = endpoints(pose, scan)
@@ -190,5 +197,46 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
 
 
 def log_likelihood(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
-    """``log f(Z | r, theta)`` of eq. 4, summed over the returns: a scalar."""
+    """``log f(Z | r, theta)``: eq. 4 summed over the returns, or the ``"rfs"`` form. Scalar."""
+    if spec.likelihood == "rfs":
+        return rfs_log_likelihood(pose, logodds, scan, params, spec)
     return jnp.sum(log_likelihood_terms(pose, logodds, depth, scan, params, spec))
+
+
+def rfs_log_likelihood(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
+    """The normalised RFS likelihood of a scan given a pose and a map (Poisson form).
+
+    The scan is modelled as a Poisson point process in (range, bearing) whose intensity is
+    the clutter ``lambda c(z)`` plus, for every beam ``b`` whose first opaque cell ``n_b`` in
+    the map lies within ``R_max`` (:func:`jaxslam.raycast.beam_hits`), the detection density
+    ``P_d g_{n_b}(z | theta)``. Its log density is
+
+        ``-lambda - P_d N + sum_z log(lambda c(z) + P_d sum_b g_{n_b}(z | theta))``,
+
+    ``N`` the number of such beams. It differs from eq. 4 in the two factors eq. 4 drops as
+    "proportional": ``exp(-lambda)`` and the expected detections ``exp(-P_d N)`` (the
+    missed-detection term; a Bernoulli detection per beam has the same maximiser in ``P_d``,
+    ``n_detected / N``); and a return is scored against the cells the beams actually meet,
+    not the cell it lands in, so a clutter return in free space counts as clutter. It is
+    therefore maximised near the sensor's true ``lambda``, ``P_d``, ``sigma_r`` and
+    ``sigma_b`` when the map is right, which eq. 4 is not. Cost: ``M x B`` Gaussian terms per
+    particle, meant for calibration (few particles) rather than missions.
+
+    Args:
+        pose: ``(3,)``.
+        logodds: ``(H, W)`` the particle's prior map; a cell is opaque above
+            ``params.opaque_logodds``.
+        scan: padded scan ``(M,)``.
+        params: model parameters.
+        spec: filter spec.
+    """
+    centres, valid = raycast.beam_hits(pose, logodds > params.opaque_logodds, spec.grid,
+                                       spec.sensor)
+    lg = log_g(pose, centres[None, :, :], scan.ranges[:, None], scan.bearings[:, None], params)
+    # A finite floor, not -inf, for beams that meet nothing: keeps logsumexp's gradient finite.
+    lg = jnp.where(valid[None, :], lg, -1e30)
+    log_det = jnp.log(params.p_d) + jax.scipy.special.logsumexp(lg, axis=1)  # (M,)
+    terms = jnp.logaddexp(log_clutter(scan.ranges, params, spec.sensor), log_det)
+    n_targets = jnp.sum(valid.astype(lg.dtype))
+    return (jnp.sum(jnp.where(scan.mask, terms, 0.0)) - params.clutter_rate
+            - params.p_d * n_targets)

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxslam.spec import GridSpec, SensorSpec
 
-__all__ = ["diamond_angle", "bin_directions", "depth_buffer", "widen_depth", "cell_visibility",
-           "n_ray_samples", "points_visible"]
+__all__ = ["diamond_angle", "bin_directions", "beam_hits", "depth_buffer", "widen_depth",
+           "cell_visibility", "n_ray_samples", "points_visible"]
 
 _BIG = 1e6
 
@@ -101,6 +102,73 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
         cand = jnp.pad(cand, ((0, 0), (0, pad)), constant_values=_BIG)
         cand = cand.reshape(n_bins, k1, -1).min(axis=2)
     return cand.min(axis=1)
+
+
+def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
+    """The first opaque cell each of the sensor's beams enters, for one particle.
+
+    The filter-side twin of the simulator's beam model (MODEL.md: each beam returns the first
+    occupied cell it meets, at that cell's centre, when the centre is within ``R_max``): an
+    exact grid traversal (Amanatides & Woo), every beam crossing one cell boundary per
+    iteration, all beams at once, for the fixed number of crossings a ray of length
+    ``R_max`` plus a cell diagonal can make. Sampling the beam instead (every quarter cell)
+    missed the corners that beams clip and disagreed with the simulator on 5.6 % of beams.
+    Cells outside the grid are transparent. The hit cells are piecewise constant in the
+    pose; no gradient flows through the traversal.
+
+    Args:
+        pose: ``(3,)`` the sensor pose in the map frame.
+        opaque: ``(H, W)`` bool, the cells that stop a beam.
+        grid: the grid geometry.
+        sensor: provides the beam bearings and ``r_max``.
+
+    Returns:
+        ``(centres (B, 2), valid (B,))``: the map-frame centre of each beam's first opaque cell
+        and whether there is one with its centre within ``R_max``.
+    """
+    pose = jax.lax.stop_gradient(pose)
+    res = grid.resolution
+    ang = pose[2] + jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
+    dx, dy = jnp.cos(ang), jnp.sin(ang)
+    gx = (pose[0] - grid.origin_x) / res
+    gy = (pose[1] - grid.origin_y) / res
+    fx, fy = gx - jnp.floor(gx), gy - jnp.floor(gy)
+    step_c = jnp.where(dx > 0, 1, -1).astype(jnp.int32)
+    step_r = jnp.where(dy > 0, 1, -1).astype(jnp.int32)
+    inv_x = jnp.where(dx != 0, 1.0 / jnp.maximum(jnp.abs(dx), 1e-30), _BIG)
+    inv_y = jnp.where(dy != 0, 1.0 / jnp.maximum(jnp.abs(dy), 1e-30), _BIG)
+    # Range (in cells) to the first vertical / horizontal cell boundary.
+    t_x = jnp.where(dx != 0, jnp.where(dx > 0, 1.0 - fx, fx) * inv_x, _BIG)
+    t_y = jnp.where(dy != 0, jnp.where(dy > 0, 1.0 - fy, fy) * inv_y, _BIG)
+    n_b = ang.shape[0]
+    col = jnp.full((n_b,), jnp.floor(gx), jnp.float32).astype(jnp.int32)
+    row = jnp.full((n_b,), jnp.floor(gy), jnp.float32).astype(jnp.int32)
+    flat_opaque = opaque.reshape(-1)
+    # A ray of length L cells crosses at most L (|dx| + |dy|) <= L sqrt 2 boundaries.
+    n_iter = int(math.ceil(math.sqrt(2.0) * (sensor.r_max / res + math.sqrt(2.0)))) + 2
+
+    def body(_, carry):
+        row, col, t_x, t_y, found, hit_r, hit_c = carry
+        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+        occ = inside & flat_opaque[jnp.where(inside, row * grid.width + col, 0)]
+        first = occ & ~found
+        hit_r = jnp.where(first, row, hit_r)
+        hit_c = jnp.where(first, col, hit_c)
+        found = found | occ
+        go_x = t_x < t_y
+        col = col + jnp.where(go_x, step_c, 0)
+        t_x = t_x + jnp.where(go_x, inv_x, 0.0)
+        row = row + jnp.where(go_x, 0, step_r)
+        t_y = t_y + jnp.where(go_x, 0.0, inv_y)
+        return row, col, t_x, t_y, found, hit_r, hit_c
+
+    init = (row, col, t_x, t_y, jnp.zeros((n_b,), bool), row, col)
+    _, _, _, _, found, hit_r, hit_c = jax.lax.fori_loop(0, n_iter, body, init)
+    centres = jnp.stack([grid.origin_x + (hit_c.astype(jnp.float32) + 0.5) * res,
+                         grid.origin_y + (hit_r.astype(jnp.float32) + 0.5) * res], axis=-1)
+    d = centres - pose[None, :2]
+    valid = found & (jnp.sum(d * d, axis=-1) <= sensor.r_max ** 2)
+    return centres, valid
 
 
 def widen_depth(depth, half_width: int):

@@ -171,7 +171,13 @@ class FilterSpec:
         sensor: the sensor geometry.
         n_particles: S.
         likelihood: ``"nearest"`` (the note: the cell nearest the return) or ``"bilinear"``
-            (occupancy interpolated at the return's end point, smooth in the pose).
+            (occupancy interpolated at the return's end point, smooth in the pose), both
+            eq. 4; or ``"rfs"``, the normalised Poisson likelihood of
+            :func:`jaxslam.measurement.rfs_log_likelihood` (beam-wise first hits, clutter and
+            missed-detection factors), which calibration needs and eq. 4 is not.
+        update_map: ``True`` (default, SLAM): eq. 2 updates every particle's map. ``False``:
+            localisation in a fixed, given map (the initial log-odds), as calibration against
+            a known map does; the map update and its visibility casting are skipped.
         map_estimate: ``"mean"`` (the note: the particles' plain average) or ``"weighted"``.
         gate_cells: half-width of the stencil of cells around each return that receive its
             ``g_n / (lambda c)`` contribution in eq. 3 (2 -> 5 x 5 cells, 4 sigma_r).
@@ -224,12 +230,14 @@ class FilterSpec:
     beam_footprint_bins: int | None = None
     update_vis_slack: float = 0.02
     refine_steps: int = 0
+    update_map: bool = True
 
     def __post_init__(self):
         if self.n_particles <= 0:
             raise ValueError(f"n_particles must be positive, got {self.n_particles}")
-        if self.likelihood not in ("nearest", "bilinear"):
-            raise ValueError(f"likelihood must be 'nearest' or 'bilinear', got {self.likelihood!r}")
+        if self.likelihood not in ("nearest", "bilinear", "rfs"):
+            raise ValueError(f"likelihood must be 'nearest', 'bilinear' or 'rfs', "
+                             f"got {self.likelihood!r}")
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")

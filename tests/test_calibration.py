@@ -5,9 +5,10 @@ reaches the maximiser of that same objective found independently by a dense grid
 (same key: common random numbers); the CLI writes a parameter file the loader accepts and a
 loss figure; bad logs, options and parameter files give one-line errors (exit 2).
 
-Not checked, because it does not hold: recovery of the simulator's lambda, P_d and sigma_r.
-The objective is the sum of the filter's eq. 4 normalisers, and eq. 4 omits the RFS
-missed-detection factor, so the maximiser lies away from the truth (see the report and
+Recovery of the simulator's lambda, P_d and sigma_r is checked in
+``tests/test_rfs_calibration.py``, with the normalised RFS likelihood against a known map. It
+does not hold for the note's eq. 4 (the SLAM filter's weights): its normalisers omit the
+Poisson and missed-detection factors, so their maximiser lies away from the truth (see
 :mod:`jaxslam.calibration`).
 """
 
