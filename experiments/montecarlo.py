@@ -15,7 +15,11 @@ with the ``spawn`` start method (JAX is not fork-safe). Each worker is pinned to
 (``os.sched_setaffinity``, where the platform has it and there are enough cores), so XLA in
 each worker sizes its thread pool to one core instead of all workers fighting over all cores;
 the compiled filter and reward are cached per worker process and in the persistent
-compilation cache. ``workers == 1`` runs in this process.
+compilation cache. ``workers == 1`` runs in this process. Workers do not outlive the batch:
+on Linux each asks the kernel for SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
+which covers a parent killed by any signal, even SIGKILL), and an interrupted parent
+(Ctrl-C, an exception) cancels the queued runs and terminates the running ones before it
+re-raises. Their half-written folders are redone on the next run of the command.
 
 Seeds of the runs of one batch: ``derive_seed(base_seed, i)`` (NumPy ``SeedSequence``), so
 run ``i`` has the same seed in every batch with the same base seed (a sweep compares alphas on
@@ -29,6 +33,7 @@ import dataclasses
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +101,25 @@ def finished_metrics(folder, config: MissionConfig) -> dict | None:
     return m
 
 
-def _worker_init(cores) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: have the kernel send this process SIGTERM when its parent exits."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # no prctl: fall back on the parent's own clean-up
+        return
+    if os.getppid() != parent_pid:  # the parent died before the request was made
+        os._exit(1)
+
+
+def _worker_init(cores, parent_pid: int) -> None:
+    _die_with_parent(parent_pid)
     if cores is not None and hasattr(os, "sched_setaffinity"):
         import queue
 
@@ -176,13 +199,20 @@ def run_batch(runs: list[RunSpec], out_root, workers: int = 1, progress: bool = 
                 for c in avail[:n]:
                     cores.put(c)
             with cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(cores,)) as pool:
+                                        initargs=(cores, os.getpid())) as pool:
                 futures = {pool.submit(_run_one, runs[i].config.to_dict(),
                                        str(root / runs[i].name)): i for i in todo}
-                for fut in cf.as_completed(futures):
-                    results[futures[fut]] = fut.result()
-                    if bar is not None:
-                        bar.update(1)
+                try:
+                    for fut in cf.as_completed(futures):
+                        results[futures[fut]] = fut.result()
+                        if bar is not None:
+                            bar.update(1)
+                except BaseException:
+                    # Without this the pool's exit waits for every running mission to end.
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for proc in ctx.active_children():
+                        proc.terminate()
+                    raise
     finally:
         if bar is not None:
             bar.close()

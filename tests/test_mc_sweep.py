@@ -144,3 +144,63 @@ def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
     assert cli.main(argv) == 0
     assert {p: p.stat().st_mtime_ns for p in out.rglob("metrics.json")} == stamp
     assert os.path.getsize(out / "sweep_runs.csv") > 0
+
+
+def _children(pid):
+    """PIDs whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_workers_die_with_a_killed_mc(tmp_path):
+    """SIGKILL the parent mid-batch: its mission workers must not run on."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    # paper-office missions take minutes: the workers are busy when the parent dies
+    cmd = [sys.executable, "-m", "experiments", "mc", "--runs", "4", "--workers", "2",
+           "--scenario", "paper-office", "--particles", "8", "--max-steps", "400",
+           "--no-figures", "--out", str(tmp_path / "mc")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        workers = []
+        deadline = time.time() + 60
+        while time.time() < deadline and proc.poll() is None:
+            # the pool's two workers (the resource tracker is a child too)
+            workers = [p for p in _children(proc.pid)
+                       if "spawn_main" in (Path("/proc") / str(p) / "cmdline").read_bytes()
+                       .decode(errors="replace")]
+            if len(workers) == 2:
+                break
+            time.sleep(0.2)
+        assert len(workers) == 2, "the batch did not start two workers"
+        time.sleep(6.0)  # well into their first missions
+        assert all(_alive(p) for p in workers)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.time() + 15
+        while time.time() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.2)
+        assert not any(_alive(p) for p in workers)
+    finally:
+        if proc.poll() is None:
+            proc.kill()

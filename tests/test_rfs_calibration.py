@@ -130,7 +130,7 @@ def test_rfs_likelihood_matches_float64_reference(case):
 
 
 def test_fixed_map_filter_keeps_its_maps_and_rejects_double_clutter(case):
-    _, res, grid, logodds, scans = case
+    _, _, grid, logodds, scans = case
     spec = _spec(grid, 3)
     init, step = F.make_filter(spec, donate=False)
     st = init()._replace(logodds=jnp.broadcast_to(jnp.asarray(logodds), (3,) + grid.shape))
