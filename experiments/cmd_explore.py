@@ -56,9 +56,12 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
                    help="gradient-refined proposal steps per filter step; 0 = the note's "
                         f"plain proposal (default {_DEFAULTS.refine_steps})")
-    p.add_argument("--step-weights", choices=["one", "stride"], default=_DEFAULTS.step_weights,
-                   help="reward sum over evaluated steps: one (each once, default) or stride "
-                        "(each for the steps it stands for: the note's sum over the path)")
+    p.add_argument("--step-weights", choices=["one", "stride", "mean"],
+                   default=_DEFAULTS.step_weights,
+                   help="how a path's evaluated steps make its reward: one (each once), "
+                        "stride (each for the steps it stands for: the note's sum over the "
+                        "path) or mean (their average, the information per step) "
+                        f"(default {_DEFAULTS.step_weights})")
 
 
 def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:

@@ -227,8 +227,8 @@ class MissionConfig:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
-        if self.step_weights not in ("one", "stride"):
-            bad("step_weights", "one of one, stride")
+        if self.step_weights not in ("one", "stride", "mean"):
+            bad("step_weights", "one of one, stride, mean")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
                      "frontier_gone_radius"):
             v = getattr(self, name)

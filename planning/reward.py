@@ -53,7 +53,9 @@ which is always evaluated) while they are ``>= 0``, with stride
 ``s = max(eval_every, ceil(n / max_eval_steps))``, so at most ``E = max_eval_steps`` steps.
 With ``step_weights="stride"`` (default) each evaluated step stands for the ``s`` steps before
 it (the earliest for the rest), so the path reward estimates the sum over *all* its steps and
-paths evaluated with different strides stay comparable; ``"one"`` sums the evaluated steps.
+paths evaluated with different strides stay comparable; ``"one"`` sums the evaluated steps;
+``"mean"`` averages them (the information per step, so a short path is not out-scored by a
+long one merely for having more steps to evaluate).
 
 Randomness (common random numbers): the motion normals ``(L, S, 2)``, the particle picked for
 each draw, and the scans' noise ``(E, J)`` (indexed by evaluated-step slot) are drawn once per
@@ -114,7 +116,7 @@ class RewardSettings:
         max_eval_steps: E, the most evaluated steps of one path.
         eval_every: the smallest stride between evaluated steps (1 = every step).
         step_weights: ``"stride"`` (each evaluated step counts for the steps it stands for,
-            default) or ``"one"``.
+            default), ``"one"`` (each evaluated step once) or ``"mean"`` (their average).
         estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
             printed eq. 6 with ``gamma_1`` normalised over the draws).
         likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
@@ -146,8 +148,8 @@ class RewardSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 bad(name, "an integer >= 1")
-        if self.step_weights not in ("stride", "one"):
-            bad("step_weights", "'stride' or 'one'")
+        if self.step_weights not in ("stride", "one", "mean"):
+            bad("step_weights", "'stride', 'one' or 'mean'")
         if self.estimator not in ("mean", "eq6"):
             bad("estimator", "'mean' or 'eq6'")
         if self.likelihood not in ("eq7", "joint"):
@@ -274,6 +276,9 @@ def eval_schedule(mask, settings: RewardSettings):
     valid = steps >= 0
     if settings.step_weights == "one":
         weights = valid.astype(jnp.float32)
+    elif settings.step_weights == "mean":
+        n_eval = jnp.sum(valid.astype(jnp.float32), axis=-1, keepdims=True)
+        weights = valid.astype(jnp.float32) / jnp.maximum(n_eval, 1.0)
     else:
         n_eval = jnp.sum(valid.astype(jnp.int32), axis=-1)
         last = n - stride * (n_eval - 1)  # steps the earliest evaluated one stands for

@@ -222,6 +222,13 @@ def test_eval_schedule_hand_computed():
     np.testing.assert_array_equal(steps[0, :3], [9, 5, 1])
     np.testing.assert_array_equal(w[0], [1, 1, 1, 0])
     np.testing.assert_array_equal(steps[1], [24, 17, 10, 3])  # stride ceil(25 / 4) = 7
+    s3 = R.RewardSettings(max_eval_steps=4, eval_every=4, step_weights="mean")
+    steps3, w3 = map(np.asarray, R.eval_schedule(jnp.asarray(mask), s3))
+    np.testing.assert_array_equal(steps3, steps)  # same steps, weights averaging them
+    np.testing.assert_allclose(w3[0], [1 / 3, 1 / 3, 1 / 3, 0])
+    np.testing.assert_allclose(w3[1], [0.25] * 4)
+    np.testing.assert_allclose(w3[2], [1, 0, 0, 0])
+    assert w3[3].sum() == 0
 
 
 def test_select():
