@@ -62,6 +62,9 @@ def add_mission_options(p, sweep: bool = False) -> None:
                         "stride (each for the steps it stands for: the note's sum over the "
                         "path) or mean (their average, the information per step) "
                         f"(default {_DEFAULTS.step_weights})")
+    p.add_argument("--tie-tolerance", type=float, default=_DEFAULTS.tie_tolerance,
+                   help="Renyi rewards within this fraction of the best tie, and the shortest "
+                        f"exploration path among them wins (default {_DEFAULTS.tie_tolerance:g})")
 
 
 def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
@@ -96,6 +99,7 @@ def config_from_args(args, **overrides) -> MissionConfig:
         return_model=args.return_model,
         refine_steps=args.refine_steps,
         step_weights=args.step_weights,
+        tie_tolerance=args.tie_tolerance,
     )
     for name in ("alpha", "planner", "decision_figures"):
         if hasattr(args, name):

@@ -168,7 +168,11 @@ class MissionConfig:
             scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every
             step that sees a mapped wall, and ``"stride"`` (the sum over all steps) then just
             prefers the longest path; with ``"one"`` every path is scored on the same number
-            of evaluated steps.
+            of evaluated steps. ``"mean"`` scores a path by its information per step; with
+            ties counted generously (``tie_tolerance`` 0.01) the choice then falls on the
+            shortest exploration path that keeps a mapped wall in view.
+        tie_tolerance: candidates within this fraction of the best reward count as tied
+            (``RewardSettings.tie_tolerance``); default 1e-4.
     """
 
     scenario: str = DEFAULT_SCENARIO
@@ -194,6 +198,7 @@ class MissionConfig:
     return_model: str = "cell_centre"
     refine_steps: int = 3
     step_weights: str = "one"
+    tie_tolerance: float = 1e-4
 
     def __post_init__(self):
         if self.start is not None:
@@ -229,6 +234,8 @@ class MissionConfig:
             bad("refine_steps", "an integer >= 0")
         if self.step_weights not in ("one", "stride", "mean"):
             bad("step_weights", "one of one, stride, mean")
+        if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
+            bad("tie_tolerance", "a number in [0, 1)")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
                      "frontier_gone_radius"):
             v = getattr(self, name)
@@ -265,7 +272,8 @@ class MissionConfig:
     def reward_settings(self) -> RewardSettings:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
                               estimator=self.estimator, likelihood=self.reward_variant,
-                              step_weights=self.step_weights)
+                              step_weights=self.step_weights,
+                              tie_tolerance=float(self.tie_tolerance))
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(return_model=self.return_model)

@@ -272,7 +272,8 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
             # shortest exploration path (a re-visit only if no exploration path ties), not to
             # whichever slot comes first.
             best = choice.scores[choice.index]
-            tied = c.valid & (choice.scores >= best - 1e-4 * max(abs(best), 1.0))
+            tol = reward_settings.tie_tolerance * max(abs(best), 1.0)
+            tied = c.valid & (choice.scores >= best - tol)
             if tied.sum() > 1:
                 explore = tied & _explore_slots(c)
                 pool = explore if explore.any() else tied

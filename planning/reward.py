@@ -117,6 +117,9 @@ class RewardSettings:
         eval_every: the smallest stride between evaluated steps (1 = every step).
         step_weights: ``"stride"`` (each evaluated step counts for the steps it stands for,
             default), ``"one"`` (each evaluated step once) or ``"mean"`` (their average).
+        tie_tolerance: the Renyi planner (:func:`planning.planners.make_planner`) counts
+            candidates within this fraction of the best reward (of at least 1) as tied and
+            takes the shortest exploration path among them.
         estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
             printed eq. 6 with ``gamma_1`` normalised over the draws).
         likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
@@ -132,6 +135,7 @@ class RewardSettings:
     max_eval_steps: int = 10
     eval_every: int = 1
     step_weights: str = "stride"
+    tie_tolerance: float = 1e-4
     estimator: str = "mean"
     likelihood: str = "eq7"
     vis_bins: int = 256
@@ -150,6 +154,8 @@ class RewardSettings:
                 bad(name, "an integer >= 1")
         if self.step_weights not in ("stride", "one", "mean"):
             bad("step_weights", "'stride', 'one' or 'mean'")
+        if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
+            bad("tie_tolerance", "in [0, 1)")
         if self.estimator not in ("mean", "eq6"):
             bad("estimator", "'mean' or 'eq6'")
         if self.likelihood not in ("eq7", "joint"):

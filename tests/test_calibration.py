@@ -20,24 +20,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from worlds import box_world
 
 from experiments.cli import main
 from experiments.cmd_simulate import simulate
 from experiments.errors import UserError
 from experiments.params_io import load_params_json, save_params_json
 from experiments.simlog import save_log
-from experiments.world import SensorConfig, World, filter_grid_spec
+from experiments.world import SensorConfig, filter_grid_spec
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Scan, default_params
-
-
-def _world():
-    occ = np.zeros((60, 70), bool)
-    occ[:2] = occ[-2:] = True
-    occ[:, :2] = occ[:, -2:] = True
-    occ[25:32, 35:42] = True
-    return World(occ, 0.02, (0.0, 0.0), "box")
-
 
 SENSOR = SensorConfig(n_beams=90, r_max=1.0, max_clutter=10, clutter_rate=3.0)
 START = np.array([0.3, 0.3, 0.2])
@@ -45,7 +37,7 @@ START = np.array([0.3, 0.3, 0.2])
 
 @pytest.fixture(scope="module")
 def sim():
-    world = _world()
+    world = box_world()
     res = simulate(world, START, np.array([[1.1, 0.3], [1.1, 0.9]]), np.random.default_rng(3),
                    sensor=SENSOR, max_steps=6, max_step=0.15)
     return world, res

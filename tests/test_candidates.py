@@ -221,3 +221,28 @@ def test_decision_figure(tmp_path):
     assert magenta.sum() > 20 and blue.sum() > 20 and green.sum() > 20
     with pytest.raises(ValueError, match="chosen candidate"):
         plot_decision(tmp_path / "x.png", p, spec, pose, c, chosen=c.n)
+
+
+def test_renyi_ties_go_to_the_shortest_exploration_path():
+    import dataclasses
+
+    from jaxslam.spec import FilterSpec, SensorSpec
+    from planning.planners import make_planner
+    from planning.reward import RewardSettings
+
+    base = plan_candidates(cluster_map(), UNIT, np.array([12.5, 12.5, 0.0]), None, HAND)
+    c = dataclasses.replace(base, kinds=["explore", "explore", "revisit", "explore"],
+                            path_lengths=np.array([3.0, 1.0, 0.5, 2.0]),
+                            valid=np.ones(4, bool))
+    spec = FilterSpec(grid=UNIT, sensor=SensorSpec(n_beams=8), n_particles=2)
+
+    def choose(rewards, tol):
+        planner = make_planner("renyi", spec, RewardSettings(tie_tolerance=tol),
+                               reward_fn=lambda *a: np.asarray(rewards))
+        return planner(None, None, c, None, None).index
+
+    assert choose([10.0, 9.95, 10.0, 5.0], 1e-4) == 0  # exploration beats a tied re-visit
+    assert choose([10.0, 9.95, 10.0, 5.0], 0.01) == 1  # 9.95 ties within 1 %: shortest wins
+    assert choose([9.0, 8.0, 10.0, 5.0], 1e-4) == 2  # a strictly better re-visit wins
+    with pytest.raises(ValueError, match="tie_tolerance"):
+        RewardSettings(tie_tolerance=-0.1)

@@ -22,9 +22,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from worlds import box_world
 
 from experiments.cmd_simulate import simulate
-from experiments.world import SensorConfig, World, filter_grid_spec, known_map_logodds
+from experiments.world import SensorConfig, filter_grid_spec, known_map_logodds
 from jaxslam import calibration, measurement, raycast
 from jaxslam import filter as F
 from jaxslam.spec import FilterSpec, Scan, default_params
@@ -32,14 +33,6 @@ from jaxslam.spec import FilterSpec, Scan, default_params
 SENSOR = SensorConfig(n_beams=180, r_max=1.5, max_clutter=30)  # P_d 0.8, lambda 8, note's noise
 # On a world cell corner, heading 0: the filter's cells coincide with the world's.
 START = np.array([0.3, 0.3, 0.0])
-
-
-def _world():
-    occ = np.zeros((60, 70), bool)
-    occ[:2] = occ[-2:] = True
-    occ[:, :2] = occ[:, -2:] = True
-    occ[25:32, 35:42] = True
-    return World(occ, 0.02, (0.0, 0.0), "box")
 
 
 def _to_map(p):
@@ -50,7 +43,7 @@ def _to_map(p):
 
 @pytest.fixture(scope="module")
 def case():
-    world = _world()
+    world = box_world()
     res = simulate(world, START, np.array([[1.1, 0.3], [1.1, 0.9], [0.3, 0.9]]),
                    np.random.default_rng(3), sensor=SENSOR, max_steps=30, max_step=0.1)
     grid = filter_grid_spec(world, START, margin=0.1)

@@ -1,0 +1,16 @@
+"""Small hand-made worlds shared by several test modules."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments.world import World
+
+
+def box_world() -> World:
+    """A 1.4 x 1.2 a.u. box (0.02 cells, two-cell walls) with one block inside."""
+    occ = np.zeros((60, 70), bool)
+    occ[:2] = occ[-2:] = True
+    occ[:, :2] = occ[:, -2:] = True
+    occ[25:32, 35:42] = True
+    return World(occ, 0.02, (0.0, 0.0), "box")
