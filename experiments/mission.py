@@ -162,7 +162,7 @@ class MissionConfig:
         return_model: the simulated sensor's return model.
         refine_steps: the filter's gradient-refined proposal (``FilterSpec.refine_steps``);
             0 is the note's plain motion-model proposal. Default 3: on the loop route (five
-            seeds) it brings the mean position error from 0.086 to 0.052 a.u.
+            seeds) it brings the mean position error from 0.086 to 0.034 a.u.
         step_weights: how the reward sums a path's evaluated steps
             (``RewardSettings.step_weights``). Default ``"one"``: with the note's sensor one
             scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every

@@ -123,14 +123,20 @@ def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
 
 
 _REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
+_REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step tried
 
 
 def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
-    """Damped Newton ascent of the bilinear eq. 4 in the pose (``spec.refine_steps`` steps).
+    """Newton ascent of the bilinear eq. 4 in the pose (``spec.refine_steps`` steps).
 
-    Each step solves ``(-H + mu diag|H| + eps) delta = grad`` for the 3 x 3 Hessian ``H`` of
-    the log-likelihood, clips ``delta`` to :data:`_REFINE_MAX_STEP`, and keeps it only if
-    the likelihood rises. Returns the refined ``(3,)`` pose.
+    Each step takes the saddle-free Newton direction ``V (|L| + mu)^-1 V^T grad`` from the
+    eigen-decomposition ``-H = V L V^T`` of the 3 x 3 Hessian (``mu`` = 0.1 of the largest
+    ``|L|`` plus 1e-3), clips it to :data:`_REFINE_MAX_STEP`, tries it and its halvings
+    (:data:`_REFINE_BACKTRACK`) and keeps the best of them only if the likelihood rises.
+    The plain damped Newton step ``(-H + mu diag|H|)^-1 grad`` it replaced was rejected
+    whenever the heading was off by more than about 0.003 rad, where eq. 4 is not concave;
+    on the loop route (S = 40, five seeds) the mean position error went from 0.052 with it
+    to 0.034. Returns the refined ``(3,)`` pose.
     """
     smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
     depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
@@ -138,19 +144,30 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     def f(p):
         return measurement.log_likelihood(p, logodds, depth, scan, params, smooth)
 
-    vg = jax.value_and_grad(f)
-    hess = jax.hessian(f)
+    def grad_with_value(p):
+        val, g = jax.value_and_grad(f)(p)
+        return g, (val, g)
+
+    # Forward-over-reverse: one pass gives the Hessian, the gradient and the value.
+    hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
     cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
 
+    scales = jnp.asarray(_REFINE_BACKTRACK, jnp.float32)
+
     def body(_, p):
-        val, g = vg(p)
-        h = hess(p)
-        a = -h + 0.1 * jnp.diag(jnp.abs(jnp.diag(h))) + 1e-3 * jnp.eye(3)
-        delta = jnp.linalg.solve(a, g)
+        h, (val, g) = hess_grad_value(p)
+        # Saddle-free Newton: the curvature's magnitude in each eigendirection of -H, so the
+        # step climbs also where eq. 4 is not concave (away from the peak's basin).
+        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
+        lam = jnp.abs(lam) + 1e-3 + 0.1 * jnp.max(jnp.abs(lam))
+        delta = vec @ ((vec.T @ g) / lam)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
         delta = jnp.clip(delta, -cap, cap)
-        q = p + delta
-        return jnp.where(f(q) > val, q, p)
+        # Backtracking: the best of the full step and its halvings, kept only if it climbs.
+        cand = p[None, :] + scales[:, None] * delta[None, :]
+        vals = jax.vmap(f)(cand)
+        k = jnp.argmax(vals)
+        return jnp.where(vals[k] > val, cand[k], p)
 
     return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
 

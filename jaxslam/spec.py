@@ -204,8 +204,10 @@ class FilterSpec:
             space behind a wall of three or more cells stays hidden.
         refine_steps: a gradient-refined proposal (in the spirit of GMapping's scan-matched
             proposal): after sampling from the motion model, each particle's pose takes this
-            many damped Newton steps up the bilinear eq. 4 against its own prior map before it
-            is weighted. 0 (default) is the note's plain proposal. The weights are not
+            many saddle-free Newton steps (with backtracking) up the bilinear eq. 4 against its
+            own prior map before it is weighted. 0 (default) is the note's plain proposal; 3
+            brings the loop route's mean position error (S = 40, five seeds) from 0.086 to
+            0.034 a.u. The weights are not
             corrected for the changed proposal (as in GMapping), so this is an approximation.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque

@@ -130,8 +130,8 @@ def test_dead_reckoning_drifts_on_the_loop(loop_logs):
     assert np.mean(ends) >= 0.2
 
 
-def _slam_errors(log, seed, steps=None):
-    spec = filter_spec_for_log(log, n_particles=40)
+def _slam_errors(log, seed, steps=None, refine_steps=0):
+    spec = filter_spec_for_log(log, n_particles=40, refine_steps=refine_steps)
     r = map_log(jax.random.PRNGKey(seed), log, log.sensor.params(), spec, steps=steps)
     pos, _ = metrics.pose_errors(r.est_world, r.true_world)
     dr, _ = metrics.pose_errors(dead_reckoning(log)[: len(pos)], r.true_world)
@@ -149,6 +149,11 @@ def loop_errors(loop_logs):
     return np.array([_slam_errors(log, s) for s, log in enumerate(loop_logs, 1)])
 
 
+@pytest.fixture(scope="module")
+def refined_loop_errors(loop_logs):
+    return np.array([_slam_errors(log, s, refine_steps=3) for s, log in enumerate(loop_logs, 1)])
+
+
 @pytest.mark.slow
 def test_slam_on_the_loop_five_seeds_halves_dead_reckoning(loop_errors):
     slam, dr = loop_errors.mean(axis=0)
@@ -156,8 +161,19 @@ def test_slam_on_the_loop_five_seeds_halves_dead_reckoning(loop_errors):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 3 asks <= 0.05 a.u.; measured 0.086 (S = 40, "
-                   "5 seeds): the proposal is the motion model and eq. 4 is so peaked that "
+@pytest.mark.xfail(strict=True, reason="the note's plain proposal: measured 0.086 (S = 40, "
+                   "5 seeds); the proposal is the motion model and eq. 4 is so peaked that "
                    "the weights collapse to one particle every step")
 def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
     assert loop_errors.mean(axis=0)[0] <= 0.05
+
+
+def test_refined_slam_on_the_loop_five_seeds_within_0_05(refined_loop_errors):
+    """The gradient-refined proposal (3 saddle-free Newton steps), S = 40, 5 seeds.
+
+    Measured 0.034 (keys 1-5; seed 1 alone 0.065) and 0.032 (keys 101-105); dead reckoning
+    0.298. In the default run (about 75 s): one seed's error swings too much for a short
+    version to test the 0.05 bound fairly.
+    """
+    slam, dr = refined_loop_errors.mean(axis=0)
+    assert slam <= 0.05 and slam <= 0.5 * dr
