@@ -139,7 +139,7 @@ def main(argv=None):
         results[name] = {
             "search_ms": search,
             "goal_search_ms": bounded,
-            "destinations": int(len(dests)),
+            "destinations": len(dests),
             "goal_search_cells": searched,
             "decision_ms": decision,
             "heapq_ms": ref_ms,

@@ -145,7 +145,7 @@ def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
     row = jnp.full((n_b,), jnp.floor(gy), jnp.float32).astype(jnp.int32)
     flat_opaque = opaque.reshape(-1)
     # A ray of length L cells crosses at most L (|dx| + |dy|) <= L sqrt 2 boundaries.
-    n_iter = int(math.ceil(math.sqrt(2.0) * (sensor.r_max / res + math.sqrt(2.0)))) + 2
+    n_iter = math.ceil(math.sqrt(2.0) * (sensor.r_max / res + math.sqrt(2.0))) + 2
 
     def body(_, carry):
         row, col, t_x, t_y, found, hit_r, hit_c = carry
