@@ -13,6 +13,10 @@ What is differentiated, and what is not (and why):
   (:func:`jaxslam.motion.sample_from_normals`): ``theta_k = theta_{k-1} (+) (u + sigma(u) e)``
   with ``e`` fixed by the key, so the particles' poses are smooth functions of the noise
   coefficients and gradients flow through every pose-dependent quantity that is continuous.
+* **The refined proposal** (``FilterSpec.refine_steps > 0``) is straight-through: the
+  forward pass uses the refined poses, the gradient treats the refinement as a fixed shift of
+  the sampled poses (the Newton steps' own derivatives, through an eigen-decomposition and a
+  discrete step choice, came out non-finite).
 * **Eq. 3 / eq. 2 (map update)** is differentiated through: ``S_n`` depends smoothly on the
   pose, ``sigma_r``, ``sigma_b`` and ``lambda``; ``log(1 - d + d S_n)`` on those and on ``P_d``.
   The log-odds clamp (``|l| <= logodds_clamp``) is piecewise linear: a clamped cell passes no

@@ -214,8 +214,13 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     poses = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
         state.poses, control, params.motion_noise, normals)
     if spec.refine_steps > 0:
-        poses = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
-            poses, state.logodds, scan, params, spec)
+        refined = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
+            jax.lax.stop_gradient(poses), state.logodds, scan, params, spec)
+        # Straight-through: the forward pass takes the refined poses, the gradient sees the
+        # refinement as a fixed shift of the sampled ones (differentiating the Newton steps
+        # themselves, eigen-decomposition and step choice included, gave non-finite values).
+        # (``poses - stop_gradient(poses)`` is exactly 0, so the values are the refined ones.)
+        poses = jax.lax.stop_gradient(refined) + (poses - jax.lax.stop_gradient(poses))
     if not spec.update_map:
         loglik = jax.vmap(_weigh_only, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)

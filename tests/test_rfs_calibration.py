@@ -172,3 +172,20 @@ def test_particle_calibration_recovers_lambda_pd_sigma_r_within_20_percent(case)
     assert float(p.p_d) == pytest.approx(SENSOR.p_d, rel=0.2)
     assert float(p.sigma_r) == pytest.approx(SENSOR.sigma_r, rel=0.2)
     assert out.losses[-1] < out.losses[0]
+
+
+def test_gradients_through_the_refined_proposal_are_finite(case):
+    """Refinement is straight-through for gradients: finite, and the values are unchanged."""
+    _, res, grid, logodds, scans = case
+    import dataclasses
+
+    controls = jnp.asarray(np.concatenate([np.zeros((1, 2)), res.controls[:5]]), jnp.float32)
+    few = Scan(*[a[:6] for a in scans])
+    spec = dataclasses.replace(_spec(grid, 4), refine_steps=2)
+    base = default_params(**WRONG)
+    vg = calibration.make_loss(controls, few, spec, base, init_logodds=logodds)
+    loss, grads = vg(calibration.to_unconstrained(base, FIT + ("motion_noise",)), jax.random.key(0))
+    assert np.isfinite(float(loss))
+    for g in jax.tree_util.tree_leaves(grads):
+        assert np.all(np.isfinite(np.asarray(g)))
+    assert float(jnp.abs(grads["motion_noise"]).sum()) > 0  # the poses still carry gradients
