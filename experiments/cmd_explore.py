@@ -18,6 +18,7 @@ from experiments.mission import (
 )
 from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS
 from planning.planners import PLANNERS
+from planning.reward import STEP_WEIGHTS
 
 __all__ = ["add_batch_options", "add_mission_options", "config_from_args", "register", "run"]
 
@@ -56,7 +57,7 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
                    help="gradient-refined proposal steps per filter step; 0 = the note's "
                         f"plain proposal (default {_DEFAULTS.refine_steps})")
-    p.add_argument("--step-weights", choices=["one", "stride", "mean"],
+    p.add_argument("--step-weights", choices=STEP_WEIGHTS,
                    default=_DEFAULTS.step_weights,
                    help="how a path's evaluated steps make its reward: one (each once), "
                         "stride (each for the steps it stands for: the note's sum over the "

@@ -84,7 +84,7 @@ from planning.candidates import Blacklist, Candidates, plan_candidates
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward
 from planning.planners import PLANNERS, BaselineSettings, make_planner
-from planning.reward import RewardSettings, make_reward
+from planning.reward import STEP_WEIGHTS, RewardSettings, make_reward
 from planning.settings import PlannerSettings
 
 __all__ = [
@@ -232,8 +232,8 @@ class MissionConfig:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
-        if self.step_weights not in ("one", "stride", "mean"):
-            bad("step_weights", "one of one, stride, mean")
+        if self.step_weights not in STEP_WEIGHTS:
+            bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "a number in [0, 1)")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",

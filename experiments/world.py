@@ -561,10 +561,8 @@ def known_map_logodds(world: World, start_pose, grid: GridSpec, value: float = 7
     c, s = math.cos(sphi), math.sin(sphi)
     wx = sx + c * xs - s * ys
     wy = sy + s * xs + c * ys
-    col = np.floor((wx - world.origin_x) / world.resolution).astype(np.int64)
-    row = np.floor((wy - world.origin_y) / world.resolution).astype(np.int64)
-    h, w = world.shape
-    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    row, col = world.cell_of(wx, wy)
+    inside = world.inside(wx, wy)
     occ = np.zeros(xs.shape, dtype=bool)
     occ[inside] = world.occupied[row[inside], col[inside]]
     out = np.where(occ, value, -value).astype(np.float32)

@@ -215,7 +215,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         state.poses, control, params.motion_noise, normals)
     if spec.refine_steps > 0:
         refined = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
-            jax.lax.stop_gradient(poses), state.logodds, scan, params, spec)
+            poses, state.logodds, scan, params, spec)
         # Straight-through: the forward pass takes the refined poses, the gradient sees the
         # refinement as a fixed shift of the sampled ones (differentiating the Newton steps
         # themselves, eigen-decomposition and step choice included, gave non-finite values).

@@ -335,7 +335,7 @@ def plan_candidates(
             revisit.append([0.0, 0, 0, point, dest])
     # One goal-bounded search serves every destination (exact costs, planning.paths).
     dests = np.array([e[4] for e in explore + revisit], dtype=np.int64).reshape(-1, 2)
-    field = shortest_paths(trav, start, goals=dests)
+    field = shortest_paths(trav, start, goals=dests, reachable=reachable)
     for e in explore + revisit:
         e[0] = float(field.cost[e[4][0], e[4][1]])
     explore.sort(key=lambda e: e[0])

@@ -136,7 +136,8 @@ def octile_distance(a, b) -> np.ndarray:
     return d.max(axis=-1) + (math.sqrt(2.0) - 1.0) * d.min(axis=-1)
 
 
-def shortest_paths(traversable: np.ndarray, start: tuple[int, int], goals=None) -> PathField:
+def shortest_paths(traversable: np.ndarray, start: tuple[int, int], goals=None,
+                   reachable: np.ndarray | None = None) -> PathField:
     """Costs and predecessors of the shortest 8-connected paths from one cell.
 
     The start cell is always treated as traversable. Without ``goals`` the search covers every
@@ -148,6 +149,8 @@ def shortest_paths(traversable: np.ndarray, start: tuple[int, int], goals=None) 
         traversable: ``(H, W)`` bool, the cells a path may use.
         start: ``(row, col)`` of the start.
         goals: optional ``(n, 2)`` cells whose costs are needed.
+        reachable: optional :func:`reachable_from` of the same mask and start, when the
+            caller has it already (it is computed here otherwise).
 
     Returns:
         :class:`PathField` with costs in cells (multiply by the resolution for a.u.).
@@ -167,7 +170,9 @@ def shortest_paths(traversable: np.ndarray, start: tuple[int, int], goals=None) 
         goals = np.asarray(goals, dtype=np.int64).reshape(-1, 2)
         if goals.size and (goals.min() < 0 or goals[:, 0].max() >= h or goals[:, 1].max() >= w):
             raise ValueError(f"a goal cell lies outside the {h} x {w} grid")
-        goals = goals[reachable_from(trav, (r, c))[goals[:, 0], goals[:, 1]]]
+        if reachable is None:
+            reachable = reachable_from(trav, (r, c))
+        goals = goals[reachable[goals[:, 0], goals[:, 1]]]
         limit = float(octile_distance(goals, (r, c)).max()) if goals.size else 0.0
     trav = trav.copy()
     trav[r, c] = True

@@ -88,6 +88,7 @@ from jaxslam.spec import FilterSpec, Params, validate_params
 from planning import hypothetical
 
 __all__ = [
+    "STEP_WEIGHTS",
     "Randomness",
     "RewardSettings",
     "canonical_order",
@@ -106,6 +107,9 @@ __all__ = [
 _TINY_EPS = 1e-5
 _BIG_EXPONENT = 1.0
 
+
+STEP_WEIGHTS = ("stride", "one", "mean")
+"""How a path's evaluated steps make its reward (:class:`RewardSettings` ``step_weights``)."""
 
 @dataclasses.dataclass(frozen=True)
 class RewardSettings:
@@ -134,7 +138,7 @@ class RewardSettings:
     n_draws: int = 10
     max_eval_steps: int = 10
     eval_every: int = 1
-    step_weights: str = "stride"
+    step_weights: str = "stride"  # one of STEP_WEIGHTS
     tie_tolerance: float = 1e-4
     estimator: str = "mean"
     likelihood: str = "eq7"
@@ -152,8 +156,8 @@ class RewardSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 bad(name, "an integer >= 1")
-        if self.step_weights not in ("stride", "one", "mean"):
-            bad("step_weights", "'stride', 'one' or 'mean'")
+        if self.step_weights not in STEP_WEIGHTS:
+            bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "in [0, 1)")
         if self.estimator not in ("mean", "eq6"):
