@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 
@@ -131,13 +132,19 @@ def main(argv=None) -> int:
     ap.add_argument("--numpy-repeats", type=int, default=3)
     ap.add_argument("--refine-steps", type=int, default=0,
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
+    ap.add_argument("--no-retain-memory", action="store_true",
+                    help="let malloc return the step's temporaries to the OS after every step "
+                         "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.no_retain_memory:
+        os.environ["JAXSLAM_RETAIN_MEMORY"] = "0"
 
     import jax
     import jax.numpy as jnp
 
     from jaxslam import filter as F
+    from jaxslam.runtime import retain_freed_memory
     from jaxslam.spec import Scan
 
     log, spec = _setup(args.particles)
@@ -202,7 +209,8 @@ def main(argv=None) -> int:
             ("NumPy float64 reference", np_ms, args.numpy_repeats)]
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
           f"{spec.sensor.n_beams} beams, M={spec.sensor.max_returns}, "
-          f"{spec.sensor.n_vis_bins} visibility bins; compile {compile_s:.2f} s")
+          f"{spec.sensor.n_vis_bins} visibility bins; compile {compile_s:.2f} s; "
+          f"malloc retains freed memory: {retain_freed_memory()}")
     print(f"{'implementation':32s} {'median ms':>10s} {'repeats':>8s}")
     for name, ms, rep in rows:
         print(f"{name:32s} {ms:10.2f} {rep:8d}")
@@ -210,6 +218,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps({"median_ms": jax_ms, "numpy_median_ms": np_ms,
                           "particles": spec.n_particles, "cells": g.n_cells,
+                          "retain_memory": retain_freed_memory(),
                           "compile_s": compile_s}))
     return 0
 

@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from jaxslam.runtime import retain_freed_memory
+
+    retain_freed_memory()  # large XLA temporaries reused, not page-faulted in every step
     try:
         result = args.func(args)
     except UserError as exc:

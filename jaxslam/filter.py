@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxslam import grid as grid_ops
-from jaxslam import measurement, motion, raycast, resampling
+from jaxslam import measurement, motion, raycast, resampling, runtime
 from jaxslam.spec import FilterSpec, Params, Scan
 
 __all__ = [
@@ -92,10 +92,10 @@ def _opaque(logodds, ratio, nearest, params: Params, spec: FilterSpec):
     if spec.opaque_from_scan == "ratio":
         opaque = opaque | (ratio > 1.0)
     elif spec.opaque_from_scan == "endpoint":
-        hits = jnp.zeros((spec.grid.n_cells,), bool)
-        hits = hits.at[jnp.where(nearest >= 0, nearest, spec.grid.n_cells)].set(True,
-                                                                                mode="drop")
-        opaque = opaque | hits.reshape(spec.grid.shape)
+        # Scattering into the thresholded map (not OR-ing a separate hit grid) leaves one
+        # materialised bool grid, so the depth buffer's samples make one gather each.
+        hits = jnp.where(nearest >= 0, nearest, spec.grid.n_cells)
+        opaque = opaque.reshape(-1).at[hits].set(True, mode="drop").reshape(spec.grid.shape)
     return opaque
 
 
@@ -266,17 +266,23 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, par
     return FilterState(log_w, poses, logodds), info
 
 
-def make_filter(spec: FilterSpec, donate: bool = True):
+def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = True):
     """Build ``(init, step)`` for a spec, with ``step`` jitted once.
 
     Args:
         spec: static filter spec.
         donate: donate the state's buffers to the step (the grids are reused in place).
+        retain_memory: apply :func:`jaxslam.runtime.retain_freed_memory` (process-wide), so
+            that the step's large temporaries are not page-faulted in afresh on every call
+            (10 of 27 ms at the note's settings on 2 cores).
 
     Returns:
         ``init(pose=None) -> FilterState`` and
         ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``.
     """
+
+    if retain_memory:
+        runtime.retain_freed_memory()
 
     def _init(pose=None):
         return init_state(spec, pose)

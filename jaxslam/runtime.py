@@ -1,0 +1,62 @@
+"""Process-level settings that the filter's speed depends on.
+
+A filter step at the note's settings allocates some 50 MB of XLA temporaries (the ``S x H x W``
+buffer of eq. 3's sums among them) and frees them when it returns. glibc's ``malloc`` serves
+allocations that large with ``mmap`` and hands them back to the kernel on ``free``, so every
+step page-faults the same 50 MB in again: on the 2-core machine that is 10-11 ms of a 27 ms
+step (``python benchmarks/filter_step.py`` with and without this setting,
+``--no-retain-memory``). :func:`retain_freed_memory` tells ``malloc`` to serve them from its
+heap and keep freed memory for reuse instead.
+
+The cost is that the process keeps its peak heap (for a mission a few hundred MB) rather than
+returning freed memory to the system. The setting is process-wide; :func:`make_filter
+<jaxslam.filter.make_filter>` and the ``jaxslam`` command line apply it unless the environment
+variable ``JAXSLAM_RETAIN_MEMORY=0`` is set. Outside glibc (macOS, musl) it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+
+__all__ = ["retain_freed_memory"]
+
+# mallopt(3) parameters (glibc <malloc.h>).
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_MMAP_THRESHOLD = 1 << 30  # serve allocations below 1 GiB from the heap
+_TRIM_THRESHOLD = (1 << 31) - 1  # never trim the heap's top back to the kernel
+
+_applied: bool | None = None
+
+
+def retain_freed_memory(force: bool = False) -> bool:
+    """Let glibc ``malloc`` keep large freed blocks for reuse (see the module docstring).
+
+    Idempotent; the first call decides. ``JAXSLAM_RETAIN_MEMORY=0`` in the environment turns
+    it off (unless ``force``).
+
+    Returns:
+        Whether the setting is in effect in this process.
+    """
+    global _applied
+    if _applied is not None and not force:
+        return _applied
+    if not force and os.environ.get("JAXSLAM_RETAIN_MEMORY", "1").strip() == "0":
+        _applied = False
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+        gnu = libc.gnu_get_libc_version  # glibc only: mallopt's parameters are glibc's
+    except (OSError, AttributeError):
+        _applied = False
+        return False
+    del gnu
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1
+    ok = (mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1) and ok
+    _applied = ok
+    return ok
