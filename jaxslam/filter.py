@@ -312,11 +312,19 @@ def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = N
         weighted: override: weight the average by the particle weights.
     """
     use_w = (spec.map_estimate == "weighted") if weighted is None else weighted
-    prob = grid_ops.occupancy(state.logodds)
+    s = state.logodds.shape[0]
     if use_w:
         w = jnp.exp(state.log_weights - jax.scipy.special.logsumexp(state.log_weights))
-        return jnp.tensordot(w, prob, axes=1)
-    return jnp.mean(prob, axis=0)
+    else:
+        w = jnp.full((s,), 1.0 / s, state.logodds.dtype)
+
+    # A loop over the particles accumulating one grid: XLA's reduction over the leading
+    # (particle) axis of the (S, H, W) stack ran 12x slower on the CPU (18 ms against 1.5 ms
+    # at the note's settings), and a dot materialises every particle's occupancy first.
+    def add(i, acc):
+        return acc + w[i] * grid_ops.occupancy(state.logodds[i])
+
+    return jax.lax.fori_loop(0, s, add, jnp.zeros(state.logodds.shape[1:], w.dtype))
 
 
 def run(key, state: FilterState, controls, scans: Scan, params: Params, spec: FilterSpec):

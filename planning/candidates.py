@@ -279,10 +279,11 @@ def plan_candidates(
     start = pose_cell(pose, spec)
     res = spec.resolution
     fr = find_frontiers(p, settings)
-    trav, _ = traversable_space(fr.classes, start, settings.robot_radius, res)
+    tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
+    trav, _ = traversable_space(fr.classes, start, settings.robot_radius, res,
+                                settings.unknown_speck_cells)
     reachable = reachable_from(trav, start)
     near_dist, near_idx = _nearest_reachable(reachable)
-    tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
 
     def to_point(cell):
         return cells_to_points(np.asarray(cell)[None], spec)[0]

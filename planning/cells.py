@@ -25,6 +25,7 @@ __all__ = [
     "disc_kernel",
     "pose_cell",
     "thin_free_space",
+    "unknown_specks",
 ]
 
 FREE = np.int8(0)
@@ -108,24 +109,58 @@ def disc_kernel(radius_cells: float) -> np.ndarray:
     return ((o[:, None] ** 2 + o[None, :] ** 2) <= radius_cells**2 + 1e-9).astype(np.uint8)
 
 
-def thin_free_space(classes: np.ndarray, robot_radius: float, resolution: float) -> np.ndarray:
+def thin_free_space(classes: np.ndarray, robot_radius: float, resolution: float,
+                    speck_cells: int = 0) -> np.ndarray:
     """Free space eroded by the robot's disc (the note: "thinned accordingly").
 
     A cell is kept when every cell whose centre lies within ``robot_radius`` of its centre is
     free; unknown and occupied cells, and everything outside the grid, are not traversable.
+    With ``speck_cells > 0``, unknown *specks* (8-connected unknown components of at most that
+    many cells whose every neighbour is free) count as free for the erosion. Single cells that
+    the particles disagree on (their average occupancy between the thresholds) dot the free
+    space of a SLAM map, and each would punch a hole of the robot's size into it: two of them
+    in a doorway close the door. A speck of unknown in free space cannot hide an obstacle
+    bigger than itself; occupied cells always stay obstacles.
 
     Args:
         classes: ``(H, W)`` int8 classes.
         robot_radius: the robot's radius in a.u. (>= 0).
         resolution: the cell size in a.u.
+        speck_cells: largest unknown speck treated as free (0: none).
 
     Returns:
         ``(H, W)`` bool, the thinned free space.
     """
-    free = (classes == FREE).astype(np.uint8)
+    free = classes == FREE
+    if speck_cells > 0:
+        free = free | unknown_specks(classes, speck_cells)
     kernel = disc_kernel(robot_radius / resolution)
-    thinned = cv2.erode(free, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    thinned = cv2.erode(free.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
+                        borderValue=0)
     return thinned.astype(bool)
+
+
+def unknown_specks(classes: np.ndarray, max_cells: int) -> np.ndarray:
+    """Unknown components of at most ``max_cells`` cells enclosed by free cells, ``(H, W)`` bool.
+
+    A component is enclosed when all cells 8-adjacent to it are free and it does not touch the
+    grid's border.
+    """
+    unknown = (classes == UNKNOWN).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(unknown, connectivity=8)
+    small = np.zeros(n, bool)
+    small[1:] = stats[1:, cv2.CC_STAT_AREA] <= max_cells
+    if not small.any():
+        return np.zeros(classes.shape, bool)
+    cand = small[labels]
+    # Components next to a non-free, non-candidate cell (occupied, a big unknown region, the
+    # border) are not specks: dilate the "blocking" cells and drop the labels they touch.
+    blocking = ~((classes == FREE) | cand)
+    blocking = np.pad(blocking, 1, constant_values=True)
+    near = cv2.dilate(blocking.astype(np.uint8), np.ones((3, 3), np.uint8))[1:-1, 1:-1] > 0
+    touched = np.unique(labels[cand & near])
+    small[touched] = False
+    return small[labels]
 
 
 def pose_cell(pose, spec: GridSpec) -> tuple[int, int]:

@@ -218,7 +218,8 @@ def extract_path(field: PathField, goal: tuple[int, int]) -> np.ndarray | None:
 
 
 def traversable_space(
-    classes: np.ndarray, start: tuple[int, int], robot_radius: float, resolution: float
+    classes: np.ndarray, start: tuple[int, int], robot_radius: float, resolution: float,
+    speck_cells: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Thinned free space, plus an escape zone joining the robot to it when it is off it.
 
@@ -232,12 +233,14 @@ def traversable_space(
         start: ``(row, col)`` of the robot.
         robot_radius: a.u.
         resolution: a.u. per cell.
+        speck_cells: unknown specks up to this size count as free
+            (:func:`planning.cells.thin_free_space`).
 
     Returns:
         ``(traversable (H, W) bool, escape (H, W) bool)``; ``escape`` marks the added cells
         (empty when the robot is on the thinned space).
     """
-    thinned = thin_free_space(classes, robot_radius, resolution)
+    thinned = thin_free_space(classes, robot_radius, resolution, speck_cells)
     escape = np.zeros_like(thinned)
     r, c = start
     if not thinned[r, c]:

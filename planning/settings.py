@@ -52,6 +52,10 @@ class PlannerSettings:
         reach_margin: a frontier cell counts as reachable when a reachable thinned cell lies
             within ``robot_radius + reach_margin`` of it (the thinned space never touches a
             frontier cell itself, which borders unknown space); the path goes to that cell.
+        unknown_speck_cells: before thinning, unknown components of at most this many cells
+            enclosed by free cells count as free (:func:`planning.cells.thin_free_space`):
+            cells the particles disagree on dot a SLAM map, and each would otherwise cut a
+            robot-sized hole into the free space (0: off).
         step_length: the longest distance ``d`` of one control (a.u.); each control is one
             time step of the mission.
         turn_in_place_above: a waypoint whose bearing from the heading exceeds this (rad) is
@@ -80,6 +84,7 @@ class PlannerSettings:
     occupied_clearance: int = 1
     robot_radius: float = 0.15
     reach_margin: float = 0.05
+    unknown_speck_cells: int = 4
     step_length: float = 0.1
     turn_in_place_above: float = math.pi / 6
     k_max: int = 12
@@ -114,6 +119,8 @@ class PlannerSettings:
             bad("robot_radius", ">= 0")
         if self.reach_margin < 0:
             bad("reach_margin", ">= 0")
+        if self.unknown_speck_cells < 0:
+            bad("unknown_speck_cells", ">= 0")
         if not self.step_length > 0:
             bad("step_length", "> 0")
         if not 0 <= self.turn_in_place_above <= math.pi:

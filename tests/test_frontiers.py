@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from planning.cells import FREE, OCCUPIED, UNKNOWN, classify, disc_kernel, thin_free_space
+from planning.cells import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    classify,
+    disc_kernel,
+    thin_free_space,
+    unknown_specks,
+)
 from planning.frontiers import find_frontiers, termination
 from planning.settings import PlannerSettings
 
@@ -177,6 +185,46 @@ def test_disc_and_erosion_by_hand():
     want[2:5, 2:5] = True  # 2 cells away from the grid edge ...
     want[2, 3] = False  # ... and more than 2 from (0, 3)
     np.testing.assert_array_equal(thin, want)
+
+
+def test_unknown_specks_by_hand():
+    # A 2-cell unknown speck in free space, a 5-cell one, a 1-cell one touching a wall cell,
+    # and an unknown cell on the border: only the first counts as a speck for max_cells=4.
+    rows = ["..............",
+            "..??..........",
+            ".......???....",
+            "........??....",
+            "...........?#.",
+            "?............."]
+    classes = classify(draw(rows))
+    got = unknown_specks(classes, 4)
+    want = np.zeros(classes.shape, bool)
+    want[1, 2:4] = True
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(unknown_specks(classes, 5)[2:4], (classes == UNKNOWN)[2:4])
+    assert not unknown_specks(classes, 0).any()
+
+
+def test_thinning_ignores_unknown_specks_but_not_occupied_ones():
+    # A corridor 9 cells wide (rows 1-9) with one unknown cell in its middle: a robot of
+    # radius 2 cells passes it only when the speck counts as free. An occupied cell there
+    # always blocks.
+    classes = np.full((11, 20), FREE, dtype=np.int8)
+    classes[0, :] = classes[10, :] = OCCUPIED
+    classes[5, 10] = UNKNOWN
+    res = 0.1
+    plain = thin_free_space(classes, robot_radius=0.25, resolution=res)
+    specks = thin_free_space(classes, robot_radius=0.25, resolution=res, speck_cells=4)
+    assert not plain[:, 10].any()  # the speck's disc meets the walls' ones: the corridor is cut
+    assert plain[3:8, 2:7].all()
+    # with the speck ignored the thinned corridor is rows 3-7 over the whole length
+    # (columns 2-17: two cells from the grid's left and right edges)
+    want = np.zeros_like(specks)
+    want[3:8, 2:18] = True
+    np.testing.assert_array_equal(specks, want)
+    classes[5, 10] = OCCUPIED
+    np.testing.assert_array_equal(
+        thin_free_space(classes, robot_radius=0.25, resolution=res, speck_cells=4), plain)
 
 
 def test_occupied_clearance_drops_frontier_cells_near_walls():
