@@ -132,6 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--numpy-repeats", type=int, default=3)
     ap.add_argument("--refine-steps", type=int, default=0,
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
+    ap.add_argument("--refine-method", default="bhhh", choices=("bhhh", "newton"),
+                    help="FilterSpec.refine_method")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
                          "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")
@@ -148,7 +150,8 @@ def main(argv=None) -> int:
     from jaxslam.spec import Scan
 
     log, spec = _setup(args.particles)
-    spec = dataclasses.replace(spec, refine_steps=args.refine_steps)
+    spec = dataclasses.replace(spec, refine_steps=args.refine_steps,
+                               refine_method=args.refine_method)
     params = log.sensor.params()
     init, step = F.make_filter(spec)
     state = init()
@@ -205,7 +208,8 @@ def main(argv=None) -> int:
         np_times.append(time.perf_counter() - t)
     np_ms = 1000 * float(np.median(np_times))
 
-    rows = [(f"jaxslam step (jit, refine={args.refine_steps})", jax_ms, args.repeats),
+    label = f"refine={args.refine_steps}" + (f" {args.refine_method}" if args.refine_steps else "")
+    rows = [(f"jaxslam step (jit, {label})", jax_ms, args.repeats),
             ("NumPy float64 reference", np_ms, args.numpy_repeats)]
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
           f"{spec.sensor.n_beams} beams, M={spec.sensor.max_returns}, "

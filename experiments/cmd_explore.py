@@ -57,6 +57,11 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
                    help="gradient-refined proposal steps per filter step; 0 = the note's "
                         f"plain proposal (default {_DEFAULTS.refine_steps})")
+    p.add_argument("--refine-method", choices=["bhhh", "newton"],
+                   default=_DEFAULTS.refine_method,
+                   help="curvature of the refined proposal's steps on eq. 4: bhhh (outer "
+                        "product of per-return gradients) or newton (saddle-free, exact "
+                        f"Hessian) (default {_DEFAULTS.refine_method})")
     p.add_argument("--step-weights", choices=STEP_WEIGHTS,
                    default=_DEFAULTS.step_weights,
                    help="how a path's evaluated steps make its reward: one (each once), "
@@ -99,6 +104,7 @@ def config_from_args(args, **overrides) -> MissionConfig:
         replan_every=args.replan_every,
         return_model=args.return_model,
         refine_steps=args.refine_steps,
+        refine_method=args.refine_method,
         step_weights=args.step_weights,
         tie_tolerance=args.tie_tolerance,
     )

@@ -162,7 +162,8 @@ class MissionConfig:
         return_model: the simulated sensor's return model.
         refine_steps: the filter's gradient-refined proposal (``FilterSpec.refine_steps``);
             0 is the note's plain motion-model proposal. Default 3: on the loop route (five
-            seeds) it brings the mean position error from 0.086 to 0.034 a.u.
+            seeds) it brings the mean position error from 0.086 to 0.033 a.u.
+        refine_method: ``FilterSpec.refine_method`` (``"bhhh"`` or ``"newton"``).
         step_weights: how the reward sums a path's evaluated steps
             (``RewardSettings.step_weights``). Default ``"one"``: with the note's sensor one
             scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every
@@ -197,6 +198,7 @@ class MissionConfig:
     figures: bool = True
     return_model: str = "cell_centre"
     refine_steps: int = 3
+    refine_method: str = "bhhh"
     step_weights: str = "one"
     tie_tolerance: float = 1e-4
 
@@ -232,6 +234,8 @@ class MissionConfig:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
+        if self.refine_method not in ("bhhh", "newton"):
+            bad("refine_method", "bhhh or newton")
         if self.step_weights not in STEP_WEIGHTS:
             bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
@@ -423,7 +427,8 @@ class Mission:
         self.grid = filter_grid_spec(self.world, self.start_pose)
         self.spec = FilterSpec(grid=self.grid, sensor=self.sensor.sensor_spec(),
                                n_particles=int(config.particles),
-                               refine_steps=int(config.refine_steps))
+                               refine_steps=int(config.refine_steps),
+                               refine_method=config.refine_method)
         self.params = self.sensor.params(alpha=float(config.alpha))
         self.settings = config.planner_settings()
         self.baseline = BaselineSettings()

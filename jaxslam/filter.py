@@ -41,6 +41,8 @@ __all__ = [
     "map_estimate",
     "pose_estimate",
     "particle_step",
+    "refine_pose",
+    "refine_pose_bhhh",
 ]
 
 
@@ -172,6 +174,56 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
 
 
+# The outer product over-estimates the curvature away from the peak (every return's gradient
+# counts fully), so the step is also tried at two and four times its length. On the box world
+# of tests/test_refine.py, 3 steps shrink a one-step displacement to 0.62 of it with (1, 0.5)
+# and damping 0.1, to 0.14 with these (saddle-free Newton: 0.13).
+_BHHH_SCALES = (4.0, 2.0, 1.0)
+_BHHH_DAMP = 0.01
+
+
+def refine_pose_bhhh(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
+    """Ascent of the bilinear eq. 4 with the outer-product (BHHH) curvature.
+
+    Eq. 4 is a sum of per-return terms ``l_z(theta)``; the step solves
+    ``(G + mu diag G + eps I) delta = sum_z grad l_z`` with ``G = sum_z grad l_z grad l_z^T``
+    (the Berndt-Hall-Hall-Hausman approximation of the negative Hessian, positive
+    semi-definite by construction, so no eigen-decomposition is needed), ``mu`` =
+    :data:`_BHHH_DAMP`. The per-return gradients come from one forward-mode pass with three
+    tangents. The step is tried at the multiples :data:`_BHHH_SCALES` of its length, each
+    clipped to :data:`_REFINE_MAX_STEP`, and the best is kept only if eq. 4 rises.
+    Returns the refined ``(3,)`` pose.
+    """
+    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
+    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+
+    def terms(p):
+        return measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
+
+    def terms_with_value(p):
+        t = terms(p)
+        return t, t
+
+    jac_terms = jax.jacfwd(terms_with_value, has_aux=True)
+    cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
+    scales = jnp.asarray(_BHHH_SCALES, jnp.float32)
+
+    def body(_, p):
+        jac, t = jac_terms(p)  # (M, 3), (M,)
+        val = jnp.sum(t)
+        g = jnp.sum(jac, axis=0)
+        gram = jac.T @ jac
+        damped = gram + _BHHH_DAMP * jnp.diag(jnp.diag(gram)) + 1e-3 * jnp.eye(3, dtype=gram.dtype)
+        delta = jnp.linalg.solve(damped, g)
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        cand = p[None, :] + jnp.clip(scales[:, None] * delta[None, :], -cap, cap)
+        vals = jax.vmap(lambda q: jnp.sum(terms(q)))(cand)
+        k = jnp.argmax(vals)
+        return jnp.where(vals[k] > val, cand[k], p)
+
+    return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
+
+
 def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
                   spec: FilterSpec):
     """One particle's move, weight and map update (the single-item form; tests use it).
@@ -214,7 +266,8 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     poses = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
         state.poses, control, params.motion_noise, normals)
     if spec.refine_steps > 0:
-        refined = jax.vmap(refine_pose, in_axes=(0, 0, None, None, None))(
+        refine = refine_pose_bhhh if spec.refine_method == "bhhh" else refine_pose
+        refined = jax.vmap(refine, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)
         # Straight-through: the forward pass takes the refined poses, the gradient sees the
         # refinement as a fixed shift of the sampled ones (differentiating the Newton steps

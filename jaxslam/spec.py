@@ -232,6 +232,7 @@ class FilterSpec:
     beam_footprint_bins: int | None = None
     update_vis_slack: float = 0.02
     refine_steps: int = 0
+    refine_method: str = "bhhh"
     update_map: bool = True
 
     def __post_init__(self):
@@ -243,6 +244,9 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
+        if self.refine_method not in ("newton", "bhhh"):
+            raise ValueError(f"refine_method must be 'newton' or 'bhhh', "
+                             f"got {self.refine_method!r}")
         if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
             raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "
                              f"got {self.opaque_from_scan!r}")

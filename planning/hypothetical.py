@@ -163,23 +163,32 @@ def _first_returns_flat(pose, thresholds_flat, base, seed, grid: GridSpec, senso
     bear = jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
     ang = pose[2] + bear
     c, s = jnp.cos(ang), jnp.sin(ang)
-    t = (jnp.arange(n_samp, dtype=jnp.float32) + 0.5) * step  # (K,)
-    px = pose[0] + c[:, None] * t[None, :]
-    py = pose[1] + s[:, None] * t[None, :]
-    col = jnp.floor((px - grid.origin_x) / grid.resolution).astype(jnp.int32)
-    row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
-    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-    flat = jnp.where(inside, row * grid.width + col, 0)
     # The robot stands in its own cell, so that cell never returns (the simulator's robot is
     # never inside an occupied cell).
     pcol = jnp.floor((pose[0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
     prow = jnp.floor((pose[1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
-    own = (row == prow) & (col == pcol)
-    occ = inside & ~own & (hash_bits(seed, flat) < thresholds_flat[base + flat])
-    k = jnp.arange(n_samp, dtype=jnp.int32)
-    first = _min_two_stage(jnp.where(occ, k[None, :], n_samp), n_samp)  # (B,)
+
+    def cells_at(k):
+        """Flat cell index of sample ``k`` of every beam and whether it is a drawn return."""
+        t = (k.astype(jnp.float32) + 0.5) * step
+        col = jnp.floor((pose[0] + c * t - grid.origin_x) / grid.resolution).astype(jnp.int32)
+        row = jnp.floor((pose[1] + s * t - grid.origin_y) / grid.resolution).astype(jnp.int32)
+        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+        flat = jnp.where(inside, row * grid.width + col, 0)
+        own = (row == prow) & (col == pcol)
+        occ = inside & ~own & (hash_bits(seed, flat) < thresholds_flat[base + flat])
+        return flat, occ
+
+    def first_hit(k, first):
+        _, occ = cells_at(k)
+        return jnp.minimum(first, jnp.where(occ, k, n_samp))
+
+    # A running minimum along the beam, unrolled by 5, so XLA never materialises the (B, K)
+    # samples (as in jaxslam.raycast.depth_buffer).
+    first = jax.lax.fori_loop(0, n_samp, first_hit, jnp.full(bear.shape, n_samp, jnp.int32),
+                              unroll=5)
     hit = first < n_samp
-    cell = jnp.take_along_axis(flat, jnp.minimum(first, n_samp - 1)[:, None], axis=1)[:, 0]
+    cell, _ = cells_at(jnp.minimum(first, n_samp - 1))
     crow, ccol = cell // grid.width, cell % grid.width
     dx = grid.origin_x + (ccol.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
     dy = grid.origin_y + (crow.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]

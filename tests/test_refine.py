@@ -1,8 +1,9 @@
-"""The gradient-refined proposal (``FilterSpec.refine_steps``, ``filter.refine_pose``).
+"""The gradient-refined proposal (``FilterSpec.refine_steps`` and ``refine_method``).
 
-Checked against the truth of a hand-made world: from a displaced pose, the damped Newton steps
-on the bilinear eq. 4 move the pose towards the one the scan was taken at, never lower the
-likelihood they climb, and zero steps leave the pose alone.
+Checked against the truth of a hand-made world: from a displaced pose, the steps on the
+bilinear eq. 4 (saddle-free Newton, ``filter.refine_pose``; outer-product curvature,
+``filter.refine_pose_bhhh``) move the pose towards the one the scan was taken at, never lower
+the likelihood they climb, and zero steps leave the pose alone.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from worlds import box_world
 
 from experiments.world import SensorConfig, known_map_logodds
@@ -20,7 +22,8 @@ from jaxslam import measurement
 from jaxslam.spec import FilterSpec, Scan, default_params
 
 
-def test_refinement_climbs_eq4_towards_the_true_pose():
+@pytest.mark.parametrize("method", ["newton", "bhhh"])
+def test_refinement_climbs_eq4_towards_the_true_pose(method):
     world = box_world()
     sensor = SensorConfig(n_beams=180, r_max=1.5, max_clutter=30)
     grid = world.grid_spec  # map frame = world frame
@@ -29,8 +32,9 @@ def test_refinement_climbs_eq4_towards_the_true_pose():
     smooth = dataclasses.replace(spec, likelihood="bilinear")
     params = default_params()
     rng = np.random.default_rng(4)
-    refine = jax.jit(lambda p, z: F.refine_pose(p, logodds, z, params, spec))
-    unrefined = jax.jit(lambda p, z: F.refine_pose(
+    fn = F.refine_pose if method == "newton" else F.refine_pose_bhhh
+    refine = jax.jit(lambda p, z: fn(p, logodds, z, params, spec))
+    unrefined = jax.jit(lambda p, z: fn(
         p, logodds, z, params, dataclasses.replace(spec, refine_steps=0)))
     loglik = jax.jit(lambda p, z: measurement.log_likelihood(p, logodds, None, z, params, smooth))
     before, after = [], []
