@@ -71,6 +71,9 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--tie-tolerance", type=float, default=_DEFAULTS.tie_tolerance,
                    help="Renyi rewards within this fraction of the best tie, and the shortest "
                         f"exploration path among them wins (default {_DEFAULTS.tie_tolerance:g})")
+    p.add_argument("--no-tight-fallback", dest="tight_fallback", action="store_false",
+                   help="when no cluster is reachable, do not plan again on space thinned by "
+                        "the robot's own radius (without --plan-margin) before ending")
 
 
 def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
@@ -105,6 +108,7 @@ def config_from_args(args, **overrides) -> MissionConfig:
         return_model=args.return_model,
         refine_steps=args.refine_steps,
         refine_method=args.refine_method,
+        tight_fallback=args.tight_fallback,
         step_weights=args.step_weights,
         tie_tolerance=args.tie_tolerance,
     )

@@ -46,6 +46,12 @@ The mission ends when the termination test holds at a decision or at the step ca
   and could not clear them);
 * ``"step_cap"``.
 
+When no cluster is reachable on the free space thinned by the planning radius (the robot's
+plus ``plan_margin``), the decision plans once more on space thinned by the robot's own
+radius (:func:`planning.candidates.plan_with_fallback`; counted in ``tight_plans``) before
+the mission may end: doors that the map draws a little narrower than they are close on the
+wider disc first.
+
 ``terminated`` in the metrics is True only for ``"frontier"``; ``clusters_left`` counts the
 clusters with more than 14 cells in the final map, reachable or not.
 
@@ -80,7 +86,7 @@ from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, Wor
 from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec
-from planning.candidates import Blacklist, Candidates, plan_candidates
+from planning.candidates import Blacklist, Candidates, plan_with_fallback
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward
 from planning.planners import PLANNERS, BaselineSettings, make_planner
@@ -164,6 +170,8 @@ class MissionConfig:
             0 is the note's plain motion-model proposal. Default 3: on the loop route (five
             seeds) it brings the mean position error from 0.086 to 0.033 a.u.
         refine_method: ``FilterSpec.refine_method`` (``"bhhh"`` or ``"newton"``).
+        tight_fallback: plan again on space thinned by ``robot_radius`` alone when no
+            cluster is reachable (:func:`planning.candidates.plan_with_fallback`).
         step_weights: how the reward sums a path's evaluated steps
             (``RewardSettings.step_weights``). Default ``"one"``: with the note's sensor one
             scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every
@@ -199,6 +207,7 @@ class MissionConfig:
     return_model: str = "cell_centre"
     refine_steps: int = 3
     refine_method: str = "bhhh"
+    tight_fallback: bool = True
     step_weights: str = "one"
     tie_tolerance: float = 1e-4
 
@@ -450,6 +459,7 @@ class Mission:
         self._figure_slots = _figure_slots(config.decision_figures)
         self.replans: dict[str, int] = {}
         self.n_blacklisted = 0
+        self.n_tight = 0  # decisions planned on the tight fallback (plan_with_fallback)
         self._explore_ends: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
         self.finished = False
@@ -491,8 +501,10 @@ class Mission:
         """
         t0 = time.perf_counter()
         traj = np.asarray(self._est, dtype=np.float64)
-        cands = plan_candidates(self.prob, self.grid, self.pose, traj, self.settings,
-                                self.blacklist, now=self.t)
+        cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj, self.settings,
+                                          self.config.robot_radius if self.config.tight_fallback
+                                          else math.inf, self.blacklist, now=self.t)
+        self.n_tight += int(tight)
         index = len(self.decisions)
         self.replans[trigger] = self.replans.get(trigger, 0) + 1
         if cands.termination.done:
@@ -662,6 +674,7 @@ class Mission:
             decisions=len(self.decisions),
             replans=dict(self.replans),
             blacklisted=int(self.n_blacklisted),
+            tight_plans=int(self.n_tight),
             clusters_left=int(len(self.frontiers.kept)),
             wall_time_s=float(time.perf_counter() - self.t_start),
             seed=int(cfg.seed),

@@ -48,7 +48,14 @@ from planning.paths import (
 )
 from planning.settings import DEFAULT_SETTINGS, PlannerSettings
 
-__all__ = ["Blacklist", "Candidates", "Skipped", "plan_candidates", "revisit_targets"]
+__all__ = [
+    "Blacklist",
+    "Candidates",
+    "Skipped",
+    "plan_candidates",
+    "plan_with_fallback",
+    "revisit_targets",
+]
 
 
 class Blacklist:
@@ -402,3 +409,35 @@ def plan_candidates(
         field=field,
         traversable=trav,
     )
+
+
+def plan_with_fallback(
+    prob: np.ndarray,
+    spec: GridSpec,
+    pose,
+    trajectory,
+    settings: PlannerSettings,
+    tight_radius: float,
+    blacklist: Blacklist | None = None,
+    now: int = 0,
+) -> tuple[Candidates, bool]:
+    """:func:`plan_candidates`, again on less thinned space when no cluster is reachable.
+
+    ``settings.robot_radius`` is the planning radius: the robot's own plus a safety margin for
+    the error of the pose it drives on. A door mapped a little narrower than it is (the walls'
+    blur, two views of one wall from slightly different pose estimates) closes on that radius
+    first; the mission would then stop with every cluster unreachable. When that happens, the
+    candidates are planned once more with ``robot_radius = tight_radius`` (the robot's own).
+
+    Returns:
+        ``(candidates, tight)``; ``tight`` tells whether the fallback's candidates are returned.
+    """
+    cands = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now)
+    term = cands.termination
+    if (term.done and term.reason.startswith("unreachable")
+            and 0.0 <= tight_radius < settings.robot_radius):
+        tight = dataclasses.replace(settings, robot_radius=float(tight_radius))
+        alt = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now)
+        if not alt.termination.done:
+            return alt, True
+    return cands, False

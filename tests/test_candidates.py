@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxslam.spec import GridSpec
-from planning.candidates import Blacklist, plan_candidates, revisit_targets
+from planning.candidates import Blacklist, plan_candidates, plan_with_fallback, revisit_targets
 from planning.cells import UNKNOWN, classify
 from planning.settings import PlannerSettings
 
@@ -246,3 +246,37 @@ def test_renyi_ties_go_to_the_shortest_exploration_path():
     assert choose([9.0, 8.0, 10.0, 5.0], 1e-4) == 2  # a strictly better re-visit wins
     with pytest.raises(ValueError, match="tie_tolerance"):
         RewardSettings(tie_tolerance=-0.1)
+
+
+def test_fallback_plans_through_a_door_only_the_tight_radius_passes():
+    # Two free rooms split by a wall at columns 60-62 with a door of 18 cells (0.36 a.u.),
+    # unknown space beyond the right room's far wall gap: a frontier the robot can only
+    # reach through the door. A disc of radius 0.2 (10 cells) needs a 21-cell gap, one of
+    # 0.15 (7.5 cells) a 16-cell gap.
+    res = 0.02
+    spec = GridSpec(height=100, width=140, resolution=res)
+    prob = np.full(spec.shape, 0.05)
+    prob[:2, :] = prob[-2:, :] = 0.95
+    prob[:, :2] = 0.95
+    prob[:, 60:63] = 0.95
+    prob[41:59, 60:63] = 0.05  # the door
+    prob[:, 120:] = 0.5  # unknown beyond x = 2.4
+    pose = np.array([0.6, 1.0, 0.0])
+    wide = PlannerSettings(robot_radius=0.2, min_cluster_size=14)
+    plain = plan_candidates(prob, spec, pose, None, wide)
+    assert plain.termination.done and plain.termination.reason.startswith("unreachable")
+    cands, tight = plan_with_fallback(prob, spec, pose, None, wide, tight_radius=0.15)
+    assert tight and not cands.termination.done
+    k = int(np.argmax(cands.valid))
+    path = np.asarray(cands.waypoints[k])
+    assert path[-1, 0] > 1.26  # ends beyond the wall (x = 1.20-1.26) ...
+    # sample the waypoint polyline every quarter cell
+    pts = np.concatenate([a + np.linspace(0, 1, 200)[:, None] * (b - a)
+                          for a, b in zip(path[:-1], path[1:])])
+    cols = (pts[:, 0] - spec.origin_x) / res - 0.5
+    rows = (pts[:, 1] - spec.origin_y) / res - 0.5
+    through = (cols > 59) & (cols < 63)
+    assert through.any() and np.all((rows[through] >= 41) & (rows[through] <= 58))  # by the door
+    # a radius that does not pass the door either gives the plain result back
+    same, tight = plan_with_fallback(prob, spec, pose, None, wide, tight_radius=0.19)
+    assert not tight and same.termination.done
