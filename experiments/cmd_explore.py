@@ -73,7 +73,7 @@ def add_mission_options(p, sweep: bool = False) -> None:
                         f"exploration path among them wins (default {_DEFAULTS.tie_tolerance:g})")
     p.add_argument("--no-tight-fallback", dest="tight_fallback", action="store_false",
                    help="when no cluster is reachable, do not plan again on space thinned by "
-                        "the robot's own radius (without --plan-margin) before ending")
+                        "the robot's own radius (without the planning margin) before ending")
 
 
 def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
