@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--numpy-repeats", type=int, default=3)
     ap.add_argument("--refine-steps", type=int, default=0,
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
-    ap.add_argument("--refine-method", default="bhhh", choices=("bhhh", "newton"),
+    ap.add_argument("--refine-method", default="newton", choices=("newton", "bhhh"),
                     help="FilterSpec.refine_method")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "

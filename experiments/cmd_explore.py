@@ -57,11 +57,12 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
                    help="gradient-refined proposal steps per filter step; 0 = the note's "
                         f"plain proposal (default {_DEFAULTS.refine_steps})")
-    p.add_argument("--refine-method", choices=["bhhh", "newton"],
+    p.add_argument("--refine-method", choices=["newton", "bhhh"],
                    default=_DEFAULTS.refine_method,
-                   help="curvature of the refined proposal's steps on eq. 4: bhhh (outer "
-                        "product of per-return gradients) or newton (saddle-free, exact "
-                        f"Hessian) (default {_DEFAULTS.refine_method})")
+                   help="curvature of the refined proposal's steps on eq. 4: newton "
+                        "(saddle-free, exact Hessian) or bhhh (outer product of per-return "
+                        "gradients: half the cost, worse in missions) "
+                        f"(default {_DEFAULTS.refine_method})")
     p.add_argument("--step-weights", choices=STEP_WEIGHTS,
                    default=_DEFAULTS.step_weights,
                    help="how a path's evaluated steps make its reward: one (each once), "

@@ -168,8 +168,9 @@ class MissionConfig:
         return_model: the simulated sensor's return model.
         refine_steps: the filter's gradient-refined proposal (``FilterSpec.refine_steps``);
             0 is the note's plain motion-model proposal. Default 3: on the loop route (five
-            seeds) it brings the mean position error from 0.086 to 0.033 a.u.
-        refine_method: ``FilterSpec.refine_method`` (``"bhhh"`` or ``"newton"``).
+            seeds) it brings the mean position error from 0.086 to 0.034 a.u.
+        refine_method: ``FilterSpec.refine_method`` (``"newton"`` or the cheaper ``"bhhh"``,
+            which did worse in missions).
         tight_fallback: plan again on space thinned by ``robot_radius`` alone when no
             cluster is reachable (:func:`planning.candidates.plan_with_fallback`).
         step_weights: how the reward sums a path's evaluated steps
@@ -206,7 +207,7 @@ class MissionConfig:
     figures: bool = True
     return_model: str = "cell_centre"
     refine_steps: int = 3
-    refine_method: str = "bhhh"
+    refine_method: str = "newton"
     tight_fallback: bool = True
     step_weights: str = "one"
     tie_tolerance: float = 1e-4
@@ -243,8 +244,8 @@ class MissionConfig:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
-        if self.refine_method not in ("bhhh", "newton"):
-            bad("refine_method", "bhhh or newton")
+        if self.refine_method not in ("newton", "bhhh"):
+            bad("refine_method", "newton or bhhh")
         if self.step_weights not in STEP_WEIGHTS:
             bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):

@@ -209,6 +209,16 @@ class FilterSpec:
             brings the loop route's mean position error (S = 40, five seeds) from 0.086 to
             0.034 a.u. The weights are not
             corrected for the changed proposal (as in GMapping), so this is an approximation.
+        refine_method: how the refined proposal climbs eq. 4: ``"newton"`` (default: the
+            saddle-free Newton steps on the exact Hessian, :func:`jaxslam.filter.refine_pose`)
+            or ``"bhhh"`` (the outer product of the per-return gradients as the curvature,
+            :func:`jaxslam.filter.refine_pose_bhhh`). On the loop route (S = 40, keys 1-5 /
+            101-105) both reach 0.032-0.035 a.u. with 3 steps, and a step costs 155 ms with
+            ``"newton"`` against 74 ms with ``"bhhh"`` on one core (plain: 37). In missions
+            ``"bhhh"`` did worse (10 paper-office runs, ``mean`` step weights: mean position
+            error 0.125 against 0.054, 49 collisions against 2), so it is not the default.
+            A Gauss-Newton scan-to-map matcher in the manner of Hector SLAM (residual
+            ``1 - M(e_z)`` on the bilinear occupancy) was measured too and dropped: 0.064.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
@@ -232,7 +242,7 @@ class FilterSpec:
     beam_footprint_bins: int | None = None
     update_vis_slack: float = 0.02
     refine_steps: int = 0
-    refine_method: str = "bhhh"
+    refine_method: str = "newton"
     update_map: bool = True
 
     def __post_init__(self):

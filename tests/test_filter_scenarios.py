@@ -169,10 +169,11 @@ def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
 
 
 def test_refined_slam_on_the_loop_five_seeds_within_0_05(refined_loop_errors):
-    """The gradient-refined proposal (3 steps, the default outer-product curvature), S = 40.
+    """The gradient-refined proposal (3 saddle-free Newton steps, the default), S = 40, 5 seeds.
 
-    Measured 0.033 (keys 1-5) and 0.038 (keys 101-105); the saddle-free Newton steps
-    (``refine_method="newton"``) 0.034 and 0.032; dead reckoning 0.298. In the default run (about 75 s): one seed's error swings too much for a short
+    Measured 0.034 (keys 1-5) and 0.032 (keys 101-105); the outer-product curvature
+    (``refine_method="bhhh"``) 0.035 and 0.034; dead reckoning 0.298. In the default run
+    (about 75 s): one seed's error swings too much for a short
     version to test the 0.05 bound fairly.
     """
     slam, dr = refined_loop_errors.mean(axis=0)
