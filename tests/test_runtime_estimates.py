@@ -1,0 +1,53 @@
+"""The allocator setting (``jaxslam.runtime``) and the particle-averaged map estimate."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxslam import filter as F
+from jaxslam.spec import FilterSpec, GridSpec
+
+PROBE = "from jaxslam.runtime import retain_freed_memory; print(retain_freed_memory())"
+
+
+def _probe(env_value):
+    env = dict(os.environ)
+    env.pop("JAXSLAM_RETAIN_MEMORY", None)
+    if env_value is not None:
+        env["JAXSLAM_RETAIN_MEMORY"] = env_value
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True,
+                         env=env, timeout=120, check=True).stdout.split()
+    return out[-1] == "True"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt only")
+def test_retain_freed_memory_applies_on_glibc_and_can_be_turned_off():
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("not glibc")
+    assert _probe(None) is True
+    assert _probe("0") is False
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_map_estimate_equals_the_float64_average(weighted):
+    rng = np.random.default_rng(3)
+    s, h, w = 7, 13, 11
+    spec = FilterSpec(grid=GridSpec(height=h, width=w), n_particles=s)
+    lo = rng.normal(0.0, 4.0, (s, h, w))
+    lw = rng.normal(0.0, 1.0, s)
+    lw -= np.log(np.sum(np.exp(lw)))
+    state = F.FilterState(jnp.asarray(lw, jnp.float32), jnp.zeros((s, 3), jnp.float32),
+                          jnp.asarray(lo, jnp.float32))
+    got = np.asarray(F.map_estimate(state, spec, weighted=weighted), np.float64)
+    prob = 1.0 / (1.0 + np.exp(-lo))
+    wts = np.exp(lw) if weighted else np.full(s, 1.0 / s)
+    want = np.einsum("s,shw->hw", wts, prob)
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
