@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--refine-steps", type=int, default=0,
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
     ap.add_argument("--refine-method", default="newton", choices=("newton", "bhhh"),
-                    help="FilterSpec.refine_method")
+                    help="FilterSpec.refine_method (jaxslam.spec.REFINE_METHODS)")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
                          "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")

@@ -17,6 +17,7 @@ from experiments.mission import (
     run_mission,
 )
 from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS
+from jaxslam.spec import REFINE_METHODS
 from planning.planners import PLANNERS
 from planning.reward import STEP_WEIGHTS
 
@@ -57,7 +58,7 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--refine-steps", type=int, default=_DEFAULTS.refine_steps,
                    help="gradient-refined proposal steps per filter step; 0 = the note's "
                         f"plain proposal (default {_DEFAULTS.refine_steps})")
-    p.add_argument("--refine-method", choices=["newton", "bhhh"],
+    p.add_argument("--refine-method", choices=REFINE_METHODS,
                    default=_DEFAULTS.refine_method,
                    help="curvature of the refined proposal's steps on eq. 4: newton "
                         "(saddle-free, exact Hessian) or bhhh (outer product of per-return "

@@ -85,7 +85,7 @@ from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World, filter_grid_spec
 from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
-from jaxslam.spec import FilterSpec
+from jaxslam.spec import REFINE_METHODS, FilterSpec
 from planning.candidates import Blacklist, Candidates, plan_with_fallback
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward
@@ -244,8 +244,8 @@ class MissionConfig:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
-        if self.refine_method not in ("newton", "bhhh"):
-            bad("refine_method", "newton or bhhh")
+        if self.refine_method not in REFINE_METHODS:
+            bad("refine_method", f"one of {', '.join(REFINE_METHODS)}")
         if self.step_weights not in STEP_WEIGHTS:
             bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
@@ -502,9 +502,9 @@ class Mission:
         """
         t0 = time.perf_counter()
         traj = np.asarray(self._est, dtype=np.float64)
+        tight_radius = self.config.robot_radius if self.config.tight_fallback else None
         cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj, self.settings,
-                                          self.config.robot_radius if self.config.tight_fallback
-                                          else math.inf, self.blacklist, now=self.t)
+                                          tight_radius, self.blacklist, now=self.t)
         self.n_tight += int(tight)
         index = len(self.decisions)
         self.replans[trigger] = self.replans.get(trigger, 0) + 1

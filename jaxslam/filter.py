@@ -128,6 +128,32 @@ _REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
 _REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step tried
 
 
+def _bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec):
+    """Eq. 4's per-return terms, bilinear and without the occlusion test, as ``pose -> (M,)``.
+
+    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`).
+    """
+    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
+    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+    return lambda p: measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
+
+
+def _best_step(f, p, val, delta, scales, cap, clip_first: bool):
+    """The best of ``p + scale * delta`` over ``scales``, if it beats ``val = f(p)``; else ``p``.
+
+    A non-finite ``delta`` is no step. ``cap`` bounds each coordinate of the step: of ``delta``
+    before scaling (``clip_first``, the scales are fractions) or of each scaled step.
+    """
+    delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+    if clip_first:
+        cand = p[None, :] + scales[:, None] * jnp.clip(delta, -cap, cap)[None, :]
+    else:
+        cand = p[None, :] + jnp.clip(scales[:, None] * delta[None, :], -cap, cap)
+    vals = jax.vmap(f)(cand)
+    k = jnp.argmax(vals)
+    return jnp.where(vals[k] > val, cand[k], p)
+
+
 def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     """Newton ascent of the bilinear eq. 4 in the pose (``spec.refine_steps`` steps).
 
@@ -140,11 +166,10 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     on the loop route (S = 40, five seeds) the mean position error went from 0.052 with it
     to 0.034. Returns the refined ``(3,)`` pose.
     """
-    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
-    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+    terms = _bilinear_terms(logodds, scan, params, spec)
 
     def f(p):
-        return measurement.log_likelihood(p, logodds, depth, scan, params, smooth)
+        return jnp.sum(terms(p))
 
     def grad_with_value(p):
         val, g = jax.value_and_grad(f)(p)
@@ -163,13 +188,8 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
         lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
         lam = jnp.abs(lam) + 1e-3 + 0.1 * jnp.max(jnp.abs(lam))
         delta = vec @ ((vec.T @ g) / lam)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        delta = jnp.clip(delta, -cap, cap)
         # Backtracking: the best of the full step and its halvings, kept only if it climbs.
-        cand = p[None, :] + scales[:, None] * delta[None, :]
-        vals = jax.vmap(f)(cand)
-        k = jnp.argmax(vals)
-        return jnp.where(vals[k] > val, cand[k], p)
+        return _best_step(f, p, val, delta, scales, cap, clip_first=True)
 
     return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
 
@@ -194,11 +214,7 @@ def refine_pose_bhhh(pose, logodds, scan: Scan, params: Params, spec: FilterSpec
     clipped to :data:`_REFINE_MAX_STEP`, and the best is kept only if eq. 4 rises.
     Returns the refined ``(3,)`` pose.
     """
-    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
-    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
-
-    def terms(p):
-        return measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
+    terms = _bilinear_terms(logodds, scan, params, spec)
 
     def terms_with_value(p):
         t = terms(p)
@@ -215,11 +231,8 @@ def refine_pose_bhhh(pose, logodds, scan: Scan, params: Params, spec: FilterSpec
         gram = jac.T @ jac
         damped = gram + _BHHH_DAMP * jnp.diag(jnp.diag(gram)) + 1e-3 * jnp.eye(3, dtype=gram.dtype)
         delta = jnp.linalg.solve(damped, g)
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        cand = p[None, :] + jnp.clip(scales[:, None] * delta[None, :], -cap, cap)
-        vals = jax.vmap(lambda q: jnp.sum(terms(q)))(cand)
-        k = jnp.argmax(vals)
-        return jnp.where(vals[k] > val, cand[k], p)
+        return _best_step(lambda q: jnp.sum(terms(q)), p, val, delta, scales, cap,
+                          clip_first=False)
 
     return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
 

@@ -48,12 +48,13 @@ def retain_freed_memory(force: bool = False) -> bool:
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-        gnu = libc.gnu_get_libc_version  # glibc only: mallopt's parameters are glibc's
-    except (OSError, AttributeError):
+    except OSError:
+        libc = None
+    # glibc only: the mallopt parameters below are glibc's.
+    if libc is None or not hasattr(libc, "gnu_get_libc_version") or not hasattr(libc, "mallopt"):
         _applied = False
         return False
-    del gnu
+    mallopt = libc.mallopt
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1

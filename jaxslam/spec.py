@@ -45,6 +45,7 @@ __all__ = [
     "Scan",
     "default_params",
     "MOTION_NOISE_DEFAULT",
+    "REFINE_METHODS",
 ]
 
 
@@ -161,6 +162,10 @@ class SensorSpec:
         return b
 
 
+REFINE_METHODS = ("newton", "bhhh")
+"""The refined proposal's step rules (:class:`FilterSpec` ``refine_method``), default first."""
+
+
 @_static_pytree
 @dataclasses.dataclass(frozen=True)
 class FilterSpec:
@@ -254,8 +259,8 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
-        if self.refine_method not in ("newton", "bhhh"):
-            raise ValueError(f"refine_method must be 'newton' or 'bhhh', "
+        if self.refine_method not in REFINE_METHODS:
+            raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")
         if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
             raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "

@@ -417,7 +417,7 @@ def plan_with_fallback(
     pose,
     trajectory,
     settings: PlannerSettings,
-    tight_radius: float,
+    tight_radius: float | None,
     blacklist: Blacklist | None = None,
     now: int = 0,
 ) -> tuple[Candidates, bool]:
@@ -426,16 +426,16 @@ def plan_with_fallback(
     ``settings.robot_radius`` is the planning radius: the robot's own plus a safety margin for
     the error of the pose it drives on. A door mapped a little narrower than it is (the walls'
     blur, two views of one wall from slightly different pose estimates) closes on that radius
-    first; the mission would then stop with every cluster unreachable. When that happens, the
-    candidates are planned once more with ``robot_radius = tight_radius`` (the robot's own).
+    first; the mission would then stop with every cluster unreachable. When that happens (the
+    test holds while clusters are kept), the candidates are planned once more with
+    ``robot_radius = tight_radius`` (the robot's own; ``None``: no second try).
 
     Returns:
         ``(candidates, tight)``; ``tight`` tells whether the fallback's candidates are returned.
     """
     cands = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now)
-    term = cands.termination
-    if (term.done and term.reason.startswith("unreachable")
-            and 0.0 <= tight_radius < settings.robot_radius):
+    if (cands.termination.done and cands.frontiers.kept.size > 0
+            and tight_radius is not None and 0.0 <= tight_radius < settings.robot_radius):
         tight = dataclasses.replace(settings, robot_radius=float(tight_radius))
         alt = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now)
         if not alt.termination.done:

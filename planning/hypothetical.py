@@ -47,6 +47,7 @@ __all__ = [
     "draw_noise",
     "draw_scan",
     "draw_scan_in_stack",
+    "first_hit_samples",
     "first_returns",
     "hash_bits",
     "occupancy_thresholds",
@@ -141,54 +142,60 @@ def _n_samples(grid: GridSpec, sensor: SensorSpec, ray_step: float) -> int:
     return int(math.ceil(sensor.r_max / (ray_step * grid.resolution)))
 
 
-def _min_two_stage(x, fill):
-    """Minimum over the last axis, reduced in two stages (keeps XLA's CPU reduction fused)."""
-    n = x.shape[-1]
-    k1 = next((k for k in (5, 4, 6, 8, 3, 2) if n % k == 0 and n > k), 1)
-    if k1 == 1 and n > 16:
-        k1 = 5
-    if k1 > 1:
-        pad = (-n) % k1
-        if pad:
-            x = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, pad)], constant_values=fill)
-        x = x.reshape(x.shape[:-1] + (k1, -1)).min(axis=-1)
-    return x.min(axis=-1)
+def first_hit_samples(origin, cos_a, sin_a, n_samp: int, step: float, grid: GridSpec,
+                      is_hit):
+    """The first sample along each ray whose cell ``is_hit``, and that cell.
+
+    Ray ``i`` is sampled at ``origin + (k + 1/2) step (cos_a[i], sin_a[i])``, ``k < n_samp``.
+    A running minimum of the hit index along the ray, unrolled by 5, so XLA never
+    materialises the ``(rays, n_samp)`` samples (as :func:`jaxslam.raycast.depth_buffer`).
+
+    Args:
+        origin: ``(2,)``.
+        cos_a, sin_a: ``(R,)`` ray directions.
+        n_samp, step: samples per ray and their spacing (a.u.).
+        grid: the grid geometry.
+        is_hit: ``(flat, row, col, inside) -> (R,) bool`` for the cells of one sample (``flat``
+            is clipped to 0 outside the grid).
+
+    Returns:
+        ``(first (R,) int32, cell (R,) int32)``: ``first == n_samp`` where no sample hits;
+        ``cell`` the flat index of the first hit sample's cell (meaningless without a hit).
+    """
+    def cells_at(k):
+        t = (k.astype(jnp.float32) + 0.5) * step
+        col = jnp.floor((origin[0] + cos_a * t - grid.origin_x) / grid.resolution)
+        row = jnp.floor((origin[1] + sin_a * t - grid.origin_y) / grid.resolution)
+        col, row = col.astype(jnp.int32), row.astype(jnp.int32)
+        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
+        return jnp.where(inside, row * grid.width + col, 0), row, col, inside
+
+    def first_hit(k, first):
+        return jnp.minimum(first, jnp.where(is_hit(*cells_at(k)), k, n_samp))
+
+    first = jax.lax.fori_loop(0, n_samp, first_hit, jnp.full(cos_a.shape, n_samp, jnp.int32),
+                              unroll=5)
+    cell = cells_at(jnp.minimum(first, n_samp - 1))[0]
+    return first, cell
 
 
 def _first_returns_flat(pose, thresholds_flat, base, seed, grid: GridSpec, sensor: SensorSpec,
                         ray_step: float):
     """:func:`first_returns` on one map inside a stack: cell ``n`` is ``thresholds_flat[base + n]``."""
     n_samp = _n_samples(grid, sensor, ray_step)
-    step = ray_step * grid.resolution
-    bear = jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
-    ang = pose[2] + bear
-    c, s = jnp.cos(ang), jnp.sin(ang)
+    ang = pose[2] + jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
     # The robot stands in its own cell, so that cell never returns (the simulator's robot is
     # never inside an occupied cell).
     pcol = jnp.floor((pose[0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
     prow = jnp.floor((pose[1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
 
-    def cells_at(k):
-        """Flat cell index of sample ``k`` of every beam and whether it is a drawn return."""
-        t = (k.astype(jnp.float32) + 0.5) * step
-        col = jnp.floor((pose[0] + c * t - grid.origin_x) / grid.resolution).astype(jnp.int32)
-        row = jnp.floor((pose[1] + s * t - grid.origin_y) / grid.resolution).astype(jnp.int32)
-        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-        flat = jnp.where(inside, row * grid.width + col, 0)
+    def drawn_return(flat, row, col, inside):
         own = (row == prow) & (col == pcol)
-        occ = inside & ~own & (hash_bits(seed, flat) < thresholds_flat[base + flat])
-        return flat, occ
+        return inside & ~own & (hash_bits(seed, flat) < thresholds_flat[base + flat])
 
-    def first_hit(k, first):
-        _, occ = cells_at(k)
-        return jnp.minimum(first, jnp.where(occ, k, n_samp))
-
-    # A running minimum along the beam, unrolled by 5, so XLA never materialises the (B, K)
-    # samples (as in jaxslam.raycast.depth_buffer).
-    first = jax.lax.fori_loop(0, n_samp, first_hit, jnp.full(bear.shape, n_samp, jnp.int32),
-                              unroll=5)
+    first, cell = first_hit_samples(pose[:2], jnp.cos(ang), jnp.sin(ang), n_samp,
+                                    ray_step * grid.resolution, grid, drawn_return)
     hit = first < n_samp
-    cell, _ = cells_at(jnp.minimum(first, n_samp - 1))
     crow, ccol = cell // grid.width, cell % grid.width
     dx = grid.origin_x + (ccol.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
     dy = grid.origin_y + (crow.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]

@@ -111,6 +111,7 @@ _BIG_EXPONENT = 1.0
 STEP_WEIGHTS = ("stride", "one", "mean")
 """How a path's evaluated steps make its reward (:class:`RewardSettings` ``step_weights``)."""
 
+
 @dataclasses.dataclass(frozen=True)
 class RewardSettings:
     """Static settings of the reward (shapes and structural options).
@@ -379,21 +380,11 @@ def _depth_buffer_fast(position, opaque_flat, base, vspec: FilterSpec):
     meets a cell whose centre is nearer, at most by a fraction of a cell.
     """
     grid, sensor = vspec.grid, vspec.sensor
-    n_bins = sensor.n_vis_bins
+    dirs = jnp.asarray(raycast.bin_directions(sensor.n_vis_bins), dtype=jnp.float32)
     n_samp = raycast.n_ray_samples(grid, sensor)
-    step = sensor.ray_step * grid.resolution
-    dirs = jnp.asarray(raycast.bin_directions(n_bins), dtype=jnp.float32)
-    t = (jnp.arange(n_samp, dtype=jnp.float32) + 0.5) * step
-    px = position[0] + dirs[:, 0:1] * t[None, :]
-    py = position[1] + dirs[:, 1:2] * t[None, :]
-    col = jnp.floor((px - grid.origin_x) / grid.resolution).astype(jnp.int32)
-    row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
-    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-    flat = jnp.where(inside, row * grid.width + col, 0)
-    hit = inside & (opaque_flat[base + flat] > 0)
-    k = jnp.arange(n_samp, dtype=jnp.int32)
-    first = hypothetical._min_two_stage(jnp.where(hit, k[None, :], n_samp), n_samp)
-    cell = jnp.take_along_axis(flat, jnp.minimum(first, n_samp - 1)[:, None], axis=1)[:, 0]
+    first, cell = hypothetical.first_hit_samples(
+        position, dirs[:, 0], dirs[:, 1], n_samp, sensor.ray_step * grid.resolution, grid,
+        lambda flat, row, col, inside: inside & (opaque_flat[base + flat] > 0))
     cx = grid.origin_x + ((cell % grid.width).astype(jnp.float32) + 0.5) * grid.resolution
     cy = grid.origin_y + ((cell // grid.width).astype(jnp.float32) + 0.5) * grid.resolution
     dx, dy = cx - position[0], cy - position[1]
