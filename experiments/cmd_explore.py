@@ -64,6 +64,13 @@ def add_mission_options(p, sweep: bool = False) -> None:
                         "(saddle-free, exact Hessian) or bhhh (outer product of per-return "
                         "gradients: half the cost, worse in missions) "
                         f"(default {_DEFAULTS.refine_method})")
+    p.add_argument("--max-turn-deg", type=float, default=_DEFAULTS.max_turn_deg,
+                   help="largest rotation of one turn-in-place control; longer turns are "
+                        f"split, a scan after each part (default {_DEFAULTS.max_turn_deg:g})")
+    p.add_argument("--gate-cells", type=int, default=_DEFAULTS.gate_cells,
+                   help="eq. 3 credits each return to the (2 G + 1)^2 cells around it; 0 = "
+                        "only the cell it lands in, the cell eq. 4 scores it on "
+                        f"(default {_DEFAULTS.gate_cells})")
     p.add_argument("--step-weights", choices=STEP_WEIGHTS,
                    default=_DEFAULTS.step_weights,
                    help="how a path's evaluated steps make its reward: one (each once), "
@@ -73,6 +80,12 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--tie-tolerance", type=float, default=_DEFAULTS.tie_tolerance,
                    help="Renyi rewards within this fraction of the best tie, and the shortest "
                         f"exploration path among them wins (default {_DEFAULTS.tie_tolerance:g})")
+    p.add_argument("--no-bumper", dest="bumper", action="store_false",
+                   help="after a collision, give the filter the commanded control, not the "
+                        "part of it the robot carried out before the wall stopped it")
+    p.add_argument("--backoff", type=float, default=_DEFAULTS.backoff,
+                   help="after a collision, reverse this far (a.u.) before re-planning "
+                        f"(default {_DEFAULTS.backoff:g}; 0: off)")
     p.add_argument("--no-tight-fallback", dest="tight_fallback", action="store_false",
                    help="when no cluster is reachable, do not plan again on space thinned by "
                         "the robot's own radius (without the planning margin) before ending")
@@ -110,7 +123,11 @@ def config_from_args(args, **overrides) -> MissionConfig:
         return_model=args.return_model,
         refine_steps=args.refine_steps,
         refine_method=args.refine_method,
+        gate_cells=args.gate_cells,
+        max_turn_deg=args.max_turn_deg,
         tight_fallback=args.tight_fallback,
+        bumper=args.bumper,
+        backoff=args.backoff,
         step_weights=args.step_weights,
         tie_tolerance=args.tie_tolerance,
     )

@@ -22,6 +22,7 @@ __all__ = ["register", "run", "write_outputs"]
 
 def register(subparsers) -> None:
     from experiments.scenarios import SCENARIOS
+    from jaxslam.spec import REFINE_METHODS, FilterSpec
 
     p = subparsers.add_parser(
         "map", help="run the SLAM filter on a route or a log and write the map",
@@ -37,6 +38,14 @@ def register(subparsers) -> None:
     p.add_argument("--particles", type=int, default=40, help="S (default 40, the note's)")
     p.add_argument("--likelihood", choices=["nearest", "bilinear"], default="nearest")
     p.add_argument("--map-estimate", choices=["mean", "weighted"], default="mean")
+    p.add_argument("--gate-cells", type=int, default=FilterSpec.gate_cells,
+                   help="eq. 3 credits each return to the (2 G + 1)^2 cells around it; 0 = only "
+                        f"the cell it lands in (default {FilterSpec.gate_cells})")
+    p.add_argument("--refine-steps", type=int, default=0,
+                   help="gradient-refined proposal steps per filter step (default 0, the "
+                        "note's plain proposal)")
+    p.add_argument("--refine-method", choices=REFINE_METHODS, default="newton",
+                   help="curvature of the refined proposal (default newton)")
     p.add_argument("--params", metavar="PARAMS.json",
                    help="model parameters (e.g. from 'jaxslam calibrate'); default the note's")
     p.add_argument("--known-poses", action="store_true",
@@ -81,13 +90,19 @@ def run(args) -> int:
 
     if args.particles < 1:
         raise UserError(f"--particles must be >= 1, got {args.particles}")
+    if args.gate_cells < 0:
+        raise UserError(f"--gate-cells must be >= 0, got {args.gate_cells}")
+    if args.refine_steps < 0:
+        raise UserError(f"--refine-steps must be >= 0, got {args.refine_steps}")
     if args.steps is not None and args.steps < 0:
         raise UserError(f"--steps must be >= 0, got {args.steps}")
     log = _load_or_simulate(args)
     params = _params(args, log)
     n_particles = 1 if args.known_poses else args.particles
     spec = filter_spec_for_log(log, n_particles=n_particles, likelihood=args.likelihood,
-                               map_estimate=args.map_estimate)
+                               map_estimate=args.map_estimate, gate_cells=args.gate_cells,
+                               refine_steps=args.refine_steps,
+                               refine_method=args.refine_method)
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
         result = map_log(jax.random.PRNGKey(args.seed), log, params, spec,
@@ -95,6 +110,8 @@ def run(args) -> int:
     metrics = score(result, log)
     metrics.update(particles=n_particles, known_poses=bool(args.known_poses),
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
+                   gate_cells=args.gate_cells, refine_steps=args.refine_steps,
+                   refine_method=args.refine_method,
                    source=str(args.log or args.world or args.scenario or "paper-office"),
                    seed=args.seed)
     out = write_outputs(Path(args.out), result, log, metrics)

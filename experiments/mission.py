@@ -14,11 +14,17 @@ The loop (:class:`Mission`), one time step per control:
    waypoint (waypoints within ``waypoint_tolerance`` count as reached), the true robot
    executes it with motion noise (:class:`experiments.world.TrueRobot`, which stops at walls
    and counts collisions), the world simulates a scan at the true pose and the filter steps
-   with the commanded control and that scan.
+   with the commanded control and that scan. After a collision the filter gets the commanded
+   control with its distance scaled by the fraction the robot covered before it stopped
+   (``bumper``, default on: a bump switch and the wheel encoders tell a real robot that much;
+   without it the filter believes the robot drove the whole step into the wall, its estimate
+   jumps by up to a step length each time, and the next plan, made from that estimate,
+   drives into the wall again: measured on paper-office, seed 2, 20 collisions in a row).
 
 Re-planning triggers, checked after every step, in this order:
 
-* ``collision``: the true robot hit a wall on this step;
+* ``collision``: the true robot hit a wall on this step; it first backs off ``backoff`` a.u.
+  (one time step, a reversing control), then re-plans;
 * ``path_done``: every waypoint of the plan is reached;
 * ``frontier_gone``: (exploration paths) no frontier cell of a kept cluster is left within
   ``frontier_gone_radius`` of the plan's target frontier cell: what it was going to see has
@@ -161,6 +167,8 @@ class MissionConfig:
         plan_margin: extra clearance of the planner's thinning beyond ``robot_radius``
             (the robot drives on its estimated pose, a few cm off).
         step_length: the longest move of one control (a.u.).
+        max_turn_deg: the largest rotation of one turn-in-place control (degrees;
+            ``PlannerSettings.max_turn``).
         waypoint_tolerance: a waypoint within this distance of the estimate is reached.
         frontier_gone_radius: see the module docstring (a.u.).
         decision_figures: how many decision pictures to save (Figure 1).
@@ -171,18 +179,26 @@ class MissionConfig:
             seeds) it brings the mean position error from 0.086 to 0.034 a.u.
         refine_method: ``FilterSpec.refine_method`` (``"newton"`` or the cheaper ``"bhhh"``,
             which did worse in missions).
+        gate_cells: the cells around each return that eq. 3 credits
+            (``FilterSpec.gate_cells``).
         tight_fallback: plan again on space thinned by ``robot_radius`` alone when no
             cluster is reachable (:func:`planning.candidates.plan_with_fallback`).
+        bumper: after a collision, scale the control the filter gets by the fraction of the
+            move carried out (module docstring); False: the commanded control as always.
+        backoff: after a collision the robot reverses this far (a.u., one time step) before
+            it re-plans, so the new path does not start against the wall (0: off).
         step_weights: how the reward sums a path's evaluated steps
-            (``RewardSettings.step_weights``). Default ``"one"``: with the note's sensor one
-            scan resolves the particles' pose spread, so eq. 7 saturates at ``log S`` on every
-            step that sees a mapped wall, and ``"stride"`` (the sum over all steps) then just
-            prefers the longest path; with ``"one"`` every path is scored on the same number
-            of evaluated steps. ``"mean"`` scores a path by its information per step; with
-            ties counted generously (``tie_tolerance`` 0.01) the choice then falls on the
-            shortest exploration path that keeps a mapped wall in view.
+            (``RewardSettings.step_weights``). With the note's sensor one scan resolves the
+            particles' pose spread, so eq. 7 saturates at ``log S`` on every step that sees a
+            mapped wall, and ``"stride"`` (the note's sum over all steps) then just prefers
+            the longest path; ``"one"`` scores every path on the same number of evaluated
+            steps. Default ``"mean"``: a path's information per step; with ties counted
+            generously (``tie_tolerance`` 0.01) the choice then falls on the shortest
+            exploration path that keeps a mapped wall in view. In 30-run paper-office
+            batches ``"one"`` (tie 1e-4) ended 1 mission by the frontier criterion (the rest
+            at the 400-step cap), ``"mean"`` 25.
         tie_tolerance: candidates within this fraction of the best reward count as tied
-            (``RewardSettings.tie_tolerance``); default 1e-4.
+            (``RewardSettings.tie_tolerance``); default 0.01.
     """
 
     scenario: str = DEFAULT_SCENARIO
@@ -201,6 +217,7 @@ class MissionConfig:
     robot_radius: float = ROBOT_RADIUS_DEFAULT
     plan_margin: float = 0.05
     step_length: float = 0.1
+    max_turn_deg: float = 30.0
     waypoint_tolerance: float = 0.05
     frontier_gone_radius: float = 0.2
     decision_figures: int = 3
@@ -208,9 +225,12 @@ class MissionConfig:
     return_model: str = "cell_centre"
     refine_steps: int = 3
     refine_method: str = "newton"
+    gate_cells: int = FilterSpec.gate_cells
     tight_fallback: bool = True
-    step_weights: str = "one"
-    tie_tolerance: float = 1e-4
+    bumper: bool = True
+    backoff: float = 0.05
+    step_weights: str = "mean"
+    tie_tolerance: float = 0.01
 
     def __post_init__(self):
         if self.start is not None:
@@ -246,17 +266,21 @@ class MissionConfig:
             bad("refine_steps", "an integer >= 0")
         if self.refine_method not in REFINE_METHODS:
             bad("refine_method", f"one of {', '.join(REFINE_METHODS)}")
+        if int(self.gate_cells) < 0:
+            bad("gate_cells", "an integer >= 0")
         if self.step_weights not in STEP_WEIGHTS:
             bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "a number in [0, 1)")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
-                     "frontier_gone_radius"):
+                     "frontier_gone_radius", "backoff"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 bad(name, "a finite number >= 0")
         if not (math.isfinite(self.step_length) and self.step_length > 0):
             bad("step_length", "a finite number > 0")
+        if not (math.isfinite(self.max_turn_deg) and 0 < self.max_turn_deg <= 180):
+            bad("max_turn_deg", "a number in (0, 180]")
         if self.decision_figures < 0:
             bad("decision_figures", "an integer >= 0")
         if self.return_model not in ("cell_centre", "exact"):
@@ -281,7 +305,8 @@ class MissionConfig:
     # derived settings ------------------------------------------------------------------------
     def planner_settings(self) -> PlannerSettings:
         return PlannerSettings(robot_radius=self.robot_radius + self.plan_margin,
-                               step_length=self.step_length, occupied_clearance=3)
+                               step_length=self.step_length, occupied_clearance=3,
+                               max_turn=math.radians(self.max_turn_deg))
 
     def reward_settings(self) -> RewardSettings:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
@@ -438,7 +463,8 @@ class Mission:
         self.spec = FilterSpec(grid=self.grid, sensor=self.sensor.sensor_spec(),
                                n_particles=int(config.particles),
                                refine_steps=int(config.refine_steps),
-                               refine_method=config.refine_method)
+                               refine_method=config.refine_method,
+                               gate_cells=int(config.gate_cells))
         self.params = self.sensor.params(alpha=float(config.alpha))
         self.settings = config.planner_settings()
         self.baseline = BaselineSettings()
@@ -482,6 +508,34 @@ class Mission:
         self._clusters = [len(self.frontiers.kept)]
 
     # -- state on the host --------------------------------------------------------------------
+    def _execute(self, u) -> bool:
+        """One time step: the true robot moves, the filter steps, the history grows."""
+        collided = self.robot.move(self.rng, u)
+        self.t += 1
+        self._filter_step(self._odometry(u, collided))
+        self._controls.append(np.asarray(u, dtype=np.float64))
+        self._collided.append(bool(collided))
+        self._true.append(self.robot.pose.copy())
+        self._est.append(self.pose.copy())
+        self._entropy.append(self.entropy)
+        self._clusters.append(len(self.frontiers.kept))
+        if self._bar is not None:
+            self._bar.update(1)
+            self._bar.set_postfix(frontiers=len(self.frontiers.kept),
+                                  entropy=f"{self.entropy:.3f}", refresh=False)
+        return collided
+
+    def back_off(self) -> None:
+        """After a collision: reverse ``backoff`` a.u. along the heading (one time step)."""
+        if self.config.backoff > 0 and self.t < self.config.max_steps:
+            self._execute(np.array([-self.config.backoff, 0.0]))
+
+    def _odometry(self, u, collided: bool):
+        """The control the filter is given for commanded ``u`` (see ``bumper``)."""
+        if not (collided and self.config.bumper):
+            return u
+        return np.array([u[0] * self.robot.fraction, u[1]], dtype=np.float64)
+
     def _filter_step(self, control) -> None:
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
         key = jax.random.fold_in(self._key_filter, self.t)
@@ -575,21 +629,10 @@ class Mission:
             return "path_done"
         u = controls_toward(self.pose, wps[:1], self.config.step_length,
                             turn_in_place_above=self.settings.turn_in_place_above,
+                            max_turn=self.settings.max_turn,
                             tolerance=tol)[0]
-        collided = self.robot.move(self.rng, u)
-        self.t += 1
+        collided = self._execute(u)
         plan["steps"] += 1
-        self._filter_step(u)
-        self._controls.append(np.asarray(u, dtype=np.float64))
-        self._collided.append(bool(collided))
-        self._true.append(self.robot.pose.copy())
-        self._est.append(self.pose.copy())
-        self._entropy.append(self.entropy)
-        self._clusters.append(len(self.frontiers.kept))
-        if self._bar is not None:
-            self._bar.update(1)
-            self._bar.set_postfix(frontiers=len(self.frontiers.kept),
-                                  entropy=f"{self.entropy:.3f}", refresh=False)
         while len(wps) and math.hypot(*(wps[0] - self.pose[:2])) <= tol:
             wps = wps[1:]
         plan["waypoints"] = wps
@@ -640,6 +683,8 @@ class Mission:
                 trig = self.advance()
                 if trig is not None:
                     self._end_plan(trig)
+                    if trig == "collision":
+                        self.back_off()
                     trigger = trig
         finally:
             if self._bar is not None:

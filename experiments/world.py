@@ -30,7 +30,9 @@ is followed exactly:
   bring the disc closer than ``radius`` to an occupied cell (or outside the map), the robot
   stops at the last point that keeps its clearance, the move counts as a collision, and the
   second half-turn is still executed. ``TrueRobot.executed`` records the control actually
-  carried out, so ``apply_control(pose_before, executed) == pose_after``.
+  carried out, so ``apply_control(pose_before, executed) == pose_after``, and
+  ``TrueRobot.fraction`` the fraction of the straight part done before the stop (a bumper
+  and the wheel encoders tell a real robot as much).
 """
 
 from __future__ import annotations
@@ -471,6 +473,9 @@ class TrueRobot:
         pose: current ``(3,)`` float64 pose.
         collisions: number of moves that hit a wall so far.
         executed: the last executed control ``(2,)``.
+        fraction: the fraction of the last move's straight part that was carried out before
+            a wall stopped it (1.0 when it did not collide): what a bumper and the wheel
+            encoders tell the robot.
     """
 
     def __init__(self, world: World, pose, motion_noise=MOTION_NOISE_DEFAULT,
@@ -486,6 +491,7 @@ class TrueRobot:
                              f"radius {self.radius}")
         self.collisions = 0
         self.executed = np.zeros(2)
+        self.fraction = 1.0
 
     def move(self, rng: np.random.Generator, control) -> bool:
         """Execute ``control`` with motion noise; return whether it collided."""
@@ -502,9 +508,12 @@ class TrueRobot:
         s = np.arange(1, n + 1) / n * d
         ok = self.world.is_free(x + s * math.cos(mid), y + s * math.sin(mid), self.radius)
         collided = not bool(np.all(ok))
+        self.fraction = 1.0
         if collided:
             first_bad = int(np.argmin(ok))
-            d = 0.0 if first_bad == 0 else float(s[first_bad - 1])
+            d_cut = 0.0 if first_bad == 0 else float(s[first_bad - 1])
+            self.fraction = d_cut / d if d != 0.0 else 0.0
+            d = d_cut
             self.collisions += 1
         self.executed = np.array([d, dphi])
         self.pose = apply_control_np(self.pose, self.executed)

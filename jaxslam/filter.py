@@ -3,7 +3,7 @@
 Each particle carries a pose and its own occupancy grid (log-odds). One step:
 
 1. sample every particle's pose through the motion model ``pi(theta_k | theta_{k-1}, u_k)``;
-2. gate each return to the cells around it and scatter ``S_n = sum_z g_n / (lambda c)`` (eq. 3);
+2. gate each return to its own cell (or a stencil of cells around it) and scatter ``S_n = sum_z g_n / (lambda c)`` (eq. 3);
 3. cast a polar depth buffer in the particle's own map (opaque: prior occupancy above the
    threshold, or ``S_n > 1`` from this scan, MODEL.md) and find the visible cells;
 4. weight the particle by eq. 4 against its *prior* map;

@@ -5,8 +5,8 @@ Single-particle, single-scan functions; callers ``vmap`` them across particles a
 * ``g_n(z | theta)``: the normalised 2-D Gaussian density in (range, bearing) of a return
   from the centre of cell ``n``, bearing difference wrapped to (-pi, pi].
 * ``c(z) = rho / (pi R_max^2)``: clutter uniform over the disc, in (range, bearing).
-* ``S_n = sum_z g_n(z | theta) / (lambda c(z))`` (eq. 3), gated to a small stencil of cells
-  around each return, where ``g_n`` is not negligible (sigma_r is half a cell).
+* ``S_n = sum_z g_n(z | theta) / (lambda c(z))`` (eq. 3), gated to the cell each return lands
+  in (``FilterSpec.gate_cells = 0``, the default) or to a stencil of cells around it.
 * eq. 4: ``log f(Z | r, theta) = sum_z log([1 - d r_nz] lambda c(z) + d r_nz g_nz(z | theta))``.
 
 Eq. 4 is the note's weight "up to proportionality"; :func:`rfs_log_likelihood` is the

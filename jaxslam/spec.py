@@ -185,7 +185,15 @@ class FilterSpec:
             a known map does; the map update and its visibility casting are skipped.
         map_estimate: ``"mean"`` (the note: the particles' plain average) or ``"weighted"``.
         gate_cells: half-width of the stencil of cells around each return that receive its
-            ``g_n / (lambda c)`` contribution in eq. 3 (2 -> 5 x 5 cells, 4 sigma_r).
+            ``g_n / (lambda c)`` contribution in eq. 3: 0 (default) the cell the return lands
+            in, the cell eq. 4 scores it on (``n_z``); 2 -> 5 x 5 cells, 4 sigma_r. Eq. 3
+            treats the cells as independent, so over a stencil a return off a wall cell's
+            centre also credits the free cell in front of it, 2 sigma_r away, with
+            ``S_n ~ 1000``: every wall is mapped a cell thick towards the viewer. Measured:
+            known-pose mapping of paper-office classifies 0.954 of the observed cells correctly
+            with 2, 0.962 with 1, 0.996 with 0; the loop route's mean position error (S = 40,
+            five seeds) is 0.034 with 2 and 0.018 with 0 (3 refined steps), 0.086 and 0.027
+            with the note's plain proposal.
         opaque_from_scan: visibility treats a cell as opaque when the current scan puts a
             return on it: ``"endpoint"`` (default: the cell nearest each return), ``"ratio"``
             (MODEL.md's literal rule, ``S_n > 1``) or ``"none"``. The literal rule is a trap:
@@ -241,7 +249,7 @@ class FilterSpec:
     n_particles: int = 40
     likelihood: str = "nearest"
     map_estimate: str = "mean"
-    gate_cells: int = 2
+    gate_cells: int = 0
     opaque_from_scan: str = "endpoint"
     likelihood_vis_sigmas: float | None = None
     beam_footprint_bins: int | None = None
@@ -259,6 +267,9 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
+        if isinstance(self.gate_cells, bool) or int(self.gate_cells) != self.gate_cells \
+                or self.gate_cells < 0:
+            raise ValueError(f"gate_cells must be an integer >= 0, got {self.gate_cells!r}")
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")

@@ -368,6 +368,7 @@ def plan_candidates(
             way_pts[1:],
             settings.step_length,
             turn_in_place_above=settings.turn_in_place_above,
+            max_turn=settings.max_turn,
         )
         n = min(len(u), l_max)
         controls[slot, :n] = u[:n]

@@ -31,7 +31,11 @@ The waypoints are then followed by simulating the noise-free motion
 (turn ``dphi/2``, move ``d``, turn ``dphi/2``) with controls of at most ``step_length``:
 
 * if the bearing ``b`` of the next waypoint from the heading exceeds ``turn_in_place_above``,
-  a pure rotation ``(0, b)`` faces it (one time step);
+  a pure rotation faces it: ``(0, b)``, split into rotations of at most ``max_turn`` (one time
+  step each) so the filter sees a scan after every part of a long turn (the motion noise on
+  the heading grows with the turn, and a scan matched after every 30 deg keeps the heading
+  error within the basin of the refined proposal, where one 85 deg turn can leave it 8 deg
+  off for good);
 * else if the waypoint is within one step, ``(dist, 2 b)``: the travel direction
   ``phi + b`` points exactly at it, so the control ends exactly on the waypoint;
 * else ``(step_length, b)``: the turn is blended into the move (travel direction
@@ -224,9 +228,12 @@ def traversable_space(
     """Thinned free space, plus an escape zone joining the robot to it when it is off it.
 
     When the robot's cell is not in the thinned space (the robot stands closer than its radius
-    to an obstacle or unknown cell, e.g. after localisation noise), the free cells within
-    ``robot_radius + 2`` cells of it are added, so the robot can drive out along free space to
-    the nearest thinned cell. The start cell itself is always traversable.
+    to an obstacle or unknown cell, e.g. after localisation noise or a collision), free cells
+    within ``robot_radius + 2`` cells of it are added, so the robot can drive out along free
+    space to the nearest thinned cell: those at least as far from the nearest non-free cell
+    as the robot's own cell (so it drives away from what it stands next to), or, when they
+    do not join the robot to the thinned space, all of them. The start cell itself is always
+    traversable.
 
     Args:
         classes: ``(H, W)`` int8 classes.
@@ -247,7 +254,17 @@ def traversable_space(
         seed = np.zeros(thinned.shape, dtype=np.uint8)
         seed[r, c] = 1
         zone = cv2.dilate(seed, disc_kernel(robot_radius / resolution + 2.0)) > 0
-        escape = zone & (classes == FREE) & ~thinned
+        free = classes == FREE
+        escape = zone & free & ~thinned
+        # Drive out uphill: only the zone's cells at least as far from every non-free cell
+        # as the robot is, so the way out does not graze the obstacle it stands next to
+        # (with the whole zone the shortest path hugs a wall corner the robot just hit).
+        clear = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
+        uphill = escape & (clear >= clear[r, c] - 1e-6)
+        uphill[r, c] = True
+        n, labels = cv2.connectedComponents((thinned | uphill).astype(np.uint8), connectivity=8)
+        if np.any(thinned & (labels == labels[r, c])):
+            escape = uphill
         escape[r, c] = True
     return thinned | escape, escape
 
@@ -328,6 +345,7 @@ def controls_toward(
     step_length: float,
     *,
     turn_in_place_above: float = math.pi / 6,
+    max_turn: float = math.inf,
     tolerance: float = 0.0,
     max_controls: int = 100_000,
 ) -> np.ndarray:
@@ -344,6 +362,8 @@ def controls_toward(
         waypoints: ``(n, 2)`` map-frame points ``(x, y)`` to visit in order.
         step_length: the longest ``d`` of a control (a.u., > 0).
         turn_in_place_above: bearing (rad) above which the robot first turns in place.
+        max_turn: the largest rotation of one turn-in-place control (rad, > 0); a longer
+            turn becomes several controls (default: no limit).
         tolerance: a waypoint within this distance of the pose counts as reached.
         max_controls: a guard against a non-terminating chase.
 
@@ -361,6 +381,8 @@ def controls_toward(
         raise ValueError("waypoints must be finite")
     if not (step_length > 0 and math.isfinite(step_length)):
         raise ValueError(f"step_length must be > 0, got {step_length}")
+    if not max_turn > 0:
+        raise ValueError(f"max_turn must be > 0, got {max_turn}")
     eps = 1e-9
     tol = max(float(tolerance), eps)
     k = 0
@@ -375,7 +397,7 @@ def controls_toward(
             continue
         bearing = _wrap(math.atan2(dy, dx) - pose[2])
         if abs(bearing) > turn_in_place_above:
-            u = (0.0, bearing)
+            u = (0.0, max(-max_turn, min(max_turn, bearing)))
         elif dist <= step_length:
             u = (dist, 2.0 * bearing)
         else:

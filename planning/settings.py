@@ -61,6 +61,11 @@ class PlannerSettings:
         turn_in_place_above: a waypoint whose bearing from the heading exceeds this (rad) is
             first faced by a pure rotation ``(0, bearing)``; below it the turn is blended
             into the move (see :func:`planning.paths.controls_toward`).
+        max_turn: the largest rotation (rad) of one turn-in-place control; longer turns are
+            split, so a scan is filtered after each part. Default pi/6: with the default
+            motion noise (5 % of the turn) one 85 deg turn at the start of a paper-office
+            mission left the estimate 8 deg off, beyond the refined proposal's reach, and
+            the mission never recovered (seed 3, 13 collisions).
         k_max: K, the fixed number of candidate slots in a padded batch.
         l_max: L, the fixed number of control slots per candidate; longer paths are cut
             to their first ``l_max`` controls (flagged ``truncated``).
@@ -87,6 +92,7 @@ class PlannerSettings:
     unknown_speck_cells: int = 4
     step_length: float = 0.1
     turn_in_place_above: float = math.pi / 6
+    max_turn: float = math.pi / 6
     k_max: int = 12
     l_max: int = 120
     n_revisit: int = 3
@@ -125,6 +131,8 @@ class PlannerSettings:
             bad("step_length", "> 0")
         if not 0 <= self.turn_in_place_above <= math.pi:
             bad("turn_in_place_above", "in [0, pi]")
+        if not 0 < self.max_turn <= math.pi:
+            bad("max_turn", "in (0, pi]")
         if self.k_max < 1:
             bad("k_max", ">= 1")
         if self.l_max < 1:

@@ -199,7 +199,7 @@ def move(pose, control, normals, a):
 
 
 def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, ox, oy, p,
-                  n_bins, opaque_logodds=0.0, footprint=3, update_slack=0.02):
+                  n_bins, opaque_logodds=0.0, footprint=3, update_slack=0.02, gate=2):
     """Move, S_n, visibility, eq. 4, eq. 2 with the filter's default options.
 
     Opaque: prior log-odds above the threshold or holding a return's end point; the depth
@@ -207,7 +207,7 @@ def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, 
     in cells up to ``update_slack`` behind the depth.
     """
     new_pose = move(pose, control, normals, p["motion_noise"])
-    S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p)
+    S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p, gate=gate)
     opaque = (logodds > opaque_logodds) | endpoint_cells(new_pose, ranges, bearings, mask,
                                                          logodds.shape, res, ox, oy)
     depth = widen(depth_buffer(new_pose[0], new_pose[1], opaque, res, ox, oy, p["r_max"],

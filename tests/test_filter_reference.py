@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -63,16 +64,18 @@ def as_scan(ranges, bearings, mask):
     return Scan(jnp.asarray(ranges), jnp.asarray(bearings), jnp.asarray(mask))
 
 
+@pytest.mark.parametrize("gate", [0, 1, 2])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_ratio_sum_matches_reference(seed):
+def test_ratio_sum_matches_reference(seed, gate):
     rng = np.random.default_rng(seed)
     params = default_params()
     pose = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(-3, 3)])
     z = box_scan(rng, pose)
+    spec = dataclasses.replace(SPEC, gate_cells=gate)
     got = np.asarray(measurement.ratio_sum(jnp.asarray(pose, jnp.float32), as_scan(*z), params,
-                                           SPEC))
+                                           spec))
     want = npref.ratio_sum(pose, *z, GRID.shape, GRID.resolution, GRID.origin_x,
-                           GRID.origin_y, ref_params(params))
+                           GRID.origin_y, ref_params(params), gate=gate)
     assert want.max() > 100  # the walls were hit
     np.testing.assert_allclose(got, want, rtol=2e-3, atol=1e-6 * want.max())
 
@@ -176,7 +179,8 @@ def test_particle_step_matches_reference(seed):
     z = box_scan(rng, npref.move(pose, control, normals, ref_params(params)["motion_noise"]))
     p_ref, m_ref, ll_ref = npref.particle_step(pose, logodds, normals, control, *z,
                                                GRID.resolution, GRID.origin_x, GRID.origin_y,
-                                               ref_params(params), SENSOR.n_vis_bins)
+                                               ref_params(params), SENSOR.n_vis_bins,
+                                               gate=SPEC.gate_cells)
     p, m, ll = jax.jit(F.particle_step, static_argnums=(6,))(
         jnp.asarray(pose, jnp.float32), jnp.asarray(logodds, jnp.float32),
         jnp.asarray(normals, jnp.float32), jnp.asarray(control, jnp.float32), as_scan(*z),
@@ -268,12 +272,13 @@ def test_static_robot_map_converges_at_the_eq2_rate():
     assert float(jax.nn.sigmoid(state.logodds[0][wall_cell])) > 0.99
 
 
-def _static_map(mode, n_scans=5):
+def _static_map(mode, n_scans=5, gate=2):
     if mode == "ratio":  # MODEL.md to the letter
         spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan="ratio",
-                          beam_footprint_bins=0, update_vis_slack=0.0)
+                          beam_footprint_bins=0, update_vis_slack=0.0, gate_cells=gate)
     else:
-        spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan=mode)
+        spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan=mode,
+                          gate_cells=gate)
     params = default_params(motion_noise=(0.0, 0.0, 0.0, 0.0))
     rng = np.random.default_rng(6)
     init, step = F.make_filter(spec)
@@ -300,6 +305,30 @@ def test_literal_ratio_opacity_hides_the_true_wall():
     assert hit.sum() >= 15
     assert (literal > 3.0).sum() <= 0.7 * hit.sum()
     assert (np.abs(literal[hit]) < 1e-6).sum() >= 4
+
+
+def test_nearest_cell_gate_keeps_the_cell_in_front_of_a_wall_free():
+    """Eq. 3 over a 5 x 5 stencil credits the free cell in front of a wall with S_n >> 1 (it
+    is 2 sigma_r from a return off the wall cell's centre), so 20 scans from one pose turn a
+    third of that column occupied. With ``gate_cells=0`` each return counts only for the cell
+    it lands in, as in eq. 4; the cell in front then rises only when range noise puts a
+    return in it (16 % of them), and falls on every other scan.
+    """
+    j_wall = int((0.31 - GRID.origin_x) / GRID.resolution)
+    stencil = _static_map("endpoint", n_scans=20, gate=2)
+    nearest = _static_map("endpoint", n_scans=20, gate=0)
+    rows = (stencil[:, j_wall] > 3.0) | (nearest[:, j_wall] > 3.0)
+    n = rows.sum()
+    assert n >= 15
+    assert (nearest[rows, j_wall] > 3.0).sum() >= 0.8 * n  # the wall is still mapped
+    assert (stencil[rows, j_wall - 1] > 0.0).sum() >= 0.25 * n
+    assert (nearest[rows, j_wall - 1] > 0.0).sum() <= 0.1 * n
+
+
+def test_gate_cells_must_be_a_non_negative_integer():
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="gate_cells"):
+            FilterSpec(grid=GRID, sensor=SENSOR, gate_cells=bad)
 
 
 def test_no_recompile_for_new_params_or_new_log():

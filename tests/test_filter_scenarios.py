@@ -29,10 +29,10 @@ def wall_band(world, cells: int) -> np.ndarray:
 def test_known_pose_mapping_of_paper_office(office_log):
     """S = 1, no motion noise, executed controls: the map is the sensor model's alone.
 
-    Eq. 3 with sigma_r = half a cell gives the free cell in front of a wall S_n >> 1 too (a
-    return at the wall cell's centre is only 2 sigma_r from it), so the first free layer along
-    every wall is mapped occupied. That costs about 4-5 % of the observed cells; away from the
-    two-cell band along the walls the map is essentially exact.
+    With the default gate (each return credits only the cell it lands in) at least 98 % of
+    the observed cells are classified correctly (measured 0.996). Over a 5 x 5 stencil the
+    free cell in front of every wall is credited too (a return at the wall cell's centre is
+    only 2 sigma_r from it) and turns occupied: 0.954, the wall band's inflation.
     """
     log = office_log
     spec = filter_spec_for_log(log, n_particles=1)
@@ -40,16 +40,23 @@ def test_known_pose_mapping_of_paper_office(office_log):
     result = map_log(jax.random.PRNGKey(0), log, params, spec, true_pose_controls=True)
     m = score(result, log)
     assert m["mean_position_error"] < 1e-4
-    assert m["map_accuracy"] >= 0.94
+    assert m["map_accuracy"] >= 0.98
     world = log.world()
     p = result.prob_world
     cells = metrics.observable_cells(world, log.start_pose) & ~wall_band(world, 2)
     decided = cells & ((p < metrics.FREE_BELOW) | (p > metrics.OCCUPIED_ABOVE))
     assert decided.sum() > 0.9 * cells.sum()
     assert np.mean((p[decided] > 0.5) == world.occupied[decided]) >= 0.995
-    # and the errors near walls are on the free side (inflation), not holes in the walls
+    # the walls themselves are mapped, not only the space in front of them
     occ_obs = metrics.observable_cells(world, log.start_pose) & world.occupied
     assert np.mean(p[occ_obs] > metrics.OCCUPIED_ABOVE) > 0.65
+    # and the free layer in front of the walls is free, which the 5 x 5 stencil misses
+    front = metrics.observable_cells(world, log.start_pose) & wall_band(world, 1) & ~world.occupied
+    stencil = map_log(jax.random.PRNGKey(0), log, params,
+                      filter_spec_for_log(log, n_particles=1, gate_cells=2),
+                      true_pose_controls=True)
+    assert np.mean(p[front] < metrics.FREE_BELOW) > np.mean(stencil.prob_world[front]
+                                                            < metrics.FREE_BELOW) + 0.3
 
 
 def _room(size=2.0, res=0.02):
@@ -161,18 +168,18 @@ def test_slam_on_the_loop_five_seeds_halves_dead_reckoning(loop_errors):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="the note's plain proposal: measured 0.086 (S = 40, "
-                   "5 seeds); the proposal is the motion model and eq. 4 is so peaked that "
-                   "the weights collapse to one particle every step")
 def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
+    """The note's plain proposal: measured 0.027 (S = 40, keys 1-5); with eq. 3 over a
+    5 x 5 stencil it was 0.086, the walls mapped a cell thick towards the robot."""
     assert loop_errors.mean(axis=0)[0] <= 0.05
 
 
 def test_refined_slam_on_the_loop_five_seeds_within_0_05(refined_loop_errors):
     """The gradient-refined proposal (3 saddle-free Newton steps, the default), S = 40, 5 seeds.
 
-    Measured 0.034 (keys 1-5) and 0.032 (keys 101-105); the outer-product curvature
-    (``refine_method="bhhh"``) 0.035 and 0.034; dead reckoning 0.298. In the default run
+    Measured 0.018 (keys 1-5); with eq. 3 over a 5 x 5 stencil it was 0.034 (keys 1-5) and
+    0.032 (keys 101-105), and the outer-product curvature (``refine_method="bhhh"``) 0.035
+    and 0.034; dead reckoning 0.298. In the default run
     (about 75 s): one seed's error swings too much for a short
     version to test the 0.05 bound fairly.
     """

@@ -198,3 +198,25 @@ def test_explore_command_writes_the_mission(tmp_path, capsys):
     assert math.isfinite(m["coverage"])
     assert (out / "decision_000.png").is_file()
     assert "ended by frontier criterion" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("bumper", [True, False])
+def test_bumper_keeps_the_estimate_at_the_wall(bumper):
+    """Drive into the partition: with the bumper the filter is told how far the robot got,
+    so its estimate stays with the true robot; without it, it runs on by about one step
+    length per bump (the filter believes the commanded 0.1 a.u.)."""
+    cfg = dataclasses.replace(SMALL, bumper=bumper, decision_figures=0, figures=False)
+    m = Mission(cfg)
+    m.decide("start")
+    # start (0.6, 0.6, 0) in the world, so the map frame is the world shifted by the start;
+    # the partition at world x = 1.2 lies between the robot and this waypoint
+    m.plan = dict(waypoints=np.array([[1.4, 0.0]]), target=np.array([1.4, 0.0]), kind="revisit",
+                  n_controls=20, steps=0, decision=0)
+    bumps = sum(m.advance() == "collision" for _ in range(12))
+    true_map = m.robot.pose[:2] - np.array(cfg.start[:2])
+    err = float(np.hypot(*(m.pose[:2] - true_map)))
+    assert bumps >= 5 and m.robot.collisions == bumps
+    if bumper:
+        assert err < 0.03
+    else:
+        assert err > 0.05 * bumps

@@ -4,11 +4,12 @@ import heapq
 import itertools
 import math
 
+import cv2
 import numpy as np
 import pytest
 
 from jaxslam import se2
-from planning.cells import FREE, OCCUPIED, UNKNOWN
+from planning.cells import FREE, OCCUPIED, UNKNOWN, disc_kernel, thin_free_space
 from planning.paths import (
     controls_toward,
     extract_path,
@@ -277,3 +278,61 @@ def test_controls_closed_loop_tolerance_and_empty():
     assert np.allclose(u[1:, 1], 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="step_length"):
         controls_toward(pose, np.array([[1.0, 0.0]]), 0.0)
+    with pytest.raises(ValueError, match="max_turn"):
+        controls_toward(pose, np.array([[1.0, 0.0]]), 0.1, max_turn=0.0)
+
+
+def test_long_turns_are_split_into_max_turn_parts():
+    """A 150 deg turn with max_turn = 30 deg is five rotations of 30 deg, then straight on."""
+    pose = np.array([0.0, 0.0, 0.0])
+    target = np.array([[math.cos(math.radians(150)), math.sin(math.radians(150))]])
+    u = controls_toward(pose, target, 0.1, max_turn=math.radians(30))
+    turns = u[u[:, 0] == 0.0]
+    assert len(turns) == 5
+    np.testing.assert_allclose(turns[:, 1], math.radians(30), atol=1e-12)
+    np.testing.assert_allclose(u[5:, 1], 0.0, atol=1e-9)
+    assert len(u) == 5 + 10
+    q = pose.copy()
+    for c in u:
+        q = apply_np(q, c)
+    np.testing.assert_allclose(q[:2], target[0], atol=1e-9)
+    # the same turn unsplit is one rotation of 150 deg
+    assert controls_toward(pose, target, 0.1)[0, 1] == pytest.approx(math.radians(150))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_split_turns_reach_every_waypoint(seed):
+    rng = np.random.default_rng(100 + seed)
+    pose = np.array([*rng.uniform(-1, 1, 2), rng.uniform(-math.pi, math.pi)])
+    wps = pose[:2] + np.cumsum(rng.uniform(-0.8, 0.8, size=(5, 2)), axis=0)
+    u = controls_toward(pose, wps, 0.1, max_turn=0.4)
+    assert np.all(np.abs(u[u[:, 0] == 0.0, 1]) <= 0.4 + 1e-12)
+    q = pose.copy()
+    for c in u:
+        q = apply_np(q, c)
+    assert np.hypot(*(q[:2] - wps[-1])) < 1e-9
+
+
+def test_escape_from_a_wall_corner_drives_away_from_it():
+    """A robot that stopped closer than its radius to a wall corner (after a collision) and
+    plans around that corner leaves along cells no nearer the wall than it is; the shortest
+    way through the whole escape disc would graze the corner it just hit."""
+    res, radius = 0.02, 0.15
+    classes = np.full((70, 70), FREE, dtype=np.int8)
+    classes[:30, :30] = OCCUPIED  # corner cell (29, 29)
+    start, goal = (34, 33), (10, 55)
+    trav, escape = traversable_space(classes, start, radius, res)
+    assert escape[start] and trav[start]
+    p = extract_path(shortest_paths(trav, start), goal)
+    assert tuple(p[-1]) == goal
+    block = np.argwhere(classes == OCCUPIED)
+    dist = [np.min(np.hypot(*(block - q).T)) for q in p]
+    in_escape = escape[p[:, 0], p[:, 1]]
+    assert min(np.array(dist)[in_escape]) >= dist[0] - 1e-9
+    # the whole free disc around the robot would let the shortest path come closer
+    seed = np.zeros(classes.shape, np.uint8)
+    seed[start] = 1
+    thinned = thin_free_space(classes, radius, res)
+    zone = (cv2.dilate(seed, disc_kernel(radius / res + 2.0)) > 0) & (classes == FREE)
+    q = extract_path(shortest_paths(thinned | zone, start), goal)
+    assert min(np.min(np.hypot(*(block - c).T)) for c in q) < dist[0] - 0.5

@@ -261,6 +261,9 @@ def test_true_robot_never_ends_inside_a_wall(office):
         assert np.allclose(robot.pose, apply_control_np(before, robot.executed), atol=1e-12)
         if hit:
             assert abs(robot.executed[0]) < abs(u[0]) + 10 * 0.05 * abs(u[0]) + 1e-9
+            assert 0.0 <= robot.fraction < 1.0
+        else:
+            assert robot.fraction == 1.0
     assert hits == robot.collisions and hits > 0
 
 
@@ -273,7 +276,11 @@ def test_collision_stops_at_the_wall():
     # Stops where the disc touches the wall, within one check spacing (res / 4).
     assert 0.8 - 0.15 - 0.005 - 1e-9 <= robot.pose[0] < 0.8 - 0.15
     assert robot.collisions == 1
+    # the bumper's reading: it covered (0.35 - up to one check spacing) of the 1.0 asked
+    assert 0.345 - 1e-9 <= robot.fraction <= 0.35 + 1e-12
+    assert robot.fraction == pytest.approx(robot.executed[0] / 1.0)
     assert not robot.move(np.random.default_rng(0), [-0.2, 0.0])
+    assert robot.fraction == 1.0
     with pytest.raises(ValueError, match="not free"):
         TrueRobot(w, [0.9, 0.5, 0.0])
 
