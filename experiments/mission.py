@@ -102,6 +102,7 @@ from planning.settings import PlannerSettings
 __all__ = [
     "ESTIMATORS",
     "METRIC_KEYS",
+    "TIMING_KEYS",
     "REWARD_VARIANTS",
     "Decision",
     "Mission",
@@ -119,10 +120,14 @@ METRIC_KEYS = (
     "steps", "terminated", "termination_reason", "termination_detail", "final_entropy",
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
-    "collisions", "decisions", "replans", "blacklisted", "clusters_left", "wall_time_s", "seed", "alpha",
-    "planner", "world", "start_pose", "config", "settings",
+    "collisions", "decisions", "replans", "blacklisted", "tight_plans", "clusters_left",
+    "wall_time_s", "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world",
+    "start_pose", "config", "settings",
 )
 """Every key of ``metrics.json``."""
+
+TIMING_KEYS = ("wall_time_s", "decision_time_s", "filter_time_s")
+"""The metrics that measure time: the only ones that differ between two runs of one seed."""
 
 REWARD_VARIANTS = ("eq7", "joint")
 ESTIMATORS = ("mean", "eq6")
@@ -492,6 +497,7 @@ class Mission:
         self.finished = False
         self.reason = ""
         self.detail = ""
+        self._filter_seconds = 0.0  # scans, filter steps, estimates and frontiers per step
         self._controls: list[np.ndarray] = []
         self._collided: list[bool] = []
         self._true = [self.robot.pose.copy()]
@@ -537,6 +543,7 @@ class Mission:
         return np.array([u[0] * self.robot.fraction, u[1]], dtype=np.float64)
 
     def _filter_step(self, control) -> None:
+        t0 = time.perf_counter()
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
         key = jax.random.fold_in(self._key_filter, self.t)
         self.state, _ = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
@@ -546,6 +553,7 @@ class Mission:
         self.pose = np.asarray(pose, dtype=np.float64)
         self.entropy = float(ent)
         self.frontiers = find_frontiers(self.prob, self.settings)
+        self._filter_seconds += time.perf_counter() - t0
 
     # -- the loop -----------------------------------------------------------------------------
     def decide(self, trigger: str = "start") -> Decision:
@@ -723,6 +731,8 @@ class Mission:
             tight_plans=int(self.n_tight),
             clusters_left=int(len(self.frontiers.kept)),
             wall_time_s=float(time.perf_counter() - self.t_start),
+            decision_time_s=float(sum(d.seconds for d in self.decisions)),
+            filter_time_s=float(self._filter_seconds),
             seed=int(cfg.seed),
             alpha=float(cfg.alpha),
             planner=cfg.planner,

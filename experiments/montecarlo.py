@@ -62,14 +62,15 @@ __all__ = [
 
 STAT_KEYS = ("steps", "final_entropy", "final_entropy_observable", "coverage", "map_accuracy",
              "mean_position_error", "mean_heading_error_deg", "final_position_error",
-             "path_length", "collisions", "decisions", "wall_time_s")
+             "path_length", "collisions", "decisions", "wall_time_s", "decision_time_s",
+             "filter_time_s")
 """The metrics summarised by mean, standard deviation and median."""
 
 ROW_KEYS = ("run", "planner", "alpha", "seed", "steps", "terminated", "termination_reason",
             "final_entropy", "final_entropy_observable", "coverage", "map_accuracy",
             "mean_position_error", "mean_heading_error_deg", "final_position_error",
             "max_position_error", "path_length", "collisions", "decisions", "clusters_left",
-            "wall_time_s")
+            "wall_time_s", "decision_time_s", "filter_time_s")
 """The columns of a batch's per-run CSV."""
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from experiments import cli
 from experiments.cmd_mc import mc_runs
-from experiments.mission import Mission, MissionConfig, _reward_engine
+from experiments.mission import TIMING_KEYS, Mission, MissionConfig, _reward_engine
 from experiments.montecarlo import derive_seed, finished_metrics, run_batch, statistics
 
 DATA = Path(__file__).parent / "data"
@@ -84,7 +84,7 @@ def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
     for name in ("run_000", "run_001", "run_002"):
         assert name in after and after[name] != before.get(name)
     assert not (r1 / "stale.txt").exists()                             # redone from scratch
-    drop = ("wall_time_s",)
+    drop = TIMING_KEYS
     for a, b in zip(good, again):                                      # and identical again
         assert {k: v for k, v in a.items() if k not in drop} == \
             {k: v for k, v in b.items() if k not in drop}
@@ -96,7 +96,7 @@ def test_two_spawned_workers_give_the_in_process_results(tmp_path):
     runs = mc_runs(base, 2)
     par = run_batch(runs, tmp_path / "par", workers=2, progress=False)
     seq = run_batch(runs, tmp_path / "seq", workers=1, progress=False)
-    drop = ("wall_time_s",)
+    drop = TIMING_KEYS
     for a, b in zip(par, seq):
         assert {k: v for k, v in a.items() if k not in drop} == \
             {k: v for k, v in b.items() if k not in drop}

@@ -15,7 +15,7 @@ import pytest
 
 from experiments import cli
 from experiments.mapio import load_map
-from experiments.mission import METRIC_KEYS, Mission, MissionConfig, run_mission
+from experiments.mission import METRIC_KEYS, TIMING_KEYS, Mission, MissionConfig, run_mission
 from experiments.tum import read_tum
 from jaxslam.spec import GridSpec, SensorSpec
 from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
@@ -83,7 +83,7 @@ def test_same_seed_same_mission():
     np.testing.assert_array_equal(a.true_world, b.true_world)
     np.testing.assert_array_equal(a.est_world, b.est_world)
     np.testing.assert_array_equal(a.prob, b.prob)
-    drop = ("wall_time_s",)
+    drop = TIMING_KEYS
     assert {k: v for k, v in a.metrics.items() if k not in drop} == \
         {k: v for k, v in b.metrics.items() if k not in drop}
     c = run_mission(dataclasses.replace(cfg, seed=cfg.seed + 1))
