@@ -8,7 +8,7 @@ filter is warmed up on the first scans, then each timed step processes the next 
 
 The NumPy reference is an independent float64 implementation of the same step (a loop over
 particles, vectorised within a particle); ``tests/test_benchmark_reference.py`` checks that
-it computes what the filter computes.
+it computes what the filter computes (without motion noise, on a small box world).
 """
 
 from __future__ import annotations
@@ -23,9 +23,14 @@ import time
 
 import numpy as np
 
+from jaxslam.spec import REFINE_METHODS
 
-def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins):
-    """One filter step in NumPy float64 (same model as jaxslam.filter.step, default spec)."""
+
+def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins,
+               gate=0, footprint=3, update_slack=0.02):
+    """One filter step in NumPy float64 (same model as jaxslam.filter.step, default spec:
+    eq. 3 over the ``(2 gate + 1)^2`` cells around each return, the depth buffer min-widened
+    over ``footprint`` bins, the update ``update_slack`` behind the depth)."""
     s, h, w = logodds.shape
     res, ox, oy, r_max = grid["res"], grid["ox"], grid["oy"], p["r_max"]
     a = p["motion_noise"]
@@ -40,7 +45,8 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
     samp = (np.arange(int(math.ceil(r_max / res))) + 0.5) * res
     rr, bb = ranges[mask], bearings[mask]
     lam_c = p["clutter_rate"] * np.maximum(rr, 1e-6) / (math.pi * r_max ** 2)
-    offs = np.arange(-2, 3)
+    offs = np.arange(-gate, gate + 1)
+    n_off = len(offs)
     new_poses = np.empty_like(poses)
     new_maps = np.empty_like(logodds)
     loglik = np.empty(s)
@@ -58,8 +64,8 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
         ey = y + rr * np.sin(phi + bb)
         j0 = np.floor((ex - ox) / res).astype(int)
         i0 = np.floor((ey - oy) / res).astype(int)
-        ii = (i0[:, None, None] + offs[None, :, None]).repeat(5, 2).reshape(len(rr), 25)
-        jj = (j0[:, None, None] + offs[None, None, :]).repeat(5, 1).reshape(len(rr), 25)
+        ii = (i0[:, None, None] + offs[None, :, None]).repeat(n_off, 2).reshape(len(rr), -1)
+        jj = (j0[:, None, None] + offs[None, None, :]).repeat(n_off, 1).reshape(len(rr), -1)
         ok = (ii >= 0) & (ii < h) & (jj >= 0) & (jj < w)
         cx = ox + (jj + 0.5) * res - x
         cy = oy + (ii + 0.5) * res - y
@@ -93,6 +99,7 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
         hit = ins & opaque[si.clip(0, h - 1), sj.clip(0, w - 1)]
         rng_c = np.hypot(ox + (sj + 0.5) * res - x, oy + (si + 0.5) * res - y)
         depth = np.where(hit, rng_c, np.inf).min(axis=1)
+        depth = np.min([np.roll(depth, k) for k in range(-footprint, footprint + 1)], axis=0)
         dxg = xs[None, :] - x
         dyg = ys[:, None] - y
         rg = np.hypot(dxg, dyg)
@@ -101,7 +108,7 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
         pa = np.where(dyg >= 0, np.where(dxg >= 0, dyg / den, 1 - dxg / den),
                       np.where(dxg < 0, 2 - dyg / den, 3 + dxg / den))
         b = np.clip(np.floor(np.where(pa >= 4, 0, pa) * n_bins / 4).astype(int), 0, n_bins - 1)
-        vis = (rg <= r_max) & (rg <= depth[b] + 0.5 * res)
+        vis = (rg <= r_max) & (rg <= depth[b] + 0.5 * res + update_slack)
         new = np.where(vis, lo + np.log1p(-p["p_d"] + p["p_d"] * S), lo)
         new_maps[i] = np.clip(new, -p["clamp"], p["clamp"])
     lw = log_w + loglik
@@ -132,7 +139,7 @@ def main(argv=None) -> int:
     ap.add_argument("--numpy-repeats", type=int, default=3)
     ap.add_argument("--refine-steps", type=int, default=0,
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
-    ap.add_argument("--refine-method", default="newton", choices=("newton", "bhhh"),
+    ap.add_argument("--refine-method", default="newton", choices=REFINE_METHODS,
                     help="FilterSpec.refine_method (jaxslam.spec.REFINE_METHODS)")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
@@ -204,7 +211,9 @@ def main(argv=None) -> int:
         z = [np.asarray(a)[k] for a in scans]
         t = time.perf_counter()
         numpy_step(rng, lw, poses, maps, ctrl[k].astype(np.float64), z[0].astype(np.float64),
-                   z[1].astype(np.float64), z[2], pd, grid, spec.sensor.n_vis_bins)
+                   z[1].astype(np.float64), z[2], pd, grid, spec.sensor.n_vis_bins,
+                   gate=spec.gate_cells, footprint=spec.footprint_bins,
+                   update_slack=spec.update_vis_slack)
         np_times.append(time.perf_counter() - t)
     np_ms = 1000 * float(np.median(np_times))
 
