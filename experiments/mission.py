@@ -204,6 +204,10 @@ class MissionConfig:
             at the 400-step cap), ``"mean"`` 25.
         tie_tolerance: candidates within this fraction of the best reward count as tied
             (``RewardSettings.tie_tolerance``); default 0.01.
+        candidate_batch: candidates the reward evaluates together
+            (``RewardSettings.candidate_batch``). Default 2: on two cores a decision's reward
+            takes 229 ms instead of 315 (``benchmarks/reward.py``'s case); on one core the
+            same 460 ms. The choice does not depend on it beyond float rounding.
     """
 
     scenario: str = DEFAULT_SCENARIO
@@ -236,6 +240,7 @@ class MissionConfig:
     backoff: float = 0.05
     step_weights: str = "mean"
     tie_tolerance: float = 0.01
+    candidate_batch: int = 2
 
     def __post_init__(self):
         if self.start is not None:
@@ -264,7 +269,8 @@ class MissionConfig:
             bad("reward_variant", f"one of {', '.join(REWARD_VARIANTS)}")
         if self.estimator not in ESTIMATORS:
             bad("estimator", f"one of {', '.join(ESTIMATORS)}")
-        for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every"):
+        for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every",
+                     "candidate_batch"):
             if int(getattr(self, name)) < 1:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
@@ -317,7 +323,8 @@ class MissionConfig:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
                               estimator=self.estimator, likelihood=self.reward_variant,
                               step_weights=self.step_weights,
-                              tie_tolerance=float(self.tie_tolerance))
+                              tie_tolerance=float(self.tie_tolerance),
+                              candidate_batch=int(self.candidate_batch))
 
     def sensor(self) -> SensorConfig:
         return SensorConfig(return_model=self.return_model)
@@ -545,7 +552,9 @@ class Mission:
     def _filter_step(self, control) -> None:
         t0 = time.perf_counter()
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
-        key = jax.random.fold_in(self._key_filter, self.t)
+        # Raw key data, not the typed key: the same random numbers, and the compiled step
+        # called with a typed key took 75 ms instead of 42 on two cores.
+        key = jax.random.key_data(jax.random.fold_in(self._key_filter, self.t))
         self.state, _ = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
                                    self.params)
         prob, pose, ent = self._summary(self.state)
@@ -580,7 +589,7 @@ class Mission:
             d = Decision(self.t, index, trigger, self.pose.copy(), cands, None, None,
                          cands.termination, time.perf_counter() - t0)
         else:
-            key = jax.random.fold_in(self._key_plan, index)
+            key = jax.random.key_data(jax.random.fold_in(self._key_plan, index))
             choice = self.planner(key, self.state, cands, self.prob, self.params)
             k = choice.index
             self.plan = dict(waypoints=np.asarray(cands.waypoints[k][1:], dtype=np.float64),
