@@ -205,9 +205,10 @@ class MissionConfig:
         tie_tolerance: candidates within this fraction of the best reward count as tied
             (``RewardSettings.tie_tolerance``); default 0.01.
         candidate_batch: candidates the reward evaluates together
-            (``RewardSettings.candidate_batch``). Default 2: on two cores a decision's reward
-            takes 229 ms instead of 315 (``benchmarks/reward.py``'s case); on one core the
-            same 460 ms. The choice does not depend on it beyond float rounding.
+            (``RewardSettings.candidate_batch``). Default 1: one at a time, the padding slots
+            of the candidate batch are skipped. 2 is faster on two cores when every slot is a
+            candidate (229 ms against 315 for ``benchmarks/reward.py``'s ten), but computes
+            the padding too; on one core they take the same time.
     """
 
     scenario: str = DEFAULT_SCENARIO
@@ -240,7 +241,7 @@ class MissionConfig:
     backoff: float = 0.05
     step_weights: str = "mean"
     tie_tolerance: float = 0.01
-    candidate_batch: int = 2
+    candidate_batch: int = 1
 
     def __post_init__(self):
         if self.start is not None:

@@ -592,15 +592,21 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
 
     def one_candidate(xs):
         u, m, st, wt, normals, pick, noise = xs
-        poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
-        poses_eval = poses_path[st]  # (E, S, 3)
-        chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]  # (E, J)
-        d, lam = jax.vmap(_step_divergences, in_axes=(0, None, None, None, None, 0, 0, None, None,
-                                                      None))(
-            poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise, params, spec,
-            settings)
-        per_step = jax.vmap(lambda a, b: _combine(a, b, settings.estimator))(d, lam)  # (E,)
-        return jnp.sum(wt * per_step)
+
+        def evaluate(_):
+            poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
+            poses_eval = poses_path[st]  # (E, S, 3)
+            chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
+            d, lam = jax.vmap(_step_divergences, in_axes=(0, None, None, None, None, 0, 0, None,
+                                                          None, None))(
+                poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise, params,
+                spec, settings)
+            per_step = jax.vmap(lambda a, b: _combine(a, b, settings.estimator))(d, lam)  # (E,)
+            return jnp.sum(wt * per_step)
+
+        # A padding slot (no control) has no evaluated step and reward 0; with candidates
+        # evaluated one at a time the cond skips its work (batched, it becomes a select).
+        return jax.lax.cond(jnp.any(m), evaluate, lambda _: jnp.zeros((), jnp.float32), None)
 
     return jax.lax.map(one_candidate,
                        (controls, mask, steps, weights, rnd.motion_normals, rnd.pick, rnd.noise),
