@@ -262,7 +262,7 @@ def traversable_space(
         clear = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, 5)
         uphill = escape & (clear >= clear[r, c] - 1e-6)
         uphill[r, c] = True
-        n, labels = cv2.connectedComponents((thinned | uphill).astype(np.uint8), connectivity=8)
+        _, labels = cv2.connectedComponents((thinned | uphill).astype(np.uint8), connectivity=8)
         if np.any(thinned & (labels == labels[r, c])):
             escape = uphill
         escape[r, c] = True

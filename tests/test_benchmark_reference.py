@@ -9,13 +9,13 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import npref
 import numpy as np
 import pytest
+from test_filter_reference import GRID, SENSOR, box_scan, ref_params
 
 from jaxslam import filter as F
 from jaxslam.spec import FilterSpec, Scan, default_params
-import npref
-from test_filter_reference import GRID, SENSOR, box_scan, ref_params
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "filter_step.py"
 

@@ -7,10 +7,10 @@ import math
 
 import jax
 import jax.numpy as jnp
+import npref
 import numpy as np
 import pytest
 
-import npref
 from jaxslam import filter as F
 from jaxslam import grid as G
 from jaxslam import measurement, raycast, resampling
