@@ -161,13 +161,11 @@ def refined_loop_errors(loop_logs):
     return np.array([_slam_errors(log, s, refine_steps=3) for s, log in enumerate(loop_logs, 1)])
 
 
-@pytest.mark.slow
 def test_slam_on_the_loop_five_seeds_halves_dead_reckoning(loop_errors):
     slam, dr = loop_errors.mean(axis=0)
     assert slam <= 0.5 * dr
 
 
-@pytest.mark.slow
 def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
     """The note's plain proposal: measured 0.027 (S = 40, keys 1-5); with eq. 3 over a
     5 x 5 stencil it was 0.086, the walls mapped a cell thick towards the robot."""
