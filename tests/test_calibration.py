@@ -88,7 +88,9 @@ def test_adam_reaches_the_grid_maximum_of_its_objective(case):
     the simulator value) of the same
     objective (same key), without prior-map opacity and resampling, whose jumps the gradient
     does not see (with them, Adam stops 40 % past the grid's best here). Adam must land within one grid spacing of the grid's argmax, and
-    its final loss must not exceed the grid's best by more than the grid's own resolution."""
+    its final loss must not exceed the grid's best by more than the grid's own resolution.
+    100 iterations: Adam still swings around the optimum at 60 (0.0173, 0.0157 at 80) and has
+    settled by 100 (0.01615; 0.01607 at 150; grid's best 0.01608)."""
     spec, controls, scans = case
     key = jax.random.PRNGKey(7)
     # No prior-map opacity and no resampling: the objective is then a smooth function of
@@ -96,7 +98,7 @@ def test_adam_reaches_the_grid_maximum_of_its_objective(case):
     base = SENSOR.params(opaque_logodds=100.0, resample_threshold=0.0)
     res = calibration.calibrate(key, controls, scans, spec,
                                 base._replace(sigma_b=jnp.float32(float(base.sigma_b) / 2)),
-                                ["sigma_b"], iterations=60, lr=0.2)
+                                ["sigma_b"], iterations=100, lr=0.2)
     grid = float(base.sigma_b) * np.exp(np.log(1.05) * np.arange(-15, 45))
     lml = jax.jit(jax.vmap(lambda s: calibration.log_marginal_likelihood(
         key, base._replace(sigma_b=s), controls, scans, spec)))
@@ -108,7 +110,7 @@ def test_adam_reaches_the_grid_maximum_of_its_objective(case):
     t = controls.shape[0]
     assert res.losses[-1] <= -vals.max() / t + (vals.max() - np.sort(vals)[-2]) / t + 1e-3
     assert res.losses[-1] < res.losses[0]
-    assert res.history["sigma_b"].shape == (60,)
+    assert res.history["sigma_b"].shape == (100,)
 
 
 def test_params_json_round_trip_and_errors(tmp_path):

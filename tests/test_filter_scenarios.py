@@ -83,7 +83,11 @@ def test_clutter_phantoms_do_not_survive():
     """lambda = 8: one clutter return lifts its cell to the clamp (+7), then each scan that
     sees the cell without a return takes log(1 - P_d) = -1.6 off. After ten scans from a
     standing robot, no phantom made by the clutter of the first five scans survives in the
-    free space (unless later clutter fell on the same spot), although such phantoms existed."""
+    free space (unless later clutter fell on the same spot), although such phantoms existed.
+
+    With eq. 3 on the return's own cell a clutter return makes one phantom cell (over the
+    5 x 5 stencil it made several): about 8 x 5 x 15 % = 6 expected in the room's interior
+    after five scans (15 %: the interior's share of the sensor disc), 4 here."""
     world = _room()
     cfg = SensorConfig()
     start = np.array([1.0, 1.0, 0.3])
@@ -111,7 +115,7 @@ def test_clutter_phantoms_do_not_survive():
         else:
             late |= _clutter_cells(z, cfg, start, g)
         if k == 4:
-            assert (np.asarray(F.map_estimate(state, spec)) > 0.5)[inside & early].sum() >= 5
+            assert (np.asarray(F.map_estimate(state, spec)) > 0.5)[inside & early].sum() >= 3
     prob = np.asarray(F.map_estimate(state, spec))
     assert not (inside & early & ~late & (prob > 0.5)).any()
     assert np.mean(prob[inside & ~early & ~late] < 0.2) > 0.999
