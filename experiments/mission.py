@@ -181,7 +181,9 @@ class MissionConfig:
         return_model: the simulated sensor's return model.
         refine_steps: the filter's gradient-refined proposal (``FilterSpec.refine_steps``);
             0 is the note's plain motion-model proposal. Default 3: on the loop route (five
-            seeds) it brings the mean position error from 0.086 to 0.034 a.u.
+            seeds) it brings the mean position error from 0.027 to 0.018 a.u.; in missions
+            the plain proposal did much worse (0.128, 0.116 and 0.458 against 0.021, 0.025
+            and 0.044 in three paper-office runs, before the bumper).
         refine_method: ``FilterSpec.refine_method`` (``"newton"`` or the cheaper ``"bhhh"``,
             which did worse in missions).
         gate_cells: the cells around each return that eq. 3 credits

@@ -219,15 +219,16 @@ class FilterSpec:
             proposal): after sampling from the motion model, each particle's pose takes this
             many saddle-free Newton steps (with backtracking) up the bilinear eq. 4 against its
             own prior map before it is weighted. 0 (default) is the note's plain proposal; 3
-            brings the loop route's mean position error (S = 40, five seeds) from 0.086 to
-            0.034 a.u. The weights are not
+            brings the loop route's mean position error (S = 40, five seeds) from 0.027 to
+            0.018 a.u. (with ``gate_cells=2``: from 0.086 to 0.034). The weights are not
             corrected for the changed proposal (as in GMapping), so this is an approximation.
         refine_method: how the refined proposal climbs eq. 4: ``"newton"`` (default: the
             saddle-free Newton steps on the exact Hessian, :func:`jaxslam.filter.refine_pose`)
             or ``"bhhh"`` (the outer product of the per-return gradients as the curvature,
-            :func:`jaxslam.filter.refine_pose_bhhh`). On the loop route (S = 40, keys 1-5 /
-            101-105) both reach 0.032-0.035 a.u. with 3 steps, and a step costs 155 ms with
-            ``"newton"`` against 74 ms with ``"bhhh"`` on one core (plain: 37). In missions
+            :func:`jaxslam.filter.refine_pose_bhhh`). On the loop route (S = 40, keys 1-5) with
+            3 steps ``"newton"`` reaches 0.018 a.u. and ``"bhhh"`` 0.029 (with
+            ``gate_cells=2``: 0.034 and 0.035), and a step costs 48 ms against 35 ms on two
+            cores (plain: 12; ``benchmarks/filter_step.py``). With ``gate_cells=2``, in missions
             ``"bhhh"`` did worse (10 paper-office runs, ``mean`` step weights: mean position
             error 0.125 against 0.054, 49 collisions against 2), so it is not the default.
             A Gauss-Newton scan-to-map matcher in the manner of Hector SLAM (residual
