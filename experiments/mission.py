@@ -555,9 +555,7 @@ class Mission:
     def _filter_step(self, control) -> None:
         t0 = time.perf_counter()
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
-        # Raw key data, not the typed key: the same random numbers, and the compiled step
-        # called with a typed key took 75 ms instead of 42 on two cores.
-        key = jax.random.key_data(jax.random.fold_in(self._key_filter, self.t))
+        key = jax.random.fold_in(self._key_filter, self.t)
         self.state, _ = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
                                    self.params)
         prob, pose, ent = self._summary(self.state)
@@ -592,7 +590,7 @@ class Mission:
             d = Decision(self.t, index, trigger, self.pose.copy(), cands, None, None,
                          cands.termination, time.perf_counter() - t0)
         else:
-            key = jax.random.key_data(jax.random.fold_in(self._key_plan, index))
+            key = jax.random.fold_in(self._key_plan, index)
             choice = self.planner(key, self.state, cands, self.prob, self.params)
             k = choice.index
             self.plan = dict(waypoints=np.asarray(cands.waypoints[k][1:], dtype=np.float64),
@@ -686,6 +684,8 @@ class Mission:
                 self.blacklist.add(target, now=self.t)
                 self.n_blacklisted += 1
         self.plan = None
+        if trigger == "collision":
+            self.back_off()
 
     def run(self) -> MissionResult:
         """Run to the end (termination or the step cap) and compute the metrics."""
@@ -703,8 +703,6 @@ class Mission:
                 trig = self.advance()
                 if trig is not None:
                     self._end_plan(trig)
-                    if trig == "collision":
-                        self.back_off()
                     trigger = trig
         finally:
             if self._bar is not None:

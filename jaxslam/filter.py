@@ -344,7 +344,9 @@ def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = Tru
 
     Returns:
         ``init(pose=None) -> FilterState`` and
-        ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``.
+        ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``; ``key`` typed
+        or raw (a typed key is unwrapped before the compiled step,
+        :func:`jaxslam.runtime.as_raw_key`); ``step.jitted`` is the compiled function.
     """
 
     if retain_memory:
@@ -357,7 +359,12 @@ def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = Tru
         return step(key, state, control, scan, params, spec)
 
     jitted = jax.jit(_step, donate_argnums=(1,) if donate else ())
-    return _init, jitted
+
+    def step_fn(key, state, control, scan, params):
+        return jitted(runtime.as_raw_key(key), state, control, scan, params)
+
+    step_fn.jitted = jitted
+    return _init, step_fn
 
 
 def pose_estimate(state: FilterState):

@@ -20,7 +20,7 @@ import ctypes
 import ctypes.util
 import os
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["as_raw_key", "retain_freed_memory"]
 
 # mallopt(3) parameters (glibc <malloc.h>).
 _M_TRIM_THRESHOLD = -1
@@ -61,3 +61,19 @@ def retain_freed_memory(force: bool = False) -> bool:
     ok = (mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1) and ok
     _applied = ok
     return ok
+
+
+def as_raw_key(key):
+    """A PRNG key as raw ``uint32`` key data (a typed key is unwrapped, raw data passes).
+
+    The same random numbers either way (threefry). Measured on the 2-core machine: the
+    compiled filter step called with a typed key (``jax.random.key``) took 75 ms against
+    42 ms with its raw data, same state and scans, so :func:`jaxslam.filter.make_filter`'s
+    step and the planner's reward unwrap keys before they reach the compiled function.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    if hasattr(key, "dtype") and jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(key)
+    return key

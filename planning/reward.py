@@ -81,7 +81,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
-from jaxslam import measurement, motion, raycast
+from jaxslam import measurement, motion, raycast, runtime
 from jaxslam.filter import FilterState
 from jaxslam.se2 import atan2
 from jaxslam.spec import FilterSpec, Params, validate_params
@@ -681,7 +681,7 @@ def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()):
             controls, jax.core.Tracer) else controls
         mask = jnp.asarray(mask, bool) if not isinstance(mask, jax.core.Tracer) else mask
         _check_inputs(state, controls, mask, params, spec)
-        return jitted(key, state, controls, mask, params)
+        return jitted(runtime.as_raw_key(key), state, controls, mask, params)
 
     reward_fn.jitted = jitted
     reward_fn.trace_count = lambda: traces[0]

@@ -340,7 +340,7 @@ def test_no_recompile_for_new_params_or_new_log():
         for k in range(2):
             state, _ = step(jax.random.PRNGKey(k), state, jnp.array([0.01, 0.0]),
                             as_scan(*box_scan(rng, np.zeros(3))), p)
-    assert step._cache_size() == 1
+    assert step.jitted._cache_size() == 1
 
     run = jax.jit(F.run, static_argnums=(5,))
     for seed in (0, 1):

@@ -51,3 +51,28 @@ def test_map_estimate_equals_the_float64_average(weighted):
     wts = np.exp(lw) if weighted else np.full(s, 1.0 / s)
     want = np.einsum("s,shw->hw", wts, prob)
     np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+
+
+def test_typed_and_raw_keys_give_the_same_step_and_one_compile():
+    """``make_filter``'s step unwraps a typed key (``as_raw_key``): the same random numbers as
+    its raw data, and one compiled function for both."""
+    import jax
+
+    from jaxslam.runtime import as_raw_key
+    from jaxslam.spec import Scan, SensorSpec, default_params
+
+    spec = FilterSpec(grid=GridSpec(height=20, width=20), sensor=SensorSpec(n_beams=8),
+                      n_particles=4, update_map=False)
+    init, step = F.make_filter(spec, donate=False)
+    m = spec.sensor.max_returns
+    scan = Scan(jnp.full((m,), 0.1), jnp.zeros((m,)), jnp.zeros((m,), bool))
+    typed = jax.random.fold_in(jax.random.key(3), 7)
+    raw = jax.random.key_data(typed)
+    assert as_raw_key(raw) is raw
+    np.testing.assert_array_equal(np.asarray(as_raw_key(typed)), np.asarray(raw))
+    u = jnp.array([0.05, 0.1])
+    a, _ = step(typed, init(), u, scan, default_params())
+    b, _ = step(raw, init(), u, scan, default_params())
+    np.testing.assert_array_equal(np.asarray(a.poses), np.asarray(b.poses))
+    assert float(np.ptp(np.asarray(a.poses)[:, 0])) > 0  # the motion noise was drawn
+    assert step.jitted._cache_size() == 1
