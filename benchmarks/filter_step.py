@@ -141,6 +141,8 @@ def main(argv=None) -> int:
                     help="gradient-refined proposal steps (FilterSpec.refine_steps)")
     ap.add_argument("--refine-method", default="newton", choices=REFINE_METHODS,
                     help="FilterSpec.refine_method (jaxslam.spec.REFINE_METHODS)")
+    ap.add_argument("--refine-stride", type=int, default=1,
+                    help="FilterSpec.refine_stride: refine on every k-th return")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
                          "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")
@@ -158,7 +160,8 @@ def main(argv=None) -> int:
 
     log, spec = _setup(args.particles)
     spec = dataclasses.replace(spec, refine_steps=args.refine_steps,
-                               refine_method=args.refine_method)
+                               refine_method=args.refine_method,
+                               refine_stride=args.refine_stride)
     params = log.sensor.params()
     init, step = F.make_filter(spec)
     state = init()
@@ -217,7 +220,8 @@ def main(argv=None) -> int:
         np_times.append(time.perf_counter() - t)
     np_ms = 1000 * float(np.median(np_times))
 
-    label = f"refine={args.refine_steps}" + (f" {args.refine_method}" if args.refine_steps else "")
+    label = f"refine={args.refine_steps}" + (
+        f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
     rows = [(f"jaxslam step (jit, {label})", jax_ms, args.repeats),
             ("NumPy float64 reference", np_ms, args.numpy_repeats)]
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "

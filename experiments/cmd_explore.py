@@ -64,6 +64,9 @@ def add_mission_options(p, sweep: bool = False) -> None:
                         "(saddle-free, exact Hessian) or bhhh (outer product of per-return "
                         "gradients: half the cost, worse in missions) "
                         f"(default {_DEFAULTS.refine_method})")
+    p.add_argument("--refine-stride", type=int, default=_DEFAULTS.refine_stride,
+                   help="the refined proposal climbs eq. 4 on every k-th return; the weights "
+                        f"use all (default {_DEFAULTS.refine_stride})")
     p.add_argument("--max-turn-deg", type=float, default=_DEFAULTS.max_turn_deg,
                    help="largest rotation of one turn-in-place control; longer turns are "
                         f"split, a scan after each part (default {_DEFAULTS.max_turn_deg:g})")
@@ -86,6 +89,14 @@ def add_mission_options(p, sweep: bool = False) -> None:
     p.add_argument("--backoff", type=float, default=_DEFAULTS.backoff,
                    help="after a collision, reverse this far (a.u.) before re-planning "
                         f"(default {_DEFAULTS.backoff:g}; 0: off)")
+    p.add_argument("--path-check", type=float, default=_DEFAULTS.path_check,
+                   help="after every step, re-plan ('blocked') when the next this many a.u. "
+                        "of the plan come closer than the robot's radius to a mapped obstacle "
+                        f"(default {_DEFAULTS.path_check:g}; 0: off)")
+    p.add_argument("--safety-radius", type=float, default=_DEFAULTS.safety_radius,
+                   help="test each control on the latest scan: shorten or skip (re-plan "
+                        "'obstacle') a move that brings the robot this close to a wall "
+                        f"(default {_DEFAULTS.safety_radius:g}; 0: off)")
     p.add_argument("--no-tight-fallback", dest="tight_fallback", action="store_false",
                    help="when no cluster is reachable, do not plan again on space thinned by "
                         "the robot's own radius (without the planning margin) before ending")
@@ -123,11 +134,14 @@ def config_from_args(args, **overrides) -> MissionConfig:
         return_model=args.return_model,
         refine_steps=args.refine_steps,
         refine_method=args.refine_method,
+        refine_stride=args.refine_stride,
         gate_cells=args.gate_cells,
         max_turn_deg=args.max_turn_deg,
         tight_fallback=args.tight_fallback,
         bumper=args.bumper,
         backoff=args.backoff,
+        path_check=args.path_check,
+        safety_radius=args.safety_radius,
         step_weights=args.step_weights,
         tie_tolerance=args.tie_tolerance,
     )

@@ -46,6 +46,8 @@ def register(subparsers) -> None:
                         "note's plain proposal)")
     p.add_argument("--refine-method", choices=REFINE_METHODS, default="newton",
                    help="curvature of the refined proposal (default newton)")
+    p.add_argument("--refine-stride", type=int, default=1,
+                   help="the refined proposal climbs eq. 4 on every k-th return (default 1)")
     p.add_argument("--params", metavar="PARAMS.json",
                    help="model parameters (e.g. from 'jaxslam calibrate'); default the note's")
     p.add_argument("--known-poses", action="store_true",
@@ -94,6 +96,8 @@ def run(args) -> int:
         raise UserError(f"--gate-cells must be >= 0, got {args.gate_cells}")
     if args.refine_steps < 0:
         raise UserError(f"--refine-steps must be >= 0, got {args.refine_steps}")
+    if args.refine_stride < 1:
+        raise UserError(f"--refine-stride must be >= 1, got {args.refine_stride}")
     if args.steps is not None and args.steps < 0:
         raise UserError(f"--steps must be >= 0, got {args.steps}")
     log = _load_or_simulate(args)
@@ -102,7 +106,8 @@ def run(args) -> int:
     spec = filter_spec_for_log(log, n_particles=n_particles, likelihood=args.likelihood,
                                map_estimate=args.map_estimate, gate_cells=args.gate_cells,
                                refine_steps=args.refine_steps,
-                               refine_method=args.refine_method)
+                               refine_method=args.refine_method,
+                               refine_stride=args.refine_stride)
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
         result = map_log(jax.random.PRNGKey(args.seed), log, params, spec,
@@ -111,7 +116,7 @@ def run(args) -> int:
     metrics.update(particles=n_particles, known_poses=bool(args.known_poses),
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
                    gate_cells=args.gate_cells, refine_steps=args.refine_steps,
-                   refine_method=args.refine_method,
+                   refine_method=args.refine_method, refine_stride=args.refine_stride,
                    source=str(args.log or args.world or args.scenario or "paper-office"),
                    seed=args.seed)
     out = write_outputs(Path(args.out), result, log, metrics)

@@ -25,7 +25,27 @@ Re-planning triggers, checked after every step, in this order:
 
 * ``collision``: the true robot hit a wall on this step; it first backs off ``backoff`` a.u.
   (one time step, a reversing control), then re-plans;
+* ``obstacle``: the next control, tested on the latest scan before it is executed
+  (``safety_radius``, :func:`planning.paths.scan_threats`), would bring the robot closer
+  than ``safety_radius`` to at least ``safety_returns`` returns, and so would its half and
+  its quarter (when one of those is safe, it is executed instead). The robot does not
+  make the move; it backs off as after a collision (when the scan shows the way back clear)
+  and re-plans. This is the sensor's view, so neither a map error nor a pose error can
+  hide the wall: with the path check alone, 7 of 30 missions still grazed walls, at pose
+  errors up to 0.14. When a stop comes at the same step as the one before (no control
+  executed in between), the control is executed regardless, so the loop cannot stall;
 * ``path_done``: every waypoint of the plan is reached;
+* ``blocked``: the next ``path_check`` a.u. of the plan (0.5 by default, five steps; from
+  the robot's place along the segment it drives, through the waypoints after it) come
+  closer than the robot's own radius to a cell the current map marks occupied (outside the
+  decision's escape zone). Paths are planned on free space thinned by the wider planning
+  radius, so a plan is blocked only when an obstacle was mapped under it: unknown specks,
+  which planning crosses as free, that turn out to be a wall corner. Without this test the
+  robot followed a 28-step plan into a pillar corner mapped 20 steps before (paper-office,
+  seed 1998536827, the one collision of the 30-run batch). Only the stretch ahead is
+  tested: the far part of a path crosses space seen by few beams, and testing all of it
+  re-planned about 20 times a mission (seed 0) for walls the robot would have re-planned
+  around anyway when it got there;
 * ``frontier_gone``: (exploration paths) no frontier cell of a kept cluster is left within
   ``frontier_gone_radius`` of the plan's target frontier cell: what it was going to see has
   been seen (checked on the map estimate after every step);
@@ -49,7 +69,11 @@ The mission ends when the termination test holds at a decision or at the step ca
   with no path are not counted: they lie outside the building, where a beam that missed a
   not-yet-mapped wall (``P_d < 1``) marks a streak of cells free, and no robot could go;
 * ``"blacklisted"``: the only reachable clusters left are blacklisted (the robot went there
-  and could not clear them);
+  and could not clear them). Before ending so, the decision lifts every ban that was never
+  lifted (:meth:`planning.candidates.Blacklist.lift`; counted in ``bans_lifted``) and plans
+  again: a ban added at step 49 would otherwise still hold at step 231, though the robot had
+  mapped most of the building since (paper-office, seed 1513215994). A ban added again
+  where one was lifted is final, so this cannot loop;
 * ``"step_cap"``.
 
 When no cluster is reachable on the free space thinned by the planning radius (the robot's
@@ -81,6 +105,7 @@ import os
 import time
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -93,8 +118,9 @@ from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import REFINE_METHODS, FilterSpec
 from planning.candidates import Blacklist, Candidates, plan_with_fallback
+from planning.cells import OCCUPIED, disc_kernel, thin_free_space
 from planning.frontiers import find_frontiers
-from planning.paths import controls_toward
+from planning.paths import controls_toward, path_clear, scan_threats
 from planning.planners import PLANNERS, BaselineSettings, make_planner
 from planning.reward import STEP_WEIGHTS, RewardSettings, make_reward
 from planning.settings import PlannerSettings
@@ -120,9 +146,9 @@ METRIC_KEYS = (
     "steps", "terminated", "termination_reason", "termination_detail", "final_entropy",
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
-    "collisions", "decisions", "replans", "blacklisted", "tight_plans", "clusters_left",
-    "wall_time_s", "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world",
-    "start_pose", "config", "settings",
+    "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
+    "tight_plans", "clusters_left", "wall_time_s", "decision_time_s", "filter_time_s", "seed", "alpha",
+    "planner", "world", "start_pose", "config", "settings",
 )
 """Every key of ``metrics.json``."""
 
@@ -186,6 +212,10 @@ class MissionConfig:
             and 0.044 in three paper-office runs, before the bumper).
         refine_method: ``FilterSpec.refine_method`` (``"newton"`` or the cheaper ``"bhhh"``,
             which did worse in missions).
+        refine_stride: ``FilterSpec.refine_stride``: the refinement climbs eq. 4 on every
+            second return by default, which makes the filter step 1.6 times faster (88 ->
+            55 ms on one core, 45 -> 30 ms on two) at some cost on the loop route (five
+            seeds: 0.018 -> 0.023 a.u.).
         gate_cells: the cells around each return that eq. 3 credits
             (``FilterSpec.gate_cells``).
         tight_fallback: plan again on space thinned by ``robot_radius`` alone when no
@@ -194,6 +224,16 @@ class MissionConfig:
             move carried out (module docstring); False: the commanded control as always.
         backoff: after a collision the robot reverses this far (a.u., one time step) before
             it re-plans, so the new path does not start against the wall (0: off).
+        path_check: after every step, test the next ``path_check`` a.u. of the plan on the
+            current map (trigger ``blocked``, module docstring); 0: off.
+        safety_radius: before each control, the robot tests it on its latest scan
+            (:func:`planning.paths.scan_threats`): a move that would bring the robot's centre
+            closer than this to ``safety_returns`` returns is shortened to a half or a quarter,
+            or not made (trigger ``obstacle``, module docstring); 0: off. Default the robot's
+            0.15 plus 0.025: a return comes from the centre of the wall cell, up to 0.014
+            behind its face, with range noise 0.01.
+        safety_returns: how many threatening returns make a move unsafe (a wall gives many;
+            one or two may be clutter).
         step_weights: how the reward sums a path's evaluated steps
             (``RewardSettings.step_weights``). With the note's sensor one scan resolves the
             particles' pose spread, so eq. 7 saturates at ``log S`` on every step that sees a
@@ -237,10 +277,14 @@ class MissionConfig:
     return_model: str = "cell_centre"
     refine_steps: int = 3
     refine_method: str = "newton"
+    refine_stride: int = 2
     gate_cells: int = FilterSpec.gate_cells
     tight_fallback: bool = True
     bumper: bool = True
     backoff: float = 0.05
+    path_check: float = 0.5
+    safety_radius: float = 0.175
+    safety_returns: int = 3
     step_weights: str = "mean"
     tie_tolerance: float = 0.01
     candidate_batch: int = 1
@@ -273,13 +317,15 @@ class MissionConfig:
         if self.estimator not in ESTIMATORS:
             bad("estimator", f"one of {', '.join(ESTIMATORS)}")
         for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every",
-                     "candidate_batch"):
+                     "candidate_batch", "safety_returns"):
             if int(getattr(self, name)) < 1:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
         if self.refine_method not in REFINE_METHODS:
             bad("refine_method", f"one of {', '.join(REFINE_METHODS)}")
+        if int(self.refine_stride) < 1:
+            bad("refine_stride", "an integer >= 1")
         if int(self.gate_cells) < 0:
             bad("gate_cells", "an integer >= 0")
         if self.step_weights not in STEP_WEIGHTS:
@@ -287,7 +333,7 @@ class MissionConfig:
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "a number in [0, 1)")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
-                     "frontier_gone_radius", "backoff"):
+                     "frontier_gone_radius", "backoff", "path_check", "safety_radius"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 bad(name, "a finite number >= 0")
@@ -479,6 +525,7 @@ class Mission:
                                n_particles=int(config.particles),
                                refine_steps=int(config.refine_steps),
                                refine_method=config.refine_method,
+                               refine_stride=int(config.refine_stride),
                                gate_cells=int(config.gate_cells))
         self.params = self.sensor.params(alpha=float(config.alpha))
         self.settings = config.planner_settings()
@@ -502,6 +549,9 @@ class Mission:
         self.replans: dict[str, int] = {}
         self.n_blacklisted = 0
         self.n_tight = 0  # decisions planned on the tight fallback (plan_with_fallback)
+        self.n_lifted = 0  # decisions at which the blacklist's bans were lifted
+        self.n_shortened = 0  # controls shortened by the scan test (safety_radius)
+        self._stopped_at = -1  # the step of the last 'obstacle' stop
         self._explore_ends: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
         self.finished = False
@@ -542,9 +592,30 @@ class Mission:
         return collided
 
     def back_off(self) -> None:
-        """After a collision: reverse ``backoff`` a.u. along the heading (one time step)."""
+        """After a collision or a stop: reverse ``backoff`` a.u. (one time step), unless the
+        latest scan shows something behind the robot (``safety_radius``)."""
         if self.config.backoff > 0 and self.t < self.config.max_steps:
-            self._execute(np.array([-self.config.backoff, 0.0]))
+            u = np.array([-self.config.backoff, 0.0])
+            if self._threats(u) < self.config.safety_returns:
+                self._execute(u)
+
+    def _threats(self, u) -> int:
+        """Returns of the latest scan that control ``u`` threatens (0 with the test off)."""
+        if self.config.safety_radius <= 0:
+            return 0
+        z = self.scan
+        return scan_threats(z.ranges, z.bearings, z.mask, u, self.config.safety_radius)
+
+    def _safe_control(self, u):
+        """``u``, or its half or quarter, whichever is first safe on the scan; else None."""
+        if u[0] == 0.0 or self._threats(u) < self.config.safety_returns:
+            return u
+        for f in (0.5, 0.25):
+            v = np.array([u[0] * f, u[1]])
+            if self._threats(v) < self.config.safety_returns:
+                self.n_shortened += 1
+                return v
+        return None
 
     def _odometry(self, u, collided: bool):
         """The control the filter is given for commanded ``u`` (see ``bumper``)."""
@@ -563,6 +634,7 @@ class Mission:
         self.pose = np.asarray(pose, dtype=np.float64)
         self.entropy = float(ent)
         self.frontiers = find_frontiers(self.prob, self.settings)
+        self.scan = scan
         self._filter_seconds += time.perf_counter() - t0
 
     # -- the loop -----------------------------------------------------------------------------
@@ -578,12 +650,19 @@ class Mission:
         cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj, self.settings,
                                           tight_radius, self.blacklist, now=self.t)
         self.n_tight += int(tight)
+        if cands.termination.done and _n_banned(cands) and self.blacklist.lift(self.t):
+            # Only banned clusters stop the mission: the bans are older than the map, so
+            # each is lifted once and the decision planned again (a second failure is final).
+            self.n_lifted += 1
+            cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj,
+                                              self.settings, tight_radius, self.blacklist,
+                                              now=self.t)
+            self.n_tight += int(tight)
         index = len(self.decisions)
         self.replans[trigger] = self.replans.get(trigger, 0) + 1
         if cands.termination.done:
             self.finished = True
-            banned = sum(1 for s in cands.skipped
-                         if s.kind == "explore" and s.reason == "blacklisted")
+            banned = _n_banned(cands)
             self.reason = "blacklisted" if banned else "frontier"
             self.detail = cands.termination.reason + (
                 f" ({banned} blacklisted)" if banned else "")
@@ -593,7 +672,13 @@ class Mission:
             key = jax.random.fold_in(self._key_plan, index)
             choice = self.planner(key, self.state, cands, self.prob, self.params)
             k = choice.index
+            radius = self.config.robot_radius if tight else self.settings.robot_radius
+            escape = cands.traversable & ~thin_free_space(
+                cands.frontiers.classes, radius, self.grid.resolution,
+                self.settings.unknown_speck_cells)
             self.plan = dict(waypoints=np.asarray(cands.waypoints[k][1:], dtype=np.float64),
+                             last=np.asarray(cands.waypoints[k][0], dtype=np.float64),
+                             escape=escape if escape.any() else None,
                              target=np.asarray(cands.targets[k], dtype=np.float64),
                              kind=cands.kinds[k], n_controls=int(cands.n_controls[k]), steps=0,
                              decision=index)
@@ -630,34 +715,78 @@ class Mission:
         dist = np.hypot(rr + r0 - row, cc + c0 - col) * res
         return bool(dist.min() <= self.config.frontier_gone_radius)
 
-    def advance(self) -> str | None:
-        """Execute one control of the plan; return the re-planning trigger that now holds.
+    def follow(self, waypoints, kind: str = "revisit", target=None) -> None:
+        """Replace the plan with waypoints ``(n, 2)`` (map frame) to drive to from the estimate.
 
-        Returns:
-            ``None`` to go on with the plan, or one of ``collision``, ``path_done``,
-            ``frontier_gone``, ``periodic``, ``stalled``.
+        For stepping a mission by hand (notebooks, tests): :meth:`advance` then drives them,
+        with every trigger of the loop; ``target`` (default the last waypoint) is what
+        ``frontier_gone`` watches for an ``"explore"`` plan.
         """
+        wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+        if len(wps) == 0 or not np.all(np.isfinite(wps)):
+            raise ValueError(f"waypoints must be a finite, non-empty (n, 2) array, got {waypoints!r}")
+        if kind not in ("explore", "revisit"):
+            raise ValueError(f"kind must be 'explore' or 'revisit', got {kind!r}")
+        length = float(np.sum(np.hypot(*np.diff(np.vstack([self.pose[:2], wps]), axis=0).T)))
+        self.plan = dict(waypoints=wps, last=self.pose[:2].copy(), escape=None,
+                         target=wps[-1].copy() if target is None else
+                         np.asarray(target, dtype=np.float64).reshape(2),
+                         kind=kind, n_controls=int(math.ceil(length / self.config.step_length)),
+                         steps=0, decision=len(self.decisions) - 1)
+
+    def _path_blocked(self) -> bool:
+        """Whether the rest of the plan comes within the robot's radius of a mapped obstacle."""
+        plan = self.plan
+        g = self.grid
+        clear = (self.frontiers.classes != OCCUPIED).astype(np.uint8)
+        space = cv2.erode(clear, disc_kernel(self.config.robot_radius / g.resolution),
+                          borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        if plan["escape"] is not None:
+            space |= plan["escape"]
+        pts = _stretch_ahead(np.vstack([plan["last"][None, :], plan["waypoints"]]),
+                             self.pose[:2], self.config.path_check)
+        cells = np.stack([(pts[:, 1] - g.origin_y) / g.resolution - 0.5,
+                          (pts[:, 0] - g.origin_x) / g.resolution - 0.5], axis=1)
+        return not path_clear(space, cells)
+
+    def _pop_reached(self) -> None:
+        """Drop the plan's leading waypoints within ``waypoint_tolerance`` of the estimate."""
         plan = self.plan
         wps = plan["waypoints"]
         tol = self.config.waypoint_tolerance
         while len(wps) and math.hypot(*(wps[0] - self.pose[:2])) <= tol:
-            wps = wps[1:]
+            plan["last"], wps = wps[0], wps[1:]
         plan["waypoints"] = wps
-        if len(wps) == 0:
+
+    def advance(self) -> str | None:
+        """Execute one control of the plan; return the re-planning trigger that now holds.
+
+        Returns:
+            ``None`` to go on with the plan, or one of ``collision``, ``obstacle`` (no control
+            was executed), ``path_done``, ``blocked``, ``frontier_gone``, ``periodic``,
+            ``stalled``.
+        """
+        plan = self.plan
+        self._pop_reached()
+        if len(plan["waypoints"]) == 0:
             return "path_done"
-        u = controls_toward(self.pose, wps[:1], self.config.step_length,
+        u = controls_toward(self.pose, plan["waypoints"][:1], self.config.step_length,
                             turn_in_place_above=self.settings.turn_in_place_above,
                             max_turn=self.settings.max_turn,
-                            tolerance=tol)[0]
-        collided = self._execute(u)
+                            tolerance=self.config.waypoint_tolerance)[0]
+        safe = self._safe_control(u)
+        if safe is None and self._stopped_at != self.t:
+            self._stopped_at = self.t
+            return "obstacle"
+        collided = self._execute(u if safe is None else safe)
         plan["steps"] += 1
-        while len(wps) and math.hypot(*(wps[0] - self.pose[:2])) <= tol:
-            wps = wps[1:]
-        plan["waypoints"] = wps
+        self._pop_reached()
         if collided:
             return "collision"
-        if len(wps) == 0:
+        if len(plan["waypoints"]) == 0:
             return "path_done"
+        if self.config.path_check > 0 and self._path_blocked():
+            return "blocked"
         if plan["kind"] == "explore" and not self._target_is_frontier():
             return "frontier_gone"
         if self.t - self.decisions[-1].step >= self.config.replan_every:
@@ -684,7 +813,7 @@ class Mission:
                 self.blacklist.add(target, now=self.t)
                 self.n_blacklisted += 1
         self.plan = None
-        if trigger == "collision":
+        if trigger in ("collision", "obstacle"):
             self.back_off()
 
     def run(self) -> MissionResult:
@@ -739,6 +868,8 @@ class Mission:
             replans=dict(self.replans),
             blacklisted=int(self.n_blacklisted),
             tight_plans=int(self.n_tight),
+            bans_lifted=int(self.n_lifted),
+            shortened_controls=int(self.n_shortened),
             clusters_left=int(len(self.frontiers.kept)),
             wall_time_s=float(time.perf_counter() - self.t_start),
             decision_time_s=float(sum(d.seconds for d in self.decisions)),
@@ -769,6 +900,28 @@ class Mission:
             entropy=np.asarray(self._entropy), n_clusters=np.asarray(self._clusters),
             pos_err=pos_err, head_err_deg=head_err, decisions=self.decisions,
             figure_decisions=self.figure_decisions)
+
+
+def _stretch_ahead(polyline: np.ndarray, position: np.ndarray, length: float) -> np.ndarray:
+    """The next ``length`` of a polyline ``(n >= 2, 2)``, from the projection of ``position``
+    onto its first segment on, as a polyline ``(m, 2)``."""
+    a, ab = polyline[0], polyline[1] - polyline[0]
+    t = float(np.clip(np.dot(position - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    pts = np.vstack([a + t * ab, polyline[1:]])
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    k = int(np.searchsorted(cum, length))  # the first vertex at least ``length`` along
+    if k >= len(pts):
+        return pts
+    if k == 0:
+        return pts[:1]
+    frac = (length - cum[k - 1]) / max(float(seg[k - 1]), 1e-12)
+    return np.vstack([pts[:k], pts[k - 1] + frac * (pts[k] - pts[k - 1])])
+
+
+def _n_banned(cands: Candidates) -> int:
+    """How many exploration clusters a decision skipped as blacklisted."""
+    return sum(1 for s in cands.skipped if s.kind == "explore" and s.reason == "blacklisted")
 
 
 def run_mission(config: MissionConfig, out_dir=None, progress: bool = False) -> MissionResult:

@@ -129,12 +129,16 @@ _REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step trie
 
 
 def _bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec):
-    """Eq. 4's per-return terms, bilinear and without the occlusion test, as ``pose -> (M,)``.
+    """Eq. 4's per-return terms, bilinear and without the occlusion test, as ``pose -> (M',)``.
 
-    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`).
+    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`),
+    on every ``spec.refine_stride``-th return (``M' = ceil(M / refine_stride)``).
     """
     smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
     depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
+    k = spec.refine_stride
+    if k > 1:
+        scan = Scan(scan.ranges[::k], scan.bearings[::k], scan.mask[::k])
     return lambda p: measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
 
 

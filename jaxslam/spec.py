@@ -233,6 +233,8 @@ class FilterSpec:
             error 0.125 against 0.054, 49 collisions against 2), so it is not the default.
             A Gauss-Newton scan-to-map matcher in the manner of Hector SLAM (residual
             ``1 - M(e_z)`` on the bilinear occupancy) was measured too and dropped: 0.064.
+        refine_stride: the refinement climbs eq. 4 on every ``refine_stride``-th return of
+            the scan (1: all); the weights always use all of them.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
@@ -257,6 +259,7 @@ class FilterSpec:
     update_vis_slack: float = 0.02
     refine_steps: int = 0
     refine_method: str = "newton"
+    refine_stride: int = 1
     update_map: bool = True
 
     def __post_init__(self):
@@ -271,6 +274,9 @@ class FilterSpec:
         if isinstance(self.gate_cells, bool) or int(self.gate_cells) != self.gate_cells \
                 or self.gate_cells < 0:
             raise ValueError(f"gate_cells must be an integer >= 0, got {self.gate_cells!r}")
+        if isinstance(self.refine_stride, bool) or int(self.refine_stride) != self.refine_stride \
+                or self.refine_stride < 1:
+            raise ValueError(f"refine_stride must be an integer >= 1, got {self.refine_stride!r}")
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")

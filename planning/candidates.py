@@ -65,6 +65,10 @@ class Blacklist:
     progress for some steps); :func:`plan_candidates` then skips clusters and re-visit places
     whose target or destination lies within ``radius`` of an active entry.
 
+    A ban can be lifted once (:meth:`lift`): a ban added later within ``radius`` of a lifted
+    point is final. The mission lifts the active bans before it would end with only banned
+    clusters left, since the map has changed since they were added.
+
     Args:
         radius: a.u.
         duration: how long an entry stays active, in the caller's clock (the mission step).
@@ -77,7 +81,8 @@ class Blacklist:
             raise ValueError(f"blacklist duration must be >= 0, got {duration}")
         self.radius = float(radius)
         self.duration = int(duration)
-        self._points: list[tuple[float, float, int]] = []  # (x, y, expires at)
+        self._points: list[tuple[float, float, int, bool]] = []  # (x, y, expires at, final)
+        self._lifted: list[tuple[float, float]] = []
 
     @classmethod
     def from_settings(cls, settings: PlannerSettings) -> Blacklist:
@@ -88,7 +93,21 @@ class Blacklist:
         p = np.asarray(point, dtype=np.float64).reshape(-1)[:2]
         if p.shape != (2,) or not np.all(np.isfinite(p)):
             raise ValueError(f"blacklist point must be a finite (x, y), got {point!r}")
-        self._points.append((float(p[0]), float(p[1]), int(now) + self.duration))
+        final = any(math.hypot(p[0] - x, p[1] - y) <= self.radius for x, y in self._lifted)
+        self._points.append((float(p[0]), float(p[1]), int(now) + self.duration, final))
+
+    def lift(self, now: int) -> int:
+        """Lift the active bans that were never lifted before; returns how many were lifted.
+
+        A ban is final (never lifted) when it was added within ``radius`` of a point lifted
+        earlier: the robot went back and failed there again.
+        """
+        self.active(now)
+        keep = [e for e in self._points if e[3]]
+        gone = [e for e in self._points if not e[3]]
+        self._lifted.extend((e[0], e[1]) for e in gone)
+        self._points = keep
+        return len(gone)
 
     def active(self, now: int) -> np.ndarray:
         """``(n, 2)`` the points still banned at ``now`` (expired ones are forgotten)."""

@@ -66,7 +66,9 @@ __all__ = [
     "grid_topology",
     "line_of_sight",
     "octile_distance",
+    "path_clear",
     "reachable_from",
+    "scan_threats",
     "shortest_paths",
     "simplify_path",
     "traversable_space",
@@ -287,6 +289,58 @@ def line_of_sight(traversable: np.ndarray, a, b, samples_per_cell: int = 4) -> b
     if pts.min() < 0 or pts[:, 0].max() >= h or pts[:, 1].max() >= w:
         return False
     return bool(traversable[pts[:, 0], pts[:, 1]].all())
+
+
+def path_clear(traversable: np.ndarray, cells) -> bool:
+    """True when every segment of a polyline of cells stays on traversable cells.
+
+    The mission checks the rest of its plan with this after every step
+    (:meth:`experiments.mission.Mission.advance`, trigger ``blocked``).
+
+    Args:
+        traversable: ``(H, W)`` bool.
+        cells: ``(n, 2)`` ``(row, col)`` polyline vertices (float allowed); with one vertex the
+            test is whether its cell is traversable.
+    """
+    cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
+    if len(cells) == 1:
+        return line_of_sight(traversable, cells[0], cells[0])
+    return all(line_of_sight(traversable, a, b) for a, b in zip(cells[:-1], cells[1:]))
+
+
+def scan_threats(ranges, bearings, mask, control, radius: float,
+                 sample: float = 0.01) -> int:
+    """How many returns of a scan the straight part of a control would bring within ``radius``.
+
+    The safety test of a real robot's bumper-free controller, on the raw scan in the robot's
+    frame (so neither the map nor the pose estimate enters): a control ``[d, dphi]`` turns
+    ``dphi / 2`` in place, then moves ``d`` along the new heading. A return threatens when
+    the moving disc's centre comes closer to it than ``radius`` at some point of the move,
+    and closer than it is now (a wall the robot drives along, or away from, does not count).
+
+    Args:
+        ranges, bearings: ``(M,)`` the scan, bearings relative to the heading.
+        mask: ``(M,)`` bool, the real returns.
+        control: ``(2,)`` ``[d, dphi]``.
+        radius: a.u.
+        sample: spacing of the tested points along the move (a.u.).
+
+    Returns:
+        The number of threatening returns.
+    """
+    r = np.asarray(ranges, dtype=np.float64)[np.asarray(mask, dtype=bool)]
+    b = np.asarray(bearings, dtype=np.float64)[np.asarray(mask, dtype=bool)]
+    d, dphi = float(control[0]), float(control[1])
+    if d == 0.0 or r.size == 0:
+        return 0
+    heading = 0.5 * dphi
+    pts = np.stack([r * np.cos(b), r * np.sin(b)], axis=1)  # (n, 2) robot frame
+    n = max(1, math.ceil(abs(d) / sample))
+    s = np.arange(1, n + 1) / n * d
+    path = np.stack([s * math.cos(heading), s * math.sin(heading)], axis=1)  # (k, 2)
+    near = np.min(np.hypot(pts[:, None, 0] - path[None, :, 0],
+                           pts[:, None, 1] - path[None, :, 1]), axis=1)
+    return int(np.sum((near < radius) & (near < r - 1e-3)))
 
 
 def simplify_path(cells: np.ndarray, traversable: np.ndarray) -> np.ndarray:

@@ -101,6 +101,19 @@ def test_blacklist_skips_then_expires():
     assert back.n == 1 and len(bl) == 0
 
 
+def test_blacklist_lifts_each_ban_once():
+    bl = Blacklist(radius=1.0, duration=100)
+    bl.add([2.0, 2.0], now=0)
+    bl.add([9.0, 9.0], now=0)
+    assert bl.lift(now=10) == 2 and len(bl) == 0 and not bl.contains([2.0, 2.0], now=10)
+    bl.add([2.5, 2.0], now=20)  # within the radius of a lifted ban: final
+    bl.add([5.0, 5.0], now=20)  # a new place: liftable
+    assert bl.lift(now=30) == 1
+    assert bl.contains([2.0, 2.0], now=30) and not bl.contains([5.0, 5.0], now=30)
+    assert bl.lift(now=31) == 0 and len(bl) == 1
+    assert not bl.contains([2.0, 2.0], now=120)  # a final ban still expires
+
+
 def house():
     """A 3 x 2.4 a.u. two-room map at 0.02, right part unexplored."""
     spec = GridSpec(height=140, width=170, resolution=0.02, origin_x=-0.4, origin_y=-0.4)

@@ -209,13 +209,14 @@ def test_bumper_keeps_the_estimate_at_the_wall(bumper):
     """Drive into the partition: with the bumper the filter is told how far the robot got,
     so its estimate stays with the true robot; without it, it runs on by about one step
     length per bump (the filter believes the commanded 0.1 a.u.)."""
-    cfg = dataclasses.replace(SMALL, bumper=bumper, decision_figures=0, figures=False)
+    # path check and scan test off: either would stop the robot before the partition
+    cfg = dataclasses.replace(SMALL, bumper=bumper, decision_figures=0, figures=False,
+                              path_check=0.0, safety_radius=0.0)
     m = Mission(cfg)
     m.decide("start")
     # start (0.6, 0.6, 0) in the world, so the map frame is the world shifted by the start;
     # the partition at world x = 1.2 lies between the robot and this waypoint
-    m.plan = dict(waypoints=np.array([[1.4, 0.0]]), target=np.array([1.4, 0.0]), kind="revisit",
-                  n_controls=20, steps=0, decision=0)
+    m.follow([[1.4, 0.0]])
     bumps = sum(m.advance() == "collision" for _ in range(12))
     true_map = m.robot.pose[:2] - np.array(cfg.start[:2])
     err = float(np.hypot(*(m.pose[:2] - true_map)))
@@ -224,3 +225,74 @@ def test_bumper_keeps_the_estimate_at_the_wall(bumper):
         assert err < 0.03
     else:
         assert err > 0.05 * bumps
+
+
+def _drive_into_the_partition(**options):
+    """Triggers of up to 8 steps of a plan through the partition (stops at the first)."""
+    m = Mission(dataclasses.replace(SMALL, decision_figures=0, figures=False, **options))
+    m.decide("start")
+    m.follow([[1.4, 0.0]])
+    triggers = []
+    for _ in range(8):
+        triggers.append(m.advance())
+        if triggers[-1] is not None:
+            break
+    return m, triggers
+
+
+def test_a_plan_into_a_mapped_wall_is_blocked_before_the_robot_touches_it():
+    """With the path check on (the scan test off), the mission re-plans ('blocked') as soon
+    as the next 0.5 a.u. of the plan come within the robot's radius of the mapped partition,
+    before any collision; with both off the robot drives into it."""
+    m, triggers = _drive_into_the_partition(safety_radius=0.0)
+    assert triggers[-1] == "blocked" and m.robot.collisions == 0
+    m, triggers = _drive_into_the_partition(safety_radius=0.0, path_check=0.0)
+    assert triggers[-1] == "collision" and m.robot.collisions == 1
+
+
+def test_the_scan_test_stops_the_robot_short_of_the_wall():
+    """With the path check off, the scan test alone keeps the robot off the partition (its
+    face at world x = 1.16): the robot stops ('obstacle', the control not executed) within
+    the safety radius plus a step of the face and without a collision, then backs off."""
+    m, triggers = _drive_into_the_partition(path_check=0.0)
+    assert triggers[-1] == "obstacle" and m.robot.collisions == 0
+    face = 1.16
+    x = m.robot.pose[0]
+    assert face - m.config.safety_radius - m.config.step_length - 0.02 < x
+    assert x < face - m.config.robot_radius
+    t = m.t
+    m._end_plan("obstacle")  # backs off: the scan shows nothing behind the robot
+    assert m.t == t + 1 and m.robot.collisions == 0 and m.robot.pose[0] < x
+
+
+def test_stretch_ahead_follows_the_polyline_from_the_robot():
+    from experiments.mission import _stretch_ahead
+
+    line = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [3.0, 1.0]])
+    robot = np.array([0.5, 0.2])  # projects onto (0.5, 0) of the first segment
+    np.testing.assert_allclose(_stretch_ahead(line, robot, 0.3), [[0.5, 0.0], [0.8, 0.0]])
+    np.testing.assert_allclose(_stretch_ahead(line, robot, 1.0),
+                               [[0.5, 0.0], [1.0, 0.0], [1.0, 0.5]])
+    np.testing.assert_allclose(_stretch_ahead(line, robot, 10.0), np.vstack([[0.5, 0.0], line[1:]]))
+    # behind the first vertex: from the vertex itself
+    np.testing.assert_allclose(_stretch_ahead(line, np.array([-1.0, 0.3]), 0.5),
+                               [[0.0, 0.0], [0.5, 0.0]])
+
+
+def test_only_banned_clusters_left_lifts_the_bans_once():
+    """Ban every cluster at the start: the decision lifts the bans and plans (a mission no
+    longer ends on bans older than the map); banned again at the same places, the bans are
+    final and the mission ends 'blacklisted'."""
+    cfg = dataclasses.replace(SMALL, decision_figures=0, figures=False)
+    m = Mission(cfg, keep_decisions=True)
+    probe = m.decide("start").candidates
+    targets = [probe.targets[i] for i in range(probe.n) if probe.kinds[i] == "explore"]
+    assert targets
+    for t in targets:
+        m.blacklist.add(t, now=m.t)
+    d = m.decide("start")
+    assert not m.finished and d.chosen is not None and m.n_lifted == 1
+    for t in targets:
+        m.blacklist.add(t, now=m.t)
+    d = m.decide("start")
+    assert m.finished and m.reason == "blacklisted" and d.chosen is None and m.n_lifted == 1

@@ -15,7 +15,9 @@ from planning.paths import (
     extract_path,
     line_of_sight,
     octile_distance,
+    path_clear,
     reachable_from,
+    scan_threats,
     shortest_paths,
     simplify_path,
     traversable_space,
@@ -210,6 +212,36 @@ def test_goal_outside_grid_is_named():
 def test_start_outside_grid_is_named():
     with pytest.raises(ValueError, match="outside"):
         shortest_paths(np.ones((3, 3), bool), (3, 0))
+
+
+def test_path_clear_tests_every_segment():
+    trav = np.ones((20, 20), dtype=bool)
+    trav[10, 5] = False
+    assert path_clear(trav, [[2, 2], [2, 17], [17, 17]])
+    assert not path_clear(trav, [[2, 2], [2, 17], [10, 17], [10, 0]])  # last leg crosses (10, 5)
+    assert not path_clear(trav, [[10.2, 5.3]])  # one vertex: its own cell
+    assert path_clear(trav, [[3.0, 3.0]])
+    assert not path_clear(trav, [[2, 2], [2, 25]])  # leaves the grid
+
+
+def test_scan_threats_counts_the_returns_a_move_comes_too_close_to():
+    """A straight wall of returns at x = 0.3 in the robot frame, one every 0.01 a.u."""
+    y = np.arange(-100, 101) * 0.01
+    ranges, bearings = np.hypot(0.3, y), np.arctan2(y, 0.3)
+    mask = np.ones(y.shape, dtype=bool)
+    # moving 0.2 ahead: the returns within 0.175 of (0.2, 0), |y| < sqrt(0.175^2 - 0.1^2)
+    expect = int(np.sum(np.abs(y) < math.sqrt(0.175 ** 2 - 0.1 ** 2)))
+    assert expect > 10
+    assert scan_threats(ranges, bearings, mask, [0.2, 0.0], 0.175) == expect
+    assert scan_threats(ranges, bearings, mask, [0.1, 0.0], 0.175) == 0  # stays 0.2 away
+    assert scan_threats(ranges, bearings, mask, [-0.2, 0.0], 0.175) == 0  # backs away
+    assert scan_threats(ranges, bearings, mask, [0.2, math.pi], 0.175) == 0  # turns to +y
+    assert scan_threats(ranges, bearings, mask, [0.0, 1.0], 0.175) == 0  # turning in place
+    assert scan_threats(ranges, bearings, np.zeros_like(mask), [0.2, 0.0], 0.175) == 0
+    # a wall the robot already stands closer to than the radius: only moves towards it count
+    near_wall = np.hypot(0.12, y), np.arctan2(y, 0.12)
+    assert scan_threats(*near_wall, mask, [-0.05, 0.0], 0.175) == 0
+    assert scan_threats(*near_wall, mask, [0.05, 0.0], 0.175) > 0
 
 
 def test_simplify_keeps_line_of_sight():

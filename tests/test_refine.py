@@ -1,4 +1,4 @@
-"""The gradient-refined proposal (``FilterSpec.refine_steps`` and ``refine_method``).
+"""The gradient-refined proposal (``FilterSpec.refine_steps``, ``_method`` and ``_stride``).
 
 Checked against the truth of a hand-made world: from a displaced pose, the steps on the
 bilinear eq. 4 (saddle-free Newton, ``filter.refine_pose``; outer-product curvature,
@@ -22,13 +22,14 @@ from jaxslam import measurement
 from jaxslam.spec import FilterSpec, Scan, default_params
 
 
-@pytest.mark.parametrize("method", ["newton", "bhhh"])
-def test_refinement_climbs_eq4_towards_the_true_pose(method):
+@pytest.mark.parametrize("method, stride", [("newton", 1), ("bhhh", 1), ("newton", 2)])
+def test_refinement_climbs_eq4_towards_the_true_pose(method, stride):
     world = box_world()
     sensor = SensorConfig(n_beams=180, r_max=1.5, max_clutter=30)
     grid = world.grid_spec  # map frame = world frame
     logodds = jnp.asarray(known_map_logodds(world, (0.0, 0.0, 0.0), grid))
-    spec = FilterSpec(grid=grid, sensor=sensor.sensor_spec(), n_particles=1, refine_steps=3)
+    spec = FilterSpec(grid=grid, sensor=sensor.sensor_spec(), n_particles=1, refine_steps=3,
+                      refine_stride=stride)
     smooth = dataclasses.replace(spec, likelihood="bilinear")
     params = default_params()
     rng = np.random.default_rng(4)
@@ -36,7 +37,9 @@ def test_refinement_climbs_eq4_towards_the_true_pose(method):
     refine = jax.jit(lambda p, z: fn(p, logodds, z, params, spec))
     unrefined = jax.jit(lambda p, z: fn(
         p, logodds, z, params, dataclasses.replace(spec, refine_steps=0)))
-    loglik = jax.jit(lambda p, z: measurement.log_likelihood(p, logodds, None, z, params, smooth))
+    # what the steps climb: eq. 4 on every ``stride``-th return
+    loglik = jax.jit(lambda p, z: measurement.log_likelihood(
+        p, logodds, None, Scan(*[a[::stride] for a in z]), params, smooth))
     before, after = [], []
     for _ in range(12):
         true = np.array([rng.uniform(0.3, 0.6), rng.uniform(0.3, 0.9), rng.uniform(-3, 3)])
@@ -51,3 +54,9 @@ def test_refinement_climbs_eq4_towards_the_true_pose(method):
         after.append(np.hypot(*(got[:2] - true[:2])))
     # the displacement shrinks on average by more than half
     assert np.mean(after) < 0.5 * np.mean(before)
+
+
+@pytest.mark.parametrize("stride", [0, -1, 1.5, True])
+def test_refine_stride_must_be_a_positive_integer(stride):
+    with pytest.raises(ValueError, match="refine_stride"):
+        FilterSpec(grid=box_world().grid_spec, refine_stride=stride)
