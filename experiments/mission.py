@@ -147,8 +147,8 @@ METRIC_KEYS = (
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
     "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
-    "tight_plans", "clusters_left", "wall_time_s", "decision_time_s", "filter_time_s", "seed", "alpha",
-    "planner", "world", "start_pose", "config", "settings",
+    "tight_plans", "clusters_left", "wall_time_s", "decision_time_s", "filter_time_s", "seed",
+    "alpha", "planner", "world", "start_pose", "config", "settings",
 )
 """Every key of ``metrics.json``."""
 
@@ -724,7 +724,8 @@ class Mission:
         """
         wps = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
         if len(wps) == 0 or not np.all(np.isfinite(wps)):
-            raise ValueError(f"waypoints must be a finite, non-empty (n, 2) array, got {waypoints!r}")
+            raise ValueError(f"waypoints must be a finite, non-empty (n, 2) array, "
+                             f"got {waypoints!r}")
         if kind not in ("explore", "revisit"):
             raise ValueError(f"kind must be 'explore' or 'revisit', got {kind!r}")
         length = float(np.sum(np.hypot(*np.diff(np.vstack([self.pose[:2], wps]), axis=0).T)))

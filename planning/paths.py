@@ -47,6 +47,7 @@ The waypoints are then followed by simulating the noise-free motion
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from typing import NamedTuple
 
@@ -305,7 +306,7 @@ def path_clear(traversable: np.ndarray, cells) -> bool:
     cells = np.asarray(cells, dtype=np.float64).reshape(-1, 2)
     if len(cells) == 1:
         return line_of_sight(traversable, cells[0], cells[0])
-    return all(line_of_sight(traversable, a, b) for a, b in zip(cells[:-1], cells[1:]))
+    return all(line_of_sight(traversable, a, b) for a, b in itertools.pairwise(cells))
 
 
 def scan_threats(ranges, bearings, mask, control, radius: float,

@@ -170,6 +170,10 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--gate-cells", "-1"], "--gate-cells must be an integer >= 0"),
     (["explore", "--max-turn-deg", "0"], "--max-turn-deg must be a number in (0, 180]"),
     (["explore", "--backoff", "nan"], "--backoff must be a finite number >= 0"),
+    (["explore", "--path-check", "-0.5"], "--path-check must be a finite number >= 0"),
+    (["explore", "--safety-radius", "inf"], "--safety-radius must be a finite number >= 0"),
+    (["explore", "--refine-stride", "0"], "--refine-stride must be an integer >= 1"),
+    (["map", "--refine-stride", "0"], "--refine-stride must be >= 1"),
     (["map", "--gate-cells", "-1"], "--gate-cells must be >= 0"),
     (["mc", "--runs", "0"], "--runs must be >= 1"),
     (["sweep", "--alpha", "0.5", "-2"], "--alpha values must be finite and >= 0"),
@@ -296,3 +300,13 @@ def test_only_banned_clusters_left_lifts_the_bans_once():
         m.blacklist.add(t, now=m.t)
     d = m.decide("start")
     assert m.finished and m.reason == "blacklisted" and d.chosen is None and m.n_lifted == 1
+
+
+def test_follow_rejects_bad_waypoints():
+    m = Mission(dataclasses.replace(SMALL, decision_figures=0, figures=False))
+    with pytest.raises(ValueError, match="waypoints"):
+        m.follow(np.zeros((0, 2)))
+    with pytest.raises(ValueError, match="waypoints"):
+        m.follow([[np.nan, 0.0]])
+    with pytest.raises(ValueError, match="kind"):
+        m.follow([[0.5, 0.0]], kind="wander")
