@@ -93,10 +93,12 @@ def add_mission_options(p, sweep: bool = False) -> None:
                    help="after every step, re-plan ('blocked') when the next this many a.u. "
                         "of the plan come closer than the robot's radius to a mapped obstacle "
                         f"(default {_DEFAULTS.path_check:g}; 0: off)")
-    p.add_argument("--safety-radius", type=float, default=_DEFAULTS.safety_radius,
+    p.add_argument("--safety-margin", type=float, default=_DEFAULTS.safety_margin,
                    help="test each control on the latest scan: shorten or skip (re-plan "
-                        "'obstacle') a move that brings the robot this close to a wall "
-                        f"(default {_DEFAULTS.safety_radius:g}; 0: off)")
+                        "'obstacle') a move that brings the robot closer than its radius plus "
+                        f"this to a wall (default {_DEFAULTS.safety_margin:g})")
+    p.add_argument("--no-safety-check", dest="safety_check", action="store_false",
+                   help="execute every control without testing it on the scan")
     p.add_argument("--no-tight-fallback", dest="tight_fallback", action="store_false",
                    help="when no cluster is reachable, do not plan again on space thinned by "
                         "the robot's own radius (without the planning margin) before ending")
@@ -141,7 +143,8 @@ def config_from_args(args, **overrides) -> MissionConfig:
         bumper=args.bumper,
         backoff=args.backoff,
         path_check=args.path_check,
-        safety_radius=args.safety_radius,
+        safety_check=args.safety_check,
+        safety_margin=args.safety_margin,
         step_weights=args.step_weights,
         tie_tolerance=args.tie_tolerance,
     )

@@ -26,8 +26,9 @@ Re-planning triggers, checked after every step, in this order:
 * ``collision``: the true robot hit a wall on this step; it first backs off ``backoff`` a.u.
   (one time step, a reversing control), then re-plans;
 * ``obstacle``: the next control, tested on the latest scan before it is executed
-  (``safety_radius``, :func:`planning.paths.scan_threats`), would bring the robot closer
-  than ``safety_radius`` to at least ``safety_returns`` returns, and so would its half and
+  (``safety_check``, :func:`planning.paths.scan_threats`), would bring the robot's centre
+  closer than ``robot_radius + safety_margin`` to at least ``safety_returns`` returns, and
+  so would its half and
   its quarter (when one of those is safe, it is executed instead). The robot does not
   make the move; it backs off as after a collision (when the scan shows the way back clear)
   and re-plans. This is the sensor's view, so neither a map error nor a pose error can
@@ -226,12 +227,13 @@ class MissionConfig:
             it re-plans, so the new path does not start against the wall (0: off).
         path_check: after every step, test the next ``path_check`` a.u. of the plan on the
             current map (trigger ``blocked``, module docstring); 0: off.
-        safety_radius: before each control, the robot tests it on its latest scan
+        safety_check: before each control, the robot tests it on its latest scan
             (:func:`planning.paths.scan_threats`): a move that would bring the robot's centre
-            closer than this to ``safety_returns`` returns is shortened to a half or a quarter,
-            or not made (trigger ``obstacle``, module docstring); 0: off. Default the robot's
-            0.15 plus 0.025: a return comes from the centre of the wall cell, up to 0.014
-            behind its face, with range noise 0.01.
+            closer than ``robot_radius + safety_margin`` to ``safety_returns`` returns is
+            shortened to a half or a quarter, or not made (trigger ``obstacle``, module
+            docstring); False: off.
+        safety_margin: a.u.; default 0.025: a return comes from the centre of the wall cell,
+            up to 0.014 behind its face, with range noise 0.01.
         safety_returns: how many threatening returns make a move unsafe (a wall gives many;
             one or two may be clutter).
         step_weights: how the reward sums a path's evaluated steps
@@ -283,7 +285,8 @@ class MissionConfig:
     bumper: bool = True
     backoff: float = 0.05
     path_check: float = 0.5
-    safety_radius: float = 0.175
+    safety_check: bool = True
+    safety_margin: float = 0.025
     safety_returns: int = 3
     step_weights: str = "mean"
     tie_tolerance: float = 0.01
@@ -333,7 +336,7 @@ class MissionConfig:
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "a number in [0, 1)")
         for name in ("robot_radius", "plan_margin", "waypoint_tolerance",
-                     "frontier_gone_radius", "backoff", "path_check", "safety_radius"):
+                     "frontier_gone_radius", "backoff", "path_check", "safety_margin"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 bad(name, "a finite number >= 0")
@@ -550,7 +553,7 @@ class Mission:
         self.n_blacklisted = 0
         self.n_tight = 0  # decisions planned on the tight fallback (plan_with_fallback)
         self.n_lifted = 0  # decisions at which the blacklist's bans were lifted
-        self.n_shortened = 0  # controls shortened by the scan test (safety_radius)
+        self.n_shortened = 0  # controls shortened by the scan test (safety_check)
         self._stopped_at = -1  # the step of the last 'obstacle' stop
         self._explore_ends: list[tuple[np.ndarray, str]] = []  # (target, trigger) per plan
         self.plan = None  # dict: waypoints, target, kind, n_controls, steps, decision
@@ -593,7 +596,7 @@ class Mission:
 
     def back_off(self) -> None:
         """After a collision or a stop: reverse ``backoff`` a.u. (one time step), unless the
-        latest scan shows something behind the robot (``safety_radius``)."""
+        latest scan shows something behind the robot (``safety_check``)."""
         if self.config.backoff > 0 and self.t < self.config.max_steps:
             u = np.array([-self.config.backoff, 0.0])
             if self._threats(u) < self.config.safety_returns:
@@ -601,10 +604,11 @@ class Mission:
 
     def _threats(self, u) -> int:
         """Returns of the latest scan that control ``u`` threatens (0 with the test off)."""
-        if self.config.safety_radius <= 0:
+        if not self.config.safety_check:
             return 0
         z = self.scan
-        return scan_threats(z.ranges, z.bearings, z.mask, u, self.config.safety_radius)
+        return scan_threats(z.ranges, z.bearings, z.mask, u,
+                            self.config.robot_radius + self.config.safety_margin)
 
     def _safe_control(self, u):
         """``u``, or its half or quarter, whichever is first safe on the scan; else None."""

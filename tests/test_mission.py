@@ -171,7 +171,7 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--max-turn-deg", "0"], "--max-turn-deg must be a number in (0, 180]"),
     (["explore", "--backoff", "nan"], "--backoff must be a finite number >= 0"),
     (["explore", "--path-check", "-0.5"], "--path-check must be a finite number >= 0"),
-    (["explore", "--safety-radius", "inf"], "--safety-radius must be a finite number >= 0"),
+    (["explore", "--safety-margin", "inf"], "--safety-margin must be a finite number >= 0"),
     (["explore", "--refine-stride", "0"], "--refine-stride must be an integer >= 1"),
     (["map", "--refine-stride", "0"], "--refine-stride must be >= 1"),
     (["map", "--gate-cells", "-1"], "--gate-cells must be >= 0"),
@@ -215,7 +215,7 @@ def test_bumper_keeps_the_estimate_at_the_wall(bumper):
     length per bump (the filter believes the commanded 0.1 a.u.)."""
     # path check and scan test off: either would stop the robot before the partition
     cfg = dataclasses.replace(SMALL, bumper=bumper, decision_figures=0, figures=False,
-                              path_check=0.0, safety_radius=0.0)
+                              path_check=0.0, safety_check=False)
     m = Mission(cfg)
     m.decide("start")
     # start (0.6, 0.6, 0) in the world, so the map frame is the world shifted by the start;
@@ -248,9 +248,9 @@ def test_a_plan_into_a_mapped_wall_is_blocked_before_the_robot_touches_it():
     """With the path check on (the scan test off), the mission re-plans ('blocked') as soon
     as the next 0.5 a.u. of the plan come within the robot's radius of the mapped partition,
     before any collision; with both off the robot drives into it."""
-    m, triggers = _drive_into_the_partition(safety_radius=0.0)
+    m, triggers = _drive_into_the_partition(safety_check=False)
     assert triggers[-1] == "blocked" and m.robot.collisions == 0
-    m, triggers = _drive_into_the_partition(safety_radius=0.0, path_check=0.0)
+    m, triggers = _drive_into_the_partition(safety_check=False, path_check=0.0)
     assert triggers[-1] == "collision" and m.robot.collisions == 1
 
 
@@ -262,7 +262,8 @@ def test_the_scan_test_stops_the_robot_short_of_the_wall():
     assert triggers[-1] == "obstacle" and m.robot.collisions == 0
     face = 1.16
     x = m.robot.pose[0]
-    assert face - m.config.safety_radius - m.config.step_length - 0.02 < x
+    safety = m.config.robot_radius + m.config.safety_margin
+    assert face - safety - m.config.step_length - 0.02 < x
     assert x < face - m.config.robot_radius
     t = m.t
     m._end_plan("obstacle")  # backs off: the scan shows nothing behind the robot
