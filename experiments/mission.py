@@ -21,20 +21,22 @@ The loop (:class:`Mission`), one time step per control:
    jumps by up to a step length each time, and the next plan, made from that estimate,
    drives into the wall again: measured on paper-office, seed 2, 20 collisions in a row).
 
-Re-planning triggers, checked after every step, in this order:
+Re-planning triggers, in the order they are checked. Before a control is executed:
+
+* ``obstacle``: the control, tested on the latest scan (``safety_check``,
+  :func:`planning.paths.scan_threats`), would bring the robot's centre closer than
+  ``robot_radius + safety_margin`` to at least ``safety_returns`` returns, and so would its
+  half and its quarter (when one of those is safe, it is executed instead). The robot does
+  not make the move; it backs off as after a collision (when the scan shows the way back
+  clear) and re-plans. This is the sensor's view, so neither a map error nor a pose error
+  can hide the wall: with the path check alone, 7 of 30 missions still grazed walls, at pose
+  errors up to 0.14. When a stop comes at the same step as the one before (no control
+  executed in between), the control is executed regardless, so the loop cannot stall.
+
+After every step:
 
 * ``collision``: the true robot hit a wall on this step; it first backs off ``backoff`` a.u.
   (one time step, a reversing control), then re-plans;
-* ``obstacle``: the next control, tested on the latest scan before it is executed
-  (``safety_check``, :func:`planning.paths.scan_threats`), would bring the robot's centre
-  closer than ``robot_radius + safety_margin`` to at least ``safety_returns`` returns, and
-  so would its half and
-  its quarter (when one of those is safe, it is executed instead). The robot does not
-  make the move; it backs off as after a collision (when the scan shows the way back clear)
-  and re-plans. This is the sensor's view, so neither a map error nor a pose error can
-  hide the wall: with the path check alone, 7 of 30 missions still grazed walls, at pose
-  errors up to 0.14. When a stop comes at the same step as the one before (no control
-  executed in between), the control is executed regardless, so the loop cannot stall;
 * ``path_done``: every waypoint of the plan is reached;
 * ``blocked``: the next ``path_check`` a.u. of the plan (0.5 by default, five steps; from
   the robot's place along the segment it drives, through the waypoints after it) come
