@@ -738,7 +738,7 @@ class Mission:
         self.plan = dict(waypoints=wps, last=self.pose[:2].copy(), escape=None,
                          target=wps[-1].copy() if target is None else
                          np.asarray(target, dtype=np.float64).reshape(2),
-                         kind=kind, n_controls=int(math.ceil(length / self.config.step_length)),
+                         kind=kind, n_controls=math.ceil(length / self.config.step_length),
                          steps=0, decision=len(self.decisions) - 1)
 
     def _path_blocked(self) -> bool:
