@@ -270,6 +270,28 @@ def test_the_scan_test_stops_the_robot_short_of_the_wall():
     assert m.t == t + 1 and m.robot.collisions == 0 and m.robot.pose[0] < x
 
 
+def test_a_boxed_in_robot_stops_once_then_moves():
+    """A scan with returns all round at 0.16 a.u. (inside the safety radius): the first
+    control is not made ('obstacle'), the back-off is not made either (the way back is as
+    close), and the next control at the same step is executed regardless, so the mission
+    loop cannot stall."""
+    from jaxslam.spec import Scan
+
+    m = Mission(dataclasses.replace(SMALL, decision_figures=0, figures=False, path_check=0.0))
+    m.decide("start")
+    m.follow([[0.5, 0.0]])
+    b = np.linspace(-np.pi, np.pi, 360, endpoint=False)
+    m.scan = Scan(np.full(b.shape, 0.16), b, np.ones(b.shape, dtype=bool))
+    t = m.t
+    assert m.advance() == "obstacle" and m.t == t
+    m._end_plan("obstacle")
+    assert m.t == t  # no back-off into the ring
+    m.scan = Scan(np.full(b.shape, 0.16), b, np.ones(b.shape, dtype=bool))
+    m.follow([[0.5, 0.0]])
+    m.advance()
+    assert m.t == t + 1
+
+
 def test_stretch_ahead_follows_the_polyline_from_the_robot():
     from experiments.mission import _stretch_ahead
 
