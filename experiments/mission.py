@@ -108,7 +108,6 @@ import os
 import time
 from pathlib import Path
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -121,7 +120,7 @@ from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import REFINE_METHODS, FilterSpec
 from planning.candidates import Blacklist, Candidates, plan_with_fallback
-from planning.cells import OCCUPIED, disc_kernel, thin_free_space
+from planning.cells import OCCUPIED, erode_disc
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward, path_clear, scan_threats
 from planning.planners import PLANNERS, BaselineSettings, make_planner
@@ -322,15 +321,13 @@ class MissionConfig:
         if self.estimator not in ESTIMATORS:
             bad("estimator", f"one of {', '.join(ESTIMATORS)}")
         for name in ("particles", "draws", "eval_steps", "max_steps", "replan_every",
-                     "candidate_batch", "safety_returns"):
+                     "candidate_batch", "safety_returns", "refine_stride"):
             if int(getattr(self, name)) < 1:
                 bad(name, "an integer >= 1")
         if int(self.refine_steps) < 0:
             bad("refine_steps", "an integer >= 0")
         if self.refine_method not in REFINE_METHODS:
             bad("refine_method", f"one of {', '.join(REFINE_METHODS)}")
-        if int(self.refine_stride) < 1:
-            bad("refine_stride", "an integer >= 1")
         if int(self.gate_cells) < 0:
             bad("gate_cells", "an integer >= 0")
         if self.step_weights not in STEP_WEIGHTS:
@@ -678,13 +675,9 @@ class Mission:
             key = jax.random.fold_in(self._key_plan, index)
             choice = self.planner(key, self.state, cands, self.prob, self.params)
             k = choice.index
-            radius = self.config.robot_radius if tight else self.settings.robot_radius
-            escape = cands.traversable & ~thin_free_space(
-                cands.frontiers.classes, radius, self.grid.resolution,
-                self.settings.unknown_speck_cells)
             self.plan = dict(waypoints=np.asarray(cands.waypoints[k][1:], dtype=np.float64),
                              last=np.asarray(cands.waypoints[k][0], dtype=np.float64),
-                             escape=escape if escape.any() else None,
+                             escape=cands.escape if cands.escape.any() else None,
                              target=np.asarray(cands.targets[k], dtype=np.float64),
                              kind=cands.kinds[k], n_controls=int(cands.n_controls[k]), steps=0,
                              decision=index)
@@ -705,9 +698,7 @@ class Mission:
         if fr.kept.size == 0:
             return False
         res = self.grid.resolution
-        tx, ty = self.plan["target"]
-        col = (tx - self.grid.origin_x) / res - 0.5
-        row = (ty - self.grid.origin_y) / res - 0.5
+        col, row = self.grid.world_to_cell(*self.plan["target"])
         n = int(math.ceil(self.config.frontier_gone_radius / res)) + 1
         r0, r1 = max(int(round(row)) - n, 0), min(int(round(row)) + n + 1, self.grid.height)
         c0, c1 = max(int(round(col)) - n, 0), min(int(round(col)) + n + 1, self.grid.width)
@@ -745,16 +736,14 @@ class Mission:
         """Whether the rest of the plan comes within the robot's radius of a mapped obstacle."""
         plan = self.plan
         g = self.grid
-        clear = (self.frontiers.classes != OCCUPIED).astype(np.uint8)
-        space = cv2.erode(clear, disc_kernel(self.config.robot_radius / g.resolution),
-                          borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+        space = erode_disc(self.frontiers.classes != OCCUPIED, self.config.robot_radius,
+                           g.resolution)
         if plan["escape"] is not None:
             space |= plan["escape"]
         pts = _stretch_ahead(np.vstack([plan["last"][None, :], plan["waypoints"]]),
                              self.pose[:2], self.config.path_check)
-        cells = np.stack([(pts[:, 1] - g.origin_y) / g.resolution - 0.5,
-                          (pts[:, 0] - g.origin_x) / g.resolution - 0.5], axis=1)
-        return not path_clear(space, cells)
+        col, row = g.world_to_cell(pts[:, 0], pts[:, 1])
+        return not path_clear(space, np.stack([row, col], axis=1))
 
     def _pop_reached(self) -> None:
         """Drop the plan's leading waypoints within ``waypoint_tolerance`` of the estimate."""

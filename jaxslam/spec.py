@@ -271,12 +271,10 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
-        if isinstance(self.gate_cells, bool) or int(self.gate_cells) != self.gate_cells \
-                or self.gate_cells < 0:
-            raise ValueError(f"gate_cells must be an integer >= 0, got {self.gate_cells!r}")
-        if isinstance(self.refine_stride, bool) or int(self.refine_stride) != self.refine_stride \
-                or self.refine_stride < 1:
-            raise ValueError(f"refine_stride must be an integer >= 1, got {self.refine_stride!r}")
+        for name, least in (("gate_cells", 0), ("refine_stride", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")

@@ -102,16 +102,18 @@ class Blacklist:
         A ban is final (never lifted) when it was added within ``radius`` of a point lifted
         earlier: the robot went back and failed there again.
         """
-        self.active(now)
-        keep = [e for e in self._points if e[3]]
+        self._forget_expired(now)
         gone = [e for e in self._points if not e[3]]
         self._lifted.extend((e[0], e[1]) for e in gone)
-        self._points = keep
+        self._points = [e for e in self._points if e[3]]
         return len(gone)
+
+    def _forget_expired(self, now: int) -> None:
+        self._points = [e for e in self._points if e[2] > now]
 
     def active(self, now: int) -> np.ndarray:
         """``(n, 2)`` the points still banned at ``now`` (expired ones are forgotten)."""
-        self._points = [e for e in self._points if e[2] > now]
+        self._forget_expired(now)
         return np.array([e[:2] for e in self._points], dtype=np.float64).reshape(-1, 2)
 
     def contains(self, point, now: int) -> bool:
@@ -174,6 +176,9 @@ class Candidates:
         field: the goal-bounded shortest-path field from the robot (exact up to the farthest
             destination's cost; for plots and diagnostics).
         traversable: ``(H, W)`` bool, the space the paths were searched on.
+        escape: ``(H, W)`` bool, the part of ``traversable`` that is the robot's escape zone
+            (:func:`planning.paths.traversable_space`; empty when the robot stands on the
+            thinned space).
     """
 
     controls: np.ndarray
@@ -194,6 +199,7 @@ class Candidates:
     termination: Termination
     field: PathField
     traversable: np.ndarray
+    escape: np.ndarray
 
     @property
     def n(self) -> int:
@@ -306,8 +312,8 @@ def plan_candidates(
     res = spec.resolution
     fr = find_frontiers(p, settings)
     tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
-    trav, _ = traversable_space(fr.classes, start, settings.robot_radius, res,
-                                settings.unknown_speck_cells)
+    trav, escape = traversable_space(fr.classes, start, settings.robot_radius, res,
+                                     settings.unknown_speck_cells)
     reachable = reachable_from(trav, start)
     near_dist, near_idx = _nearest_reachable(reachable)
 
@@ -428,6 +434,7 @@ def plan_candidates(
         termination=term,
         field=field,
         traversable=trav,
+        escape=escape,
     )
 
 

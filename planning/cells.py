@@ -23,6 +23,7 @@ __all__ = [
     "class_image",
     "classify",
     "disc_kernel",
+    "erode_disc",
     "pose_cell",
     "thin_free_space",
     "unknown_specks",
@@ -109,6 +110,25 @@ def disc_kernel(radius_cells: float) -> np.ndarray:
     return ((o[:, None] ** 2 + o[None, :] ** 2) <= radius_cells**2 + 1e-9).astype(np.uint8)
 
 
+def erode_disc(mask: np.ndarray, radius: float, resolution: float) -> np.ndarray:
+    """Cells whose every cell within ``radius`` (a.u., centre to centre) is in ``mask``.
+
+    Everything outside the grid counts as not in ``mask``.
+
+    Args:
+        mask: ``(H, W)`` bool.
+        radius: a.u. (>= 0).
+        resolution: the cell size in a.u.
+
+    Returns:
+        ``(H, W)`` bool.
+    """
+    kernel = disc_kernel(radius / resolution)
+    out = cv2.erode(np.asarray(mask).astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
+                    borderValue=0)
+    return out.astype(bool)
+
+
 def thin_free_space(classes: np.ndarray, robot_radius: float, resolution: float,
                     speck_cells: int = 0) -> np.ndarray:
     """Free space eroded by the robot's disc (the note: "thinned accordingly").
@@ -134,10 +154,7 @@ def thin_free_space(classes: np.ndarray, robot_radius: float, resolution: float,
     free = classes == FREE
     if speck_cells > 0:
         free = free | unknown_specks(classes, speck_cells)
-    kernel = disc_kernel(robot_radius / resolution)
-    thinned = cv2.erode(free.astype(np.uint8), kernel, borderType=cv2.BORDER_CONSTANT,
-                        borderValue=0)
-    return thinned.astype(bool)
+    return erode_disc(free, robot_radius, resolution)
 
 
 def unknown_specks(classes: np.ndarray, max_cells: int) -> np.ndarray:

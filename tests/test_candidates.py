@@ -7,7 +7,7 @@ import pytest
 
 from jaxslam.spec import GridSpec
 from planning.candidates import Blacklist, plan_candidates, plan_with_fallback, revisit_targets
-from planning.cells import UNKNOWN, classify
+from planning.cells import UNKNOWN, classify, pose_cell, thin_free_space
 from planning.settings import PlannerSettings
 
 FREE_P, UNK_P, OCC_P = 0.1, 0.5, 0.95
@@ -155,6 +155,23 @@ def test_candidates_follow_their_paths_and_keep_shape():
         == shapes[1]
         == ((s.k_max, s.l_max, 2), np.float32, (s.k_max, s.l_max), np.bool_, (s.k_max,))
     )
+
+
+def test_candidates_carry_the_escape_zone_of_a_robot_next_to_a_wall():
+    """The escape zone the paths may use: empty with the robot on the thinned space, else
+    the traversable cells off the space thinned by the planning radius, the robot's among
+    them (what the mission's path check exempts)."""
+    spec, p = house()
+    s = PlannerSettings()
+    open_floor = plan_candidates(p, spec, np.array([0.8, 0.6, 0.0]), None, s)
+    assert not open_floor.escape.any()
+    pose = np.array([-0.12, 0.6, 0.0])  # 0.06 from the left wall's face (x = -0.18)
+    c = plan_candidates(p, spec, pose, None, s)
+    thin = thin_free_space(c.frontiers.classes, s.robot_radius, spec.resolution,
+                           s.unknown_speck_cells)
+    assert c.escape.any() and not thin[pose_cell(pose, spec)]
+    np.testing.assert_array_equal(c.escape, c.traversable & ~thin)
+    assert c.escape[pose_cell(pose, spec)]
 
 
 def test_revisit_targets_are_old_known_spread_and_away():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxslam import se2
-from planning.cells import FREE, OCCUPIED, UNKNOWN, disc_kernel, thin_free_space
+from planning.cells import FREE, OCCUPIED, UNKNOWN, disc_kernel, erode_disc, thin_free_space
 from planning.paths import (
     controls_toward,
     extract_path,
@@ -131,6 +131,17 @@ def test_path_cells_keep_the_robot_radius_clear():
             assert d.min() * res > radius
             checked += 1
     assert checked > 50
+
+
+def test_erode_disc_keeps_the_cells_a_radius_clear_of_the_mask_and_the_border():
+    mask = np.ones((21, 21), dtype=bool)
+    mask[10, 10] = False
+    out = erode_disc(mask, 0.06, 0.02)  # 3 cells
+    rr, cc = np.mgrid[:21, :21]
+    # brute force: every cell within 3 cells (centre to centre) in the mask, and on the grid
+    near_hole = np.hypot(rr - 10, cc - 10) <= 3 + 1e-9
+    near_edge = (rr < 3) | (rr > 17) | (cc < 3) | (cc > 17)
+    np.testing.assert_array_equal(out, ~near_hole & ~near_edge)
 
 
 def test_robot_off_the_thinned_space_is_connected():
