@@ -20,7 +20,7 @@ from experiments.tum import read_tum
 from jaxslam.spec import GridSpec, SensorSpec
 from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 ROOM = str(DATA / "small_room.yaml")
 SMALL = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2,
                       max_steps=120, decision_figures=2)

@@ -6,7 +6,7 @@ from pathlib import Path
 import nbformat
 import pytest
 
-NB_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+NB_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 NAMES = ("01_mission_step_by_step.ipynb", "02_monte_carlo.ipynb", "03_alpha_sweep.ipynb")
 
 

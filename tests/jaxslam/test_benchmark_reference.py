@@ -17,7 +17,7 @@ from test_filter_reference import GRID, SENSOR, box_scan, ref_params
 from jaxslam import filter as F
 from jaxslam.spec import FilterSpec, Scan, default_params
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "filter_step.py"
+_PATH = Path(__file__).resolve().parents[2] / "benchmarks" / "filter_step.py"
 
 
 def _bench():

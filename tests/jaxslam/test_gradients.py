@@ -98,7 +98,7 @@ def test_gradient_equals_finite_differences_float64():
     """
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", FD64], capture_output=True, text=True,
-                          cwd=os.path.dirname(HERE), env=env, timeout=600)
+                          cwd=os.path.dirname(os.path.dirname(HERE)), env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["dtype"] == "float64"

@@ -13,7 +13,7 @@ from experiments.cmd_mc import mc_runs
 from experiments.mission import TIMING_KEYS, Mission, MissionConfig, _reward_engine
 from experiments.montecarlo import derive_seed, finished_metrics, run_batch, statistics
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).parents[1] / "data"
 ROOM = str(DATA / "small_room.yaml")
 BASE = ["--world", ROOM, "--start", "0.6,0.6,0", "--particles", "16", "--planner", "nearest",
         "--no-figures"]
