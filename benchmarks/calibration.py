@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.cmd_simulate import simulate
-from experiments.world import SensorConfig, World, filter_grid_spec, known_map_logodds
+from experiments.sim.simulate import simulate
+from experiments.sim.world import SensorConfig, World, filter_grid_spec, known_map_logodds
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Scan
 

@@ -47,8 +47,8 @@ K, L, J, S, E = 10, 10, 10, 40, 10
 
 
 def office_state(rng):
-    from experiments.scenarios import load_scenario
-    from experiments.world import filter_grid_spec
+    from experiments.sim.scenarios import load_scenario
+    from experiments.sim.world import filter_grid_spec
 
     sc = load_scenario("paper-office")
     grid = filter_grid_spec(sc.world, sc.start_pose)

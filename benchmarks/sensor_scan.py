@@ -2,7 +2,7 @@
 
     python benchmarks/sensor_scan.py [--scenario paper-office] [--repeats 50] [--json]
 
-Times :meth:`experiments.world.World.simulate_scan` (450 beams, DDA vectorised across beams,
+Times :meth:`experiments.sim.world.World.simulate_scan` (450 beams, DDA vectorised across beams,
 plus noise and clutter) at several free poses of a scenario, and beside it a plain NumPy/Python
 reference that walks each beam on its own (the same traversal, one beam at a time). Prints a
 table of medians (ms per scan) and, with ``--json``, one JSON object on the last line.
@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from experiments.scenarios import load_scenario
-from experiments.world import SensorConfig
+from experiments.sim.scenarios import load_scenario
+from experiments.sim.world import SensorConfig
 
 
 def per_beam_reference(world, pose, bearings, r_max):

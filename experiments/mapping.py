@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import metrics
-from experiments.world import filter_grid_spec
+from experiments.sim.world import filter_grid_spec
 from jaxslam import filter as F
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec, Params, Scan
@@ -60,15 +60,15 @@ def simulate_log(path, scenario: str = "paper-office", seed: int = 0, steps: int
         scenario: built-in scenario name.
         seed: simulator seed.
         steps: cap on the number of moves.
-        sensor: a :class:`~experiments.world.SensorConfig` (default: the note's).
+        sensor: a :class:`~experiments.sim.world.SensorConfig` (default: the note's).
 
     Returns:
-        The :class:`~experiments.simlog.SimLog` as read from the file.
+        The :class:`~experiments.sim.simlog.SimLog` as read from the file.
     """
-    from experiments.cmd_simulate import simulate
-    from experiments.scenarios import load_scenario
-    from experiments.simlog import load_log, save_log
-    from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig
+    from experiments.sim.scenarios import load_scenario
+    from experiments.sim.simlog import load_log, save_log
+    from experiments.sim.simulate import simulate
+    from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig
     from jaxslam.spec import MOTION_NOISE_DEFAULT
 
     sc = load_scenario(scenario)
@@ -97,7 +97,7 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
 
     Args:
         key: PRNG key.
-        log: an :class:`experiments.simlog.SimLog`.
+        log: an :class:`experiments.sim.simlog.SimLog`.
         params: model parameters.
         spec: the filter spec (see :func:`filter_spec_for_log`).
         true_pose_controls: feed the *executed* controls instead of the commanded ones

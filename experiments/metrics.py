@@ -30,15 +30,15 @@ import numpy as np
 __all__ = [
     "FREE_BELOW",
     "OCCUPIED_ABOVE",
-    "map_to_world",
-    "trajectory_to_world",
-    "pose_errors",
-    "reachable_free",
-    "observable_cells",
-    "map_accuracy",
     "coverage",
     "entropy_bits_np",
     "entropy_observable",
+    "map_accuracy",
+    "map_to_world",
+    "observable_cells",
+    "pose_errors",
+    "reachable_free",
+    "trajectory_to_world",
 ]
 
 FREE_BELOW = 0.3
@@ -52,7 +52,7 @@ def map_to_world(prob, grid, start_pose, world) -> np.ndarray:
         prob: ``(H, W)`` occupancy probabilities on ``grid`` (start frame).
         grid: the filter's :class:`~jaxslam.spec.GridSpec`.
         start_pose: ``(3,)`` the true start pose in the world frame.
-        world: the :class:`~experiments.world.World`.
+        world: the :class:`~experiments.sim.world.World`.
 
     Returns:
         ``(Hw, Ww)`` float32 probabilities; 0.5 where the estimate does not reach.

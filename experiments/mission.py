@@ -12,7 +12,7 @@ The loop (:class:`Mission`), one time step per control:
 3. **Execution**, closed loop on the *estimated* pose: each step the next control is
    :func:`planning.paths.controls_toward` from the current pose estimate to the next plan
    waypoint (waypoints within ``waypoint_tolerance`` count as reached), the true robot
-   executes it with motion noise (:class:`experiments.world.TrueRobot`, which stops at walls
+   executes it with motion noise (:class:`experiments.sim.world.TrueRobot`, which stops at walls
    and counts collisions), the world simulates a scan at the true pose and the filter steps
    with the commanded control and that scan. After a collision the filter gets the commanded
    control with its distance scaled by the fraction the robot covered before it stopped
@@ -114,8 +114,14 @@ import numpy as np
 
 from experiments import metrics as mx
 from experiments.errors import UserError
-from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
-from experiments.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World, filter_grid_spec
+from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
+from experiments.sim.world import (
+    ROBOT_RADIUS_DEFAULT,
+    SensorConfig,
+    TrueRobot,
+    World,
+    filter_grid_spec,
+)
 from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import REFINE_METHODS, FilterSpec
@@ -130,8 +136,8 @@ from planning.settings import PlannerSettings
 __all__ = [
     "ESTIMATORS",
     "METRIC_KEYS",
-    "TIMING_KEYS",
     "REWARD_VARIANTS",
+    "TIMING_KEYS",
     "Decision",
     "Mission",
     "MissionConfig",
@@ -388,7 +394,7 @@ def resolve_world(config: MissionConfig) -> tuple[World, np.ndarray, str]:
         UserError: a missing or broken map file, an unknown scenario, a start that is off the
             map, in a wall or closer than the robot radius to one.
     """
-    from experiments.cmd_simulate import check_start
+    from experiments.sim.simulate import check_start
 
     if config.world is not None:
         path = Path(config.world)
@@ -866,7 +872,7 @@ class Mission:
             tight_plans=int(self.n_tight),
             bans_lifted=int(self.n_lifted),
             shortened_controls=int(self.n_shortened),
-            clusters_left=int(len(self.frontiers.kept)),
+            clusters_left=len(self.frontiers.kept),
             wall_time_s=float(time.perf_counter() - self.t_start),
             decision_time_s=float(sum(d.seconds for d in self.decisions)),
             filter_time_s=float(self._filter_seconds),
@@ -974,8 +980,8 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
     Returns:
         The path of ``metrics.json``.
     """
-    from experiments.mapio import save_map
-    from experiments.tum import write_tum
+    from experiments.io.mapio import save_map
+    from experiments.io.tum import write_tum
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -997,11 +1003,11 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
     write_tum(out / "trajectory_true.tum", steps, result.true_world,
               header=f"true trajectory (world frame), {label}")
     if result.config.figures:
-        from experiments.figures import plot_final_map
+        from experiments.figures.batch import plot_final_map
 
         plot_final_map(out / "map.png", result)
     if result.figure_decisions:
-        from experiments.fig_decision import plot_decision
+        from experiments.figures.decision import plot_decision
 
         for d in result.figure_decisions:
             plot_decision(out / f"decision_{d.index:03d}.png", d.prob,

@@ -33,8 +33,8 @@ enable_compilation_cache()
 
 if SMALL:
     # A 2.4 x 1.5 a.u. room with a partition (the tests' room), written as a ROS map.
-    from experiments.scenarios import rasterise
-    from experiments.mapio import save_map
+    from experiments.sim.scenarios import rasterise
+    from experiments.io.mapio import save_map
     rects = ((0, 0, 2.4, 0.1), (0, 1.4, 2.4, 1.5), (0, 0, 0.1, 1.5), (2.3, 0, 2.4, 1.5),
              (1.16, 0.1, 1.24, 0.8))
     world_yaml = save_map(WORK / "room", rasterise((2.4, 1.5), rects), 0.02)
@@ -62,7 +62,7 @@ mission = Mission(BASE, keep_decisions=True)
 d = mission.decide()
 c = d.candidates
 print(f"{c.n} candidates, {len(mission.frontiers.kept)} frontier clusters; {d.termination.reason}")
-from experiments.fig_decision import plot_decision
+from experiments.figures.decision import plot_decision
 plot_decision(WORK / "decision0.png", d.prob, mission.grid, d.pose, c, chosen=d.chosen,
               title="first decision")
 from IPython.display import Image
@@ -100,7 +100,7 @@ result = mission.run()
 m = result.metrics
 print({k: m[k] for k in ("steps", "terminated", "termination_reason", "final_entropy",
                          "coverage", "mean_position_error", "collisions", "decisions")})
-from experiments.figures import plot_final_map
+from experiments.figures.batch import plot_final_map
 plot_final_map(WORK / "final.png", result)
 Image(str(WORK / "final.png"))
 '''),
@@ -117,13 +117,13 @@ assert result.metrics["steps"] >= mission.decisions[0].step
 
 def mc_notebook():
     cells = [
-        new_markdown_cell("# A small Monte Carlo batch\n\n`experiments.montecarlo.run_batch` "
+        new_markdown_cell("# A small Monte Carlo batch\n\n`experiments.batch.montecarlo.run_batch` "
                           "runs missions with derived seeds (resumable), then the note's "
                           "Figures 4a, 4b, 5a and 5b."),
         new_code_cell(SETUP),
         new_code_cell('''\
-from experiments.cmd_mc import mc_runs
-from experiments.montecarlo import run_batch, mc_figures, statistics, fmt_stat
+from experiments.cli.mc import mc_runs
+from experiments.batch.montecarlo import run_batch, mc_figures, statistics, fmt_stat
 from experiments.mission import resolve_world
 N_RUNS = 2 if SMALL else 10
 WORKERS = 1 if SMALL else 2
@@ -158,9 +158,9 @@ def sweep_notebook():
                           "parameter of the reward, so every alpha shares one compiled reward."),
         new_code_cell(SETUP),
         new_code_cell('''\
-from experiments.cmd_sweep import sweep_runs
-from experiments.montecarlo import run_batch, statistics
-from experiments.figures import plot_sweep
+from experiments.cli.sweep import sweep_runs
+from experiments.batch.montecarlo import run_batch, statistics
+from experiments.figures.batch import plot_sweep
 ALPHAS = (0.5, 2.0) if SMALL else (0.25, 0.5, 1.0, 2.0)
 N_RUNS = 1 if SMALL else 3
 groups = sweep_runs(BASE, ALPHAS, ("renyi", "nearest"), N_RUNS)

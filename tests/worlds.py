@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from experiments.world import World
+from experiments.sim.world import World
 
 
 def box_world() -> World:

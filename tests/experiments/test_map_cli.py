@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from experiments.cli import main
-from experiments.mapio import load_map
-from experiments.tum import read_tum
+from experiments.io.mapio import load_map
+from experiments.io.tum import read_tum
 
 KEYS = ["steps", "mean_position_error", "mean_heading_error_deg", "final_entropy",
         "map_accuracy", "wall_time_s", "coverage", "final_entropy_observable"]

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from experiments.errors import UserError
-from experiments.mapio import OccupancyMap, load_map, save_map
-from experiments.tum import read_tum, write_tum
+from experiments.io.mapio import OccupancyMap, load_map, save_map
+from experiments.io.tum import read_tum, write_tum
 
 GOOD = dict(image="m.pgm", resolution=0.05, origin="[1.0, -2.0, 0.0]", negate=0,
             occupied_thresh=0.65, free_thresh=0.196)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from experiments import cli
-from experiments.cmd_mc import mc_runs
+from experiments.cli.mc import mc_runs
 from experiments.mission import TIMING_KEYS, Mission, MissionConfig, _reward_engine
-from experiments.montecarlo import derive_seed, finished_metrics, run_batch, statistics
+from experiments.batch.montecarlo import derive_seed, finished_metrics, run_batch, statistics
 
 DATA = Path(__file__).parents[1] / "data"
 ROOM = str(DATA / "small_room.yaml")

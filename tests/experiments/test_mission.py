@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from experiments import cli
-from experiments.mapio import load_map
+from experiments.io.mapio import load_map
 from experiments.mission import METRIC_KEYS, TIMING_KEYS, Mission, MissionConfig, run_mission
-from experiments.tum import read_tum
+from experiments.io.tum import read_tum
 from jaxslam.spec import GridSpec, SensorSpec
 from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
 

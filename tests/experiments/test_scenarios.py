@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from experiments.errors import UserError
-from experiments.routes import route_length, validate_route, waypoints_to_controls
-from experiments.scenarios import SCENARIO_DIR, SCENARIOS, build_all, load_scenario
-from experiments.world import ROBOT_RADIUS_DEFAULT, World, apply_control_np
+from experiments.sim.routes import route_length, validate_route, waypoints_to_controls
+from experiments.sim.scenarios import SCENARIO_DIR, SCENARIOS, build_all, load_scenario
+from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World, apply_control_np
 
 NAMES = list(SCENARIOS)
 
@@ -22,7 +22,7 @@ def scenario(request):
 
 
 def test_three_scenarios_with_paper_office_default():
-    from experiments.scenarios import DEFAULT_SCENARIO
+    from experiments.sim.scenarios import DEFAULT_SCENARIO
 
     assert DEFAULT_SCENARIO == "paper-office"
     assert {"paper-office", "loop"} <= set(NAMES) and len(NAMES) >= 3

@@ -7,11 +7,11 @@ import pytest
 
 from experiments.cli import main
 from experiments.errors import UserError
-from experiments.mapio import save_map
-from experiments.routes import RouteFollower, read_route, write_route
-from experiments.scenarios import load_scenario
-from experiments.simlog import load_log
-from experiments.world import apply_control_np
+from experiments.io.mapio import save_map
+from experiments.sim.routes import RouteFollower, read_route, write_route
+from experiments.sim.scenarios import load_scenario
+from experiments.sim.simlog import load_log
+from experiments.sim.world import apply_control_np
 
 
 def _run(capsys, *argv):

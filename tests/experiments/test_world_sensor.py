@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments.scenarios import load_scenario
-from experiments.world import (
+from experiments.sim.scenarios import load_scenario
+from experiments.sim.world import (
     ROBOT_RADIUS_DEFAULT,
     SensorConfig,
     TrueRobot,

@@ -23,11 +23,11 @@ import pytest
 from worlds import box_world
 
 from experiments.cli import main
-from experiments.cmd_simulate import simulate
+from experiments.sim.simulate import simulate
 from experiments.errors import UserError
-from experiments.params_io import load_params_json, save_params_json
-from experiments.simlog import save_log
-from experiments.world import SensorConfig, filter_grid_spec
+from experiments.io.params import load_params_json, save_params_json
+from experiments.sim.simlog import save_log
+from experiments.sim.world import SensorConfig, filter_grid_spec
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Scan, default_params
 

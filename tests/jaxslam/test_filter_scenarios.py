@@ -10,7 +10,7 @@ import pytest
 
 from experiments import metrics
 from experiments.mapping import filter_spec_for_log, map_log, score, simulate_log
-from experiments.world import SensorConfig, World, apply_control_np
+from experiments.sim.world import SensorConfig, World, apply_control_np
 from jaxslam import filter as F
 from jaxslam.spec import FilterSpec, GridSpec, Scan
 

@@ -36,8 +36,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # subprocess and here.
 SETUP = textwrap.dedent("""
     import numpy as np, jax, jax.numpy as jnp
-    from experiments.world import World, SensorConfig, filter_grid_spec
-    from experiments.cmd_simulate import simulate
+    from experiments.sim.world import World, SensorConfig, filter_grid_spec
+    from experiments.sim.simulate import simulate
     from jaxslam.spec import FilterSpec, Scan
 
     def small_case(n_particles, moves=5):

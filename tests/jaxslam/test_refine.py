@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from worlds import box_world
 
-from experiments.world import SensorConfig, known_map_logodds
+from experiments.sim.world import SensorConfig, known_map_logodds
 from jaxslam import filter as F
 from jaxslam import measurement
 from jaxslam.spec import FilterSpec, Scan, default_params

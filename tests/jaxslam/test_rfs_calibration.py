@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from worlds import box_world
 
-from experiments.cmd_simulate import simulate
-from experiments.world import SensorConfig, filter_grid_spec, known_map_logodds
+from experiments.sim.simulate import simulate
+from experiments.sim.world import SensorConfig, filter_grid_spec, known_map_logodds
 from jaxslam import calibration, measurement, raycast
 from jaxslam import filter as F
 from jaxslam.spec import FilterSpec, Scan, default_params

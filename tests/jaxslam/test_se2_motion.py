@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from experiments.world import apply_control_np, sample_executed_control, wrap_angle_np
+from experiments.sim.world import apply_control_np, sample_executed_control, wrap_angle_np
 from jaxslam import motion, se2
 from jaxslam.spec import MOTION_NOISE_DEFAULT
 

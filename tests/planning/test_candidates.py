@@ -237,7 +237,7 @@ def test_bad_inputs_are_named():
 def test_decision_figure(tmp_path):
     import matplotlib.image as mpimg
 
-    from experiments.fig_decision import plot_decision
+    from experiments.figures.decision import plot_decision
 
     spec, p = house()
     pose = np.array([0.0, 0.0, 0.3])

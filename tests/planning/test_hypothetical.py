@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments.world import SensorConfig, World
+from experiments.sim.world import SensorConfig, World
 from jaxslam.spec import FilterSpec, GridSpec, SensorSpec, default_params
 from planning import hypothetical as hy
 

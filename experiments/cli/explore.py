@@ -7,7 +7,6 @@ frame), ``map_prob.npz``, ``history.npz``, ``trajectory_est.tum``, ``trajectory_
 
 from __future__ import annotations
 
-from experiments.cmd_simulate import parse_start
 from experiments.errors import UserError
 from experiments.mission import (
     ESTIMATORS,
@@ -16,7 +15,8 @@ from experiments.mission import (
     enable_compilation_cache,
     run_mission,
 )
-from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS
+from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS
+from experiments.sim.simulate import parse_start
 from jaxslam.spec import REFINE_METHODS
 from planning.planners import PLANNERS
 from planning.reward import STEP_WEIGHTS

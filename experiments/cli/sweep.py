@@ -18,17 +18,17 @@ import math
 import os
 from pathlib import Path
 
-from experiments.cmd_explore import add_batch_options, add_mission_options, config_from_args
-from experiments.cmd_mc import mc_runs
-from experiments.errors import UserError
-from experiments.figures import SWEEP_METRICS, plot_sweep
-from experiments.mission import write_json_atomic
-from experiments.montecarlo import (
+from experiments.batch.montecarlo import (
     RunSpec,
     run_batch,
     statistics,
     write_rows_csv,
 )
+from experiments.cli.explore import add_batch_options, add_mission_options, config_from_args
+from experiments.cli.mc import mc_runs
+from experiments.errors import UserError
+from experiments.figures.batch import SWEEP_METRICS, plot_sweep
+from experiments.mission import write_json_atomic
 from planning.planners import PLANNERS
 
 __all__ = ["register", "run", "sweep_runs"]

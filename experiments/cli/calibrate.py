@@ -7,7 +7,7 @@ particles localise in the log's true world map with the normalised RFS likelihoo
 (``FilterSpec(likelihood="rfs", update_map=False)``), the set-up in which the sensor's
 ``lambda``, ``P_d`` and ``sigma_r`` are identifiable; ``--map build --likelihood bilinear`` is
 the note's SLAM filter with eq. 4, whose maximum lies elsewhere. Writes
-``params.json`` (readable by :func:`experiments.params_io.load_params_json`, the other
+``params.json`` (readable by :func:`experiments.io.params.load_params_json`, the other
 commands' ``--params``) and ``loss.png`` (loss curve and parameter traces) to ``--out``.
 """
 
@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.errors import UserError
-from experiments.params_io import load_params_json, params_to_dict, save_params_json
-from experiments.simlog import load_log
-from experiments.world import filter_grid_spec, known_map_logodds
+from experiments.io.params import load_params_json, params_to_dict, save_params_json
+from experiments.sim.simlog import load_log
+from experiments.sim.world import filter_grid_spec, known_map_logodds
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Params, Scan
 

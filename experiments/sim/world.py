@@ -211,14 +211,14 @@ class World:
 
     @classmethod
     def from_map(cls, occ_map, name: str | None = None) -> World:
-        """From an :class:`experiments.mapio.OccupancyMap` (unknown cells become occupied)."""
+        """From an :class:`experiments.io.mapio.OccupancyMap` (unknown cells become occupied)."""
         return cls(occ_map.occupied_mask(unknown_as_occupied=True), occ_map.resolution,
                    occ_map.origin[:2], name=name or (occ_map.source or "world"))
 
     @classmethod
     def from_yaml(cls, yaml_path, name: str | None = None) -> World:
-        """Load a ROS map file as a world (errors as :func:`experiments.mapio.load_map`)."""
-        from experiments.mapio import load_map
+        """Load a ROS map file as a world (errors as :func:`experiments.io.mapio.load_map`)."""
+        from experiments.io.mapio import load_map
 
         return cls.from_map(load_map(yaml_path), name=name or str(yaml_path))
 

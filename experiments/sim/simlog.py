@@ -22,7 +22,7 @@ name                   shape         dtype    meaning
 ``start_pose``         (3,)          float64  the true start pose (the filter's map frame)
 ``motion_noise``       (4,)          float64  motion-noise coefficients used
 ``robot_radius``       ()            float64  robot radius (a.u.)
-``sensor_<field>``     ()            various  every :class:`experiments.world.SensorConfig`
+``sensor_<field>``     ()            various  every :class:`experiments.sim.world.SensorConfig`
                                               field (``p_d``, ``clutter_rate``, ``sigma_r``,
                                               ``sigma_b``, ``n_beams``, ``r_max``,
                                               ``max_clutter``, ``return_model``)
@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import UserError
-from experiments.world import SensorConfig, World
+from experiments.sim.world import SensorConfig, World
 from jaxslam.spec import Scan
 
 __all__ = ["FORMAT_VERSION", "SimLog", "load_log", "save_log"]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from experiments.routes import route_length
-from experiments.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
+from experiments.sim.routes import route_length
+from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 
 
 def register(subparsers) -> None:

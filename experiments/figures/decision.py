@@ -4,7 +4,7 @@ The map estimate in grey scale (black = occupancy 1, white = 0), the frontier ce
 dots, the robot as a green circle of its radius, every proposed path in thin orange and the
 chosen one in blue. Matplotlib with the Agg backend; writes a PNG.
 
-Run ``python -m experiments.fig_decision OUT.png`` for a demonstration on a synthetic
+Run ``python -m experiments.figures.decision OUT.png`` for a demonstration on a synthetic
 partially explored map.
 """
 

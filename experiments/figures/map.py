@@ -5,8 +5,8 @@ from __future__ import annotations
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 __all__ = ["plot_map"]
 
@@ -17,7 +17,7 @@ def plot_map(path, prob_world, world, true_poses=None, est_poses=None, title: st
     Args:
         path: output PNG.
         prob_world: ``(Hw, Ww)`` occupancy probabilities on the world grid.
-        world: the :class:`~experiments.world.World` (for the extent).
+        world: the :class:`~experiments.sim.world.World` (for the extent).
         true_poses: optional ``(T, 3)`` true path (red).
         est_poses: optional ``(T, 3)`` estimated path (blue, as in the note's Figure 3).
         title: the axes title.

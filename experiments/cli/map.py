@@ -7,7 +7,6 @@ Writes into ``--out``: ``map.pgm`` + ``map.yaml`` (the estimate in the world fra
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -21,7 +20,7 @@ __all__ = ["register", "run", "write_outputs"]
 
 
 def register(subparsers) -> None:
-    from experiments.scenarios import SCENARIOS
+    from experiments.sim.scenarios import SCENARIOS
     from jaxslam.spec import REFINE_METHODS, FilterSpec
 
     p = subparsers.add_parser(
@@ -58,18 +57,17 @@ def register(subparsers) -> None:
 
 
 def _load_or_simulate(args):
-    from experiments.simlog import load_log
+    from experiments.sim.simlog import load_log
 
     if args.log is not None:
         if args.scenario or args.world:
             raise UserError("give either --log or --scenario/--world, not both")
         return load_log(args.log)
-    from experiments import cmd_simulate
+    from experiments.sim.simulate import simulate_to_folder
 
-    sim_args = argparse.Namespace(scenario=args.scenario, world=args.world, start=args.start,
-                                  route=args.route, seed=args.seed, steps=args.steps,
-                                  return_model=args.return_model, out=args.out)
-    cmd_simulate.run(sim_args)
+    simulate_to_folder(args.out, scenario=args.scenario, world_yaml=args.world, start=args.start,
+                       route=args.route, seed=args.seed, steps=args.steps,
+                       return_model=args.return_model)
     return load_log(Path(args.out) / "log.npz")
 
 
@@ -77,7 +75,7 @@ def _params(args, log):
     if args.params is None:
         overrides = {"motion_noise": (0.0, 0.0, 0.0, 0.0)} if args.known_poses else {}
         return log.sensor.params(**overrides)
-    from experiments.params_io import load_params_json
+    from experiments.io.params import load_params_json
 
     params = load_params_json(args.params)
     if args.known_poses:
@@ -130,9 +128,9 @@ def run(args) -> int:
 
 def write_outputs(out: Path, result, log, metrics: dict) -> Path:
     """Write map, trajectories, figure and metrics (``metrics.json`` last, atomically)."""
-    from experiments.fig_map import plot_map
-    from experiments.mapio import save_map
-    from experiments.tum import write_tum
+    from experiments.figures.map import plot_map
+    from experiments.io.mapio import save_map
+    from experiments.io.tum import write_tum
 
     out.mkdir(parents=True, exist_ok=True)
     world = log.world()

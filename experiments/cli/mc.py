@@ -1,6 +1,6 @@
 """``jaxslam mc``: Monte Carlo runs of one mission configuration (the note's section 4).
 
-``--runs N`` missions with seeds derived from ``--seed`` (:func:`experiments.montecarlo.derive_seed`),
+``--runs N`` missions with seeds derived from ``--seed`` (:func:`experiments.batch.montecarlo.derive_seed`),
 ``--workers W`` local processes; each run writes ``run_<i>/`` (the files of ``jaxslam explore``)
 as it finishes, and rerunning the same command skips the finished runs. The batch folder gets
 ``summary.json`` and ``summary.csv`` (one row per run; mean, standard deviation and median of
@@ -12,10 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from experiments.cmd_explore import add_batch_options, add_mission_options, config_from_args
-from experiments.errors import UserError
-from experiments.mission import resolve_world
-from experiments.montecarlo import (
+from experiments.batch.montecarlo import (
     RunSpec,
     derive_seed,
     fmt_stat,
@@ -23,6 +20,9 @@ from experiments.montecarlo import (
     run_batch,
     write_batch_summary,
 )
+from experiments.cli.explore import add_batch_options, add_mission_options, config_from_args
+from experiments.errors import UserError
+from experiments.mission import resolve_world
 
 __all__ = ["mc_runs", "register", "run"]
 

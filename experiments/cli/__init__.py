@@ -1,6 +1,6 @@
 """The ``jaxslam`` command line (also ``python -m experiments``).
 
-Each sub-command lives in its own module ``experiments/cmd_<name>.py`` exposing
+Each sub-command lives in its own module ``experiments/cli/<name>.py`` exposing
 ``register(subparsers)``, which adds its parser and sets ``func`` to a callable taking the
 parsed arguments. Any :class:`~experiments.errors.UserError` (and ``ValueError`` raised while
 reading user input) becomes a one-line message and exit status 2.
@@ -25,13 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"experiments.cmd_{name}")
-        except ModuleNotFoundError as exc:  # a command not built yet in this checkout
-            if exc.name != f"experiments.cmd_{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"experiments.cli.{name}").register(sub)
     return parser
 
 

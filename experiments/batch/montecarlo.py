@@ -265,7 +265,7 @@ def mc_figures(out_root, runs: list[RunSpec], metrics: list[dict], world, prefix
     Returns:
         ``{figure: path}`` and the mean / variance maps' statistics.
     """
-    from experiments import figures as fg
+    from experiments.figures import batch as fg
 
     root = Path(out_root)
     pos, head, maps = [], [], []

@@ -1,0 +1,1 @@
+"""Batches of missions: Monte Carlo runs and sweeps, resumable, summarised."""

@@ -1,0 +1,1 @@
+"""Figures (matplotlib, Agg): maps, decisions, batches and sweeps."""

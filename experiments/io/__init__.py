@@ -1,0 +1,1 @@
+"""Files: ROS map_server maps, TUM trajectories, parameter JSON."""
