@@ -1,6 +1,6 @@
 """Metrics of a run against the ground truth, in the world frame.
 
-The filter works in the robot's start frame (MODEL.md, "Initialisation and frames"); every
+The filter works in the robot's start frame (docs/model.md, "Initialisation and frames"); every
 estimate is carried into the world frame through the known true start pose before it is
 compared with the truth:
 

@@ -2,7 +2,7 @@
 
 All lengths are in a.u. (the map's units) and are converted to cells with the grid resolution
 where they are used. Defaults follow the note where it gives a number (clusters of at most 14
-cells are dropped; the mission ends when no cluster has more) and MODEL.md elsewhere.
+cells are dropped; the mission ends when no cluster has more) and docs/model.md elsewhere.
 
 Cell classes on a probability-valued map estimate are decided by two explicit thresholds
 (frontier detectors that expect a ternary map break on probabilities, so we never pass the raw

@@ -17,8 +17,15 @@ from experiments.errors import UserError
 COMMANDS = ["scenarios", "simulate", "map", "explore", "mc", "sweep", "calibrate"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit 2), not the usage."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxslam",
         description="Autonomous exploration and mapping with RFS occupancy-grid SLAM (JAX).",
     )

@@ -1,7 +1,7 @@
 """The simulated world: the ground-truth map, the ranging sensor and the true robot.
 
 Everything here is host-side float64 NumPy, driven by a ``numpy.random.Generator``
-(``np.random.default_rng(seed)``); nothing is jitted. MODEL.md, "Simulated world and sensor",
+(``np.random.default_rng(seed)``); nothing is jitted. docs/model.md, "Simulated world and sensor",
 is followed exactly:
 
 * The truth is a boolean raster (row 0 = lowest y). Unknown cells of a ROS map count as
@@ -108,7 +108,7 @@ class SensorConfig:
         n_beams: beams over 360 deg (450: one every 0.8 deg).
         r_max: maximum range R_max (2.5); a cell is seen only if its centre is within it.
         max_clutter: cap on the clutter count (the scan's padding; 40).
-        return_model: ``"cell_centre"`` (MODEL.md default) or ``"exact"`` (ray-boundary
+        return_model: ``"cell_centre"`` (docs/model.md default) or ``"exact"`` (ray-boundary
             intersection range, beam bearing).
     """
 
@@ -414,7 +414,7 @@ class World:
 
     def simulate_scan(self, rng: np.random.Generator, pose, config: SensorConfig | None = None
                       ) -> Scan:
-        """One scan from ``pose`` (MODEL.md sensor; layout in the module docstring).
+        """One scan from ``pose`` (docs/model.md sensor; layout in the module docstring).
 
         Args:
             rng: NumPy generator.

@@ -10,7 +10,8 @@ import pytest
 
 from experiments import cli
 from experiments.cli.mc import mc_runs
-from experiments.mission import TIMING_KEYS, Mission, MissionConfig, _reward_engine
+from experiments.mission import TIMING_KEYS, Mission, MissionConfig
+from experiments.mission.loop import _reward_engine
 from experiments.batch.montecarlo import derive_seed, finished_metrics, run_batch, statistics
 
 DATA = Path(__file__).parents[1] / "data"

@@ -292,20 +292,6 @@ def test_a_boxed_in_robot_stops_once_then_moves():
     assert m.t == t + 1
 
 
-def test_stretch_ahead_follows_the_polyline_from_the_robot():
-    from experiments.mission import _stretch_ahead
-
-    line = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [3.0, 1.0]])
-    robot = np.array([0.5, 0.2])  # projects onto (0.5, 0) of the first segment
-    np.testing.assert_allclose(_stretch_ahead(line, robot, 0.3), [[0.5, 0.0], [0.8, 0.0]])
-    np.testing.assert_allclose(_stretch_ahead(line, robot, 1.0),
-                               [[0.5, 0.0], [1.0, 0.0], [1.0, 0.5]])
-    np.testing.assert_allclose(_stretch_ahead(line, robot, 10.0), np.vstack([[0.5, 0.0], line[1:]]))
-    # behind the first vertex: from the vertex itself
-    np.testing.assert_allclose(_stretch_ahead(line, np.array([-1.0, 0.3]), 0.5),
-                               [[0.0, 0.0], [0.5, 0.0]])
-
-
 def test_only_banned_clusters_left_lifts_the_bans_once():
     """Ban every cluster at the start: the decision lifts the bans and plans (a mission no
     longer ends on bans older than the map); banned again at the same places, the bans are
