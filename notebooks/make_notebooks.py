@@ -95,7 +95,7 @@ for _ in range(10):
                           "termination test holds (or the step cap)."),
         new_code_cell('''\
 if trigger is not None:
-    mission._end_plan(trigger)
+    mission.end_plan(trigger)
 result = mission.run()
 m = result.metrics
 print({k: m[k] for k in ("steps", "terminated", "termination_reason", "final_entropy",
@@ -109,7 +109,17 @@ fig, ax = plt.subplots(1, 2, figsize=(9, 3))
 ax[0].plot(result.entropy); ax[0].set_xlabel("step"); ax[0].set_ylabel("entropy (bits/cell)")
 ax[1].plot(result.pos_err); ax[1].set_xlabel("step"); ax[1].set_ylabel("position error (a.u.)")
 fig.tight_layout()
-assert result.metrics["steps"] >= mission.decisions[0].step
+'''),
+        new_markdown_cell("## Check\n\nThe mission ended by the note's criterion or the step cap, "
+                          "mapped more than it knew at the start, and drove no step into a wall."),
+        new_code_cell('''\
+m = result.metrics
+assert m["termination_reason"] in ("frontier", "blacklisted", "step_cap"), m["termination_reason"]
+assert m["steps"] == len(result.entropy) - 1 >= mission.decisions[0].step
+assert result.entropy[-1] < result.entropy[0], "the map's entropy did not fall"
+assert m["coverage"] > 0.5, m["coverage"]
+assert m["collisions"] == 0, m["collisions"]
+print("CHECK OK")
 '''),
     ]
     return new_notebook(cells=cells)
@@ -146,6 +156,9 @@ for k in ("4a", "4b", "5a", "5b"):
         new_code_cell('''\
 again = run_batch(runs, WORK / "mc", workers=1, progress=False)
 assert [m["wall_time_s"] for m in again] == [m["wall_time_s"] for m in metrics]
+assert len(metrics) == N_RUNS and len({m["seed"] for m in metrics}) == N_RUNS
+assert all(Path(f).is_file() for f in figs.values())
+print("CHECK OK")
 '''),
     ]
     return new_notebook(cells=cells)
@@ -177,6 +190,12 @@ for g in table:
 plot_sweep(WORK / "sweep.png", table)
 from IPython.display import Image
 Image(str(WORK / "sweep.png"))
+'''),
+        new_code_cell('''\
+assert [(g["planner"], g["alpha"]) for g in table] == [(p, a) for p, a, _ in groups]
+assert all(g["runs"] == N_RUNS for g in table)
+assert (WORK / "sweep.png").stat().st_size > 0
+print("CHECK OK")
 '''),
     ]
     return new_notebook(cells=cells)

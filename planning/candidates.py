@@ -286,6 +286,7 @@ def plan_candidates(
     settings: PlannerSettings = DEFAULT_SETTINGS,
     blacklist: Blacklist | None = None,
     now: int = 0,
+    frontiers: FrontierResult | None = None,
 ) -> Candidates:
     """All candidate actions at one decision, padded to ``(k_max, l_max)``.
 
@@ -297,6 +298,9 @@ def plan_candidates(
         settings: the planner settings.
         blacklist: failed targets to avoid, or None.
         now: the caller's clock for the blacklist.
+        frontiers: :func:`planning.frontiers.find_frontiers` of ``prob`` with ``settings``
+            when the caller has it already (a mission finds them after every step); None:
+            found here. Frontiers do not depend on ``settings.robot_radius``.
 
     Returns:
         :class:`Candidates`.
@@ -310,7 +314,7 @@ def plan_candidates(
         raise ValueError(f"pose must be a finite (3,) [x, y, phi] array, got {pose!r}")
     start = pose_cell(pose, spec)
     res = spec.resolution
-    fr = find_frontiers(p, settings)
+    fr = find_frontiers(p, settings) if frontiers is None else frontiers
     tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
     trav, escape = traversable_space(fr.classes, start, settings.robot_radius, res,
                                      settings.unknown_speck_cells)
@@ -447,6 +451,7 @@ def plan_with_fallback(
     tight_radius: float | None,
     blacklist: Blacklist | None = None,
     now: int = 0,
+    frontiers: FrontierResult | None = None,
 ) -> tuple[Candidates, bool]:
     """:func:`plan_candidates`, again on less thinned space when no cluster is reachable.
 
@@ -457,14 +462,20 @@ def plan_with_fallback(
     test holds while clusters are kept), the candidates are planned once more with
     ``robot_radius = tight_radius`` (the robot's own; ``None``: no second try).
 
+    ``frontiers``: as for :func:`plan_candidates` (found once for both tries).
+
     Returns:
         ``(candidates, tight)``; ``tight`` tells whether the fallback's candidates are returned.
     """
-    cands = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now)
+    if frontiers is None:
+        frontiers = find_frontiers(check_map(prob, spec), settings)
+    cands = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now,
+                            frontiers=frontiers)
     if (cands.termination.done and cands.frontiers.kept.size > 0
             and tight_radius is not None and 0.0 <= tight_radius < settings.robot_radius):
         tight = dataclasses.replace(settings, robot_radius=float(tight_radius))
-        alt = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now)
+        alt = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now,
+                              frontiers=frontiers)
         if not alt.termination.done:
             return alt, True
     return cands, False

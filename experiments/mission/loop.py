@@ -248,7 +248,8 @@ class Mission:
         traj = np.asarray(self._est, dtype=np.float64)
         tight_radius = self.config.robot_radius if self.config.tight_fallback else None
         cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj, self.settings,
-                                          tight_radius, self.blacklist, now=self.t)
+                                          tight_radius, self.blacklist, now=self.t,
+                                          frontiers=self.frontiers)
         self.n_tight += int(tight)
         if cands.termination.done and policy.n_banned(cands) and self.blacklist.lift(self.t):
             # Only banned clusters stop the mission: the bans are older than the map, so
@@ -256,7 +257,7 @@ class Mission:
             self.n_lifted += 1
             cands, tight = plan_with_fallback(self.prob, self.grid, self.pose, traj,
                                               self.settings, tight_radius, self.blacklist,
-                                              now=self.t)
+                                              now=self.t, frontiers=self.frontiers)
             self.n_tight += int(tight)
         index = len(self.decisions)
         self.replans[trigger] = self.replans.get(trigger, 0) + 1
@@ -363,7 +364,10 @@ class Mission:
             return "stalled"
         return None
 
-    def _end_plan(self, trigger: str) -> None:
+    def end_plan(self, trigger: str) -> None:
+        """End the plan on ``trigger`` (from :meth:`advance`): blacklist its target when the
+        policy says so (:func:`planning.policy.ban_on_plan_end`), back off after a collision
+        or a stop; the next :meth:`decide` makes a new plan."""
         plan = self.plan
         if plan["kind"] == "explore":
             target = plan["target"]
@@ -393,7 +397,7 @@ class Mission:
                     break
                 trig = self.advance()
                 if trig is not None:
-                    self._end_plan(trig)
+                    self.end_plan(trig)
                     trigger = trig
         finally:
             if self._bar is not None:

@@ -113,7 +113,14 @@ def test_each_planner_runs_through_the_loop(planner):
         ok = _explore_slots(c)
         lengths = np.where(ok[: c.n], c.path_lengths, np.inf)
         if planner == "renyi":
-            assert d.scores[k] == np.max(d.scores[c.valid])
+            # the planner's rule: among the candidates within tie_tolerance of the best
+            # reward, the shortest exploration path (a re-visit only if none ties)
+            best = np.max(d.scores[c.valid])
+            tied = c.valid & (d.scores >= best - cfg.tie_tolerance * max(abs(best), 1.0))
+            assert tied[k]
+            pool = tied & ok if (tied & ok).any() else tied
+            slot_len = np.concatenate([c.path_lengths, np.full(len(c.valid) - c.n, np.inf)])
+            assert slot_len[k] == np.min(np.where(pool, slot_len, np.inf))
         elif planner == "nearest":
             assert c.path_lengths[k] == lengths.min()
         elif planner == "explore_lite":
@@ -266,7 +273,7 @@ def test_the_scan_test_stops_the_robot_short_of_the_wall():
     assert face - safety - m.config.step_length - 0.02 < x
     assert x < face - m.config.robot_radius
     t = m.t
-    m._end_plan("obstacle")  # backs off: the scan shows nothing behind the robot
+    m.end_plan("obstacle")  # backs off: the scan shows nothing behind the robot
     assert m.t == t + 1 and m.robot.collisions == 0 and m.robot.pose[0] < x
 
 
@@ -284,7 +291,7 @@ def test_a_boxed_in_robot_stops_once_then_moves():
     m.scan = Scan(np.full(b.shape, 0.16), b, np.ones(b.shape, dtype=bool))
     t = m.t
     assert m.advance() == "obstacle" and m.t == t
-    m._end_plan("obstacle")
+    m.end_plan("obstacle")
     assert m.t == t  # no back-off into the ring
     m.scan = Scan(np.full(b.shape, 0.16), b, np.ones(b.shape, dtype=bool))
     m.follow([[0.5, 0.0]])

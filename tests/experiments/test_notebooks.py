@@ -1,6 +1,5 @@
 """The notebooks run top to bottom with small settings, and match their generator."""
 
-import os
 from pathlib import Path
 
 import nbformat
@@ -39,4 +38,7 @@ def test_notebook_runs_with_small_settings(name, tmp_path, monkeypatch):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors
-    assert os.environ["JAXSLAM_NOTEBOOK_SMALL"] == "1"
+    # each notebook ends with checks of its own result, which print this when they hold
+    last = [c for c in nb.cells if c.cell_type == "code"][-1]
+    text = "".join(o.get("text", "") for o in last.outputs if o.output_type == "stream")
+    assert "CHECK OK" in text, text
