@@ -64,8 +64,8 @@ def map_to_world(prob, grid, start_pose, world) -> np.ndarray:
     c, s = math.cos(sphi), math.sin(sphi)
     lx = c * (wx - sx) + s * (wy - sy)
     ly = -s * (wx - sx) + c * (wy - sy)
-    col = ((lx - grid.origin_x) / grid.resolution - 0.5).astype(np.float32)
-    row = ((ly - grid.origin_y) / grid.resolution - 0.5).astype(np.float32)
+    col, row = grid.world_to_cell(lx, ly)
+    col, row = col.astype(np.float32), row.astype(np.float32)
     return cv2.remap(prob, col, row, interpolation=cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.5)
 

@@ -49,6 +49,11 @@ __all__ = [
 ]
 
 
+def _array_module(*arrays):
+    """``jax.numpy`` when any input is a JAX array (a tracer included), else NumPy."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
 def _static_pytree(cls):
     """Register a frozen dataclass as a pytree with no leaves (all fields static)."""
     jax.tree_util.register_pytree_node(
@@ -103,6 +108,49 @@ class GridSpec:
         col = (x - self.origin_x) / self.resolution - 0.5
         row = (y - self.origin_y) / self.resolution - 0.5
         return col, row
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """``(x0, x1, y0, y1)`` of the grid, as matplotlib's ``imshow`` takes it."""
+        return (self.origin_x, self.origin_x + self.width * self.resolution,
+                self.origin_y, self.origin_y + self.height * self.resolution)
+
+    def cell_of(self, x, y):
+        """Integer ``(row, col)`` of the cell holding each point (``floor``; may lie outside).
+
+        Args:
+            x, y: map-frame coordinates, any (equal) shape; JAX arrays (traced or not) give
+                JAX results, anything else NumPy.
+
+        Returns:
+            ``(row, col)`` int32 arrays of the inputs' shape. Test them with :meth:`contains`.
+        """
+        xp = _array_module(x, y)
+        col = xp.floor((x - self.origin_x) / self.resolution).astype(xp.int32)
+        row = xp.floor((y - self.origin_y) / self.resolution).astype(xp.int32)
+        return row, col
+
+    def cell_centre(self, row, col):
+        """Map-frame ``(x, y)`` of the centres of cells ``(row, col)`` (integer arrays).
+
+        float32 for JAX inputs (the filter's precision), float64 for NumPy ones.
+        """
+        xp = _array_module(row, col)
+        ft = xp.float32 if xp is jnp else xp.float64
+        return (self.origin_x + (xp.asarray(col).astype(ft) + 0.5) * self.resolution,
+                self.origin_y + (xp.asarray(row).astype(ft) + 0.5) * self.resolution)
+
+    def contains(self, row, col):
+        """Whether cells ``(row, col)`` lie in the grid, bool of their shape."""
+        return (row >= 0) & (row < self.height) & (col >= 0) & (col < self.width)
+
+    def flat_index(self, row, col):
+        """Row-major flat index ``row * W + col`` of cells (in the grid: see :meth:`contains`)."""
+        return row * self.width + col
+
+    def unflatten(self, flat):
+        """``(row, col)`` of row-major flat cell indices (the inverse of :meth:`flat_index`)."""
+        return flat // self.width, flat % self.width
 
     @staticmethod
     def centred(extent_x: tuple[float, float], extent_y: tuple[float, float],

@@ -22,6 +22,10 @@ Exploration candidates are ranked by path length (nearest first); when more clus
 than slots are left after the re-visiting candidates, the farthest are dropped and reported.
 A path longer than ``l_max`` controls is cut to its first ``l_max`` (the robot follows those
 and decides again) and flagged in ``truncated``.
+
+Why one file of over 400 lines: the candidate batch is built in one pass over one decision's
+map (frontier destinations, re-visit targets, paths, blacklist, padding); splitting it would
+pass its intermediate rasters between modules.
 """
 
 from __future__ import annotations
@@ -247,9 +251,8 @@ def revisit_targets(
         return np.zeros(0, dtype=np.int64)
     cand = np.arange(n_old)
     xy = traj[:n_old, :2]
-    col = np.floor((xy[:, 0] - spec.origin_x) / spec.resolution).astype(np.int64)
-    row = np.floor((xy[:, 1] - spec.origin_y) / spec.resolution).astype(np.int64)
-    inside = (row >= 0) & (row < spec.height) & (col >= 0) & (col < spec.width)
+    row, col = spec.cell_of(xy[:, 0], xy[:, 1])
+    inside = spec.contains(row, col)
     robot = np.asarray(pose, dtype=np.float64)[:2]
     far = np.hypot(*(xy - robot).T) >= settings.revisit_min_distance
     ok = inside & far

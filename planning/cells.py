@@ -193,12 +193,10 @@ def pose_cell(pose, spec: GridSpec) -> tuple[int, int]:
     pose = np.asarray(pose, dtype=np.float64)
     if pose.shape not in ((2,), (3,)) or not np.all(np.isfinite(pose)):
         raise ValueError(f"pose must be a finite (3,) [x, y, phi] array, got {pose!r}")
-    col = math.floor((pose[0] - spec.origin_x) / spec.resolution)
-    row = math.floor((pose[1] - spec.origin_y) / spec.resolution)
-    if not (0 <= row < spec.height and 0 <= col < spec.width):
+    row, col = spec.cell_of(pose[0], pose[1])
+    if not spec.contains(row, col):
+        x0, x1, y0, y1 = spec.extent
         raise ValueError(
-            f"pose ({pose[0]:.3f}, {pose[1]:.3f}) lies outside the grid "
-            f"[{spec.origin_x}, {spec.origin_x + spec.width * spec.resolution}] x "
-            f"[{spec.origin_y}, {spec.origin_y + spec.height * spec.resolution}]"
+            f"pose ({pose[0]:.3f}, {pose[1]:.3f}) lies outside the grid [{x0}, {x1}] x [{y0}, {y1}]"
         )
     return int(row), int(col)

@@ -42,6 +42,10 @@ The waypoints are then followed by simulating the noise-free motion
   ``phi + b/2``, final heading ``phi + b``, the heading of the waypoint from the start of the
   step), a chase that takes the heading error to zero within a few steps while drifting at most
   ``step_length * sin(b / 2)`` off the straight segment (0.026 a.u. for the defaults).
+
+Why one file of over 400 lines: the path search, its graph, the line-of-sight tests on the
+same traversable raster and the controls that follow its paths are one stage of the data flow
+(thinned free space -> path -> controls) and share their cell conventions.
 """
 
 from __future__ import annotations
@@ -56,11 +60,11 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from jaxslam.se2_np import apply_control, wrap_angle
 from planning.cells import FREE, disc_kernel, thin_free_space
 
 __all__ = [
     "PathField",
-    "apply_control_np",
     "cells_to_points",
     "controls_toward",
     "extract_path",
@@ -379,21 +383,6 @@ def cells_to_points(cells: np.ndarray, spec) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
-def _wrap(a: float) -> float:
-    w = math.fmod(a + math.pi, 2.0 * math.pi)
-    if w <= 0.0:
-        w += 2.0 * math.pi
-    return w - math.pi
-
-
-def apply_control_np(pose, control) -> np.ndarray:
-    """Float64 noise-free motion, as :func:`jaxslam.se2.apply_control`. ``(3,), (2,) -> (3,)``."""
-    x, y, phi = (float(v) for v in pose)
-    d, dphi = float(control[0]), float(control[1])
-    mid = phi + 0.5 * dphi
-    return np.array([x + d * math.cos(mid), y + d * math.sin(mid), _wrap(phi + dphi)])
-
-
 def controls_toward(
     pose,
     waypoints,
@@ -450,7 +439,7 @@ def controls_toward(
         if dist <= eps:
             k += 1
             continue
-        bearing = _wrap(math.atan2(dy, dx) - pose[2])
+        bearing = float(wrap_angle(math.atan2(dy, dx) - pose[2]))
         if abs(bearing) > turn_in_place_above:
             u = (0.0, max(-max_turn, min(max_turn, bearing)))
         elif dist <= step_length:
@@ -458,7 +447,7 @@ def controls_toward(
         else:
             u = (step_length, bearing)
         out.append(u)
-        pose = apply_control_np(pose, u)
+        pose = apply_control(pose, u)
         if u[0] == dist:
             pose[:2] = wps[k]  # snap away the rounding of cos/sin so the next bearing is clean
             k += 1

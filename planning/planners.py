@@ -134,6 +134,41 @@ def _choose(scores, eligible) -> Choice:
     return Choice(scores=s, eligible=np.asarray(eligible, bool), index=select(s, eligible))
 
 
+def tied_slots(scores, valid, tolerance: float) -> np.ndarray:
+    """The valid slots whose score is within ``tolerance`` of the best (relative to the best's
+    magnitude, at least 1): the Renyi planner's tie set. ``(K,), (K,) -> (K,)`` bool."""
+    scores = np.asarray(scores, dtype=np.float64)
+    best = np.max(np.where(valid, scores, -np.inf))
+    return np.asarray(valid, dtype=bool) & (scores >= best - tolerance * max(abs(best), 1.0))
+
+
+def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float) -> Choice:
+    """The Renyi planner's rule: the best reward; ties (within ``tolerance``,
+    :func:`tied_slots`) go to the shortest exploration path (a re-visit only if no
+    exploration path ties), not to whichever slot comes first.
+
+    Args:
+        rewards: ``(K,)`` the reward of each slot.
+        valid: ``(K,)`` bool, the real candidates.
+        kinds: ``'explore'``/``'revisit'`` of the first ``n`` slots.
+        path_lengths: ``(n,)`` a.u.
+        tolerance: ``RewardSettings.tie_tolerance``.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    choice = _choose(rewards, valid)
+    tied = tied_slots(choice.scores, valid, tolerance)
+    if tied.sum() > 1:
+        n = len(kinds)
+        explore = np.zeros(valid.shape[0], dtype=bool)
+        explore[:n] = [k == "explore" for k in kinds]
+        explore &= tied
+        pool = explore if explore.any() else tied
+        lengths = np.zeros(valid.shape[0], dtype=np.float64)
+        lengths[:n] = np.asarray(path_lengths, dtype=np.float64)[:n]
+        choice = choice._replace(index=int(np.argmin(np.where(pool, lengths, np.inf))))
+    return choice
+
+
 def view_points(c: Candidates, n_points: int) -> tuple[np.ndarray, np.ndarray]:
     """Points whose views count for the Shannon gain, per slot.
 
@@ -267,19 +302,8 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
 
         def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
             rewards = np.asarray(fn(key, state, c.controls, c.mask, params), dtype=np.float64)
-            choice = _choose(rewards, c.valid)
-            # Ties (eq. 7 saturates at log S per step with a sharp sensor) go to the
-            # shortest exploration path (a re-visit only if no exploration path ties), not to
-            # whichever slot comes first.
-            best = choice.scores[choice.index]
-            tol = reward_settings.tie_tolerance * max(abs(best), 1.0)
-            tied = c.valid & (choice.scores >= best - tol)
-            if tied.sum() > 1:
-                explore = tied & _explore_slots(c)
-                pool = explore if explore.any() else tied
-                lengths = np.where(pool, _per_slot(c, c.path_lengths), np.inf)
-                choice = choice._replace(index=int(np.argmin(lengths)))
-            return choice
+            return renyi_choice(rewards, c.valid, c.kinds, c.path_lengths,
+                                reward_settings.tie_tolerance)
 
         return renyi
 

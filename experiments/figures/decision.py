@@ -1,8 +1,9 @@
 """A picture of one planning decision, like the note's Figure 1.
 
 The map estimate in grey scale (black = occupancy 1, white = 0), the frontier cells as magenta
-dots, the robot as a green circle of its radius, every proposed path in thin orange and the
-chosen one in blue. Matplotlib with the Agg backend; writes a PNG.
+dots, the robot as a green circle of its radius, every proposed path by its kind (exploration
+orange, re-visit cyan) with its score written at its end, the chosen one thick and blue, and a
+legend. Matplotlib with the Agg backend; writes a PNG.
 
 Run ``python -m experiments.figures.decision OUT.png`` for a demonstration on a synthetic
 partially explored map.
@@ -32,6 +33,7 @@ def plot_decision(
     pose,
     candidates: Candidates,
     chosen: int | None = None,
+    scores=None,
     robot_radius: float = 0.15,
     title: str | None = None,
     dpi: int = 120,
@@ -45,6 +47,7 @@ def plot_decision(
         pose: ``(3,)`` estimated robot pose.
         candidates: the decision's :class:`planning.candidates.Candidates`.
         chosen: index of the chosen candidate (drawn in blue), or None.
+        scores: ``(K,)`` the planner's score of each slot (written beside each path), or None.
         robot_radius: radius of the green robot circle (a.u.).
         title: optional title.
         dpi: resolution of the PNG.
@@ -55,12 +58,7 @@ def plot_decision(
     p = check_map(prob, spec)
     if chosen is not None and not 0 <= chosen < candidates.n:
         raise ValueError(f"chosen candidate {chosen} is not one of the {candidates.n} candidates")
-    extent = (
-        spec.origin_x,
-        spec.origin_x + spec.width * spec.resolution,
-        spec.origin_y,
-        spec.origin_y + spec.height * spec.resolution,
-    )
+    extent = spec.extent
     fig, ax = plt.subplots(figsize=(6, 6 * spec.height / spec.width + 0.4))
     ax.imshow(
         1.0 - p,
@@ -72,15 +70,26 @@ def plot_decision(
         interpolation="nearest",
     )
     rows, cols = np.nonzero(candidates.frontiers.frontier)
-    fx = spec.origin_x + (cols + 0.5) * spec.resolution
-    fy = spec.origin_y + (rows + 0.5) * spec.resolution
+    fx, fy = spec.cell_centre(rows, cols)
     ax.scatter(fx, fy, s=2, c="magenta", marker="s", linewidths=0, label="frontier cells")
+    colours = {"explore": "orange", "revisit": "cyan"}
+    labelled = set()
     for k, pts in enumerate(candidates.waypoints):
+        kind = candidates.kinds[k]
         if k != chosen:
-            ax.plot(pts[:, 0], pts[:, 1], color="orange", lw=1.0, alpha=0.9)
+            label = None if kind in labelled else f"{kind} path"
+            labelled.add(kind)
+            ax.plot(pts[:, 0], pts[:, 1], color=colours.get(kind, "orange"), lw=1.0,
+                    alpha=0.9, label=label)
+        if scores is not None:
+            ax.annotate(f"{k}: {float(scores[k]):.3g}", pts[-1], fontsize=6,
+                        color="blue" if k == chosen else "black", xytext=(2, 2),
+                        textcoords="offset points")
     if chosen is not None:
         pts = candidates.waypoints[chosen]
-        ax.plot(pts[:, 0], pts[:, 1], color="blue", lw=2.0, label="chosen path")
+        ax.plot(pts[:, 0], pts[:, 1], color="blue", lw=2.0,
+                label=f"chosen: {chosen} ({candidates.kinds[chosen]})")
+        ax.plot(*pts[-1], marker="*", color="blue", ms=10)
     ax.add_patch(plt.Circle((pose[0], pose[1]), robot_radius, fill=False, color="lime", lw=2))
     ax.plot(
         [pose[0], pose[0] + 1.5 * robot_radius * np.cos(pose[2])],
@@ -93,8 +102,10 @@ def plot_decision(
     ax.set_aspect("equal")
     ax.set_xlabel("x (a.u.)")
     ax.set_ylabel("y (a.u.)")
+    ax.plot([], [], color="lime", lw=2, label="robot")
+    ax.legend(loc="upper right", fontsize=6, markerscale=2, framealpha=0.8)
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

@@ -181,6 +181,9 @@ class MissionConfig:
                                   _number(0.0, 1.0, hi_open=True))
     candidate_batch: int = option(1, "candidates the reward evaluates together",
                                   _int_at_least(1))
+    save_decisions: int = option(0, "save the filter state and candidates of the first N "
+                                 "decisions (decisions/*.npz) for jaxslam rescore",
+                                 _int_at_least(0))
 
     def __post_init__(self):
         if self.start is not None:

@@ -11,7 +11,7 @@ The loop (:class:`Mission`), one time step per control:
 3. **Execution**, closed loop on the *estimated* pose: each step the next control is
    :func:`planning.paths.controls_toward` the next waypoint, tested on the latest scan
    (:func:`planning.policy.safe_control`); the true robot executes it with motion noise
-   (:class:`experiments.sim.world.TrueRobot`, which stops at walls and counts collisions), the
+   (:class:`experiments.sim.robot.TrueRobot`, which stops at walls and counts collisions), the
    world simulates a scan at the true pose and the filter steps with the control (after a
    collision, with its distance scaled by the part carried out: ``bumper``) and that scan.
    Then the re-planning triggers of :mod:`planning.policy` are tested, in order.
@@ -29,6 +29,10 @@ step number) and a planner key (folded with the decision number).
 Compiled functions (the filter step, the map summary, the reward) are cached per spec in the
 process, so a worker that runs several missions compiles once; the persistent compilation
 cache (:func:`experiments.compilation.enable_compilation_cache`) carries them across processes.
+
+Why one file of over 400 lines: :class:`Mission` is the loop and its state; every rule it
+applies is a pure function elsewhere (:mod:`planning.policy`, :mod:`planning.candidates`), and
+what remains is the bookkeeping of one mission.
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ import numpy as np
 from experiments import metrics as mx
 from experiments.mission.config import MissionConfig, resolve_world
 from experiments.mission.outputs import MissionResult, write_outputs
-from experiments.sim.world import TrueRobot, filter_grid_spec
+from experiments.sim.robot import TrueRobot
+from experiments.sim.world import filter_grid_spec
 from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec
@@ -53,7 +58,7 @@ from planning import policy
 from planning.candidates import Blacklist, Candidates, plan_with_fallback
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward
-from planning.planners import BaselineSettings, make_planner
+from planning.planners import BaselineSettings, make_planner, tied_slots
 from planning.reward import RewardSettings, make_reward
 
 __all__ = ["Decision", "Mission", "run_mission"]
@@ -74,6 +79,9 @@ class Decision:
         termination: the termination test's outcome.
         seconds: time spent planning and scoring.
         prob: ``(H, W)`` the map estimate it was taken on (kept only with the candidates).
+        record: the decision's summary for ``metrics.json`` (:func:`decision_record`).
+        saved: the filter state and candidate controls kept for re-scoring
+            (``MissionConfig.save_decisions``), or None.
     """
 
     step: int
@@ -86,6 +94,24 @@ class Decision:
     termination: object
     seconds: float
     prob: np.ndarray | None = None
+    record: dict | None = None
+    saved: dict | None = None
+
+
+def decision_record(step: int, trigger: str, cands: Candidates, scores, chosen: int,
+                    tie_tolerance: float) -> dict:
+    """What ``metrics.json`` keeps of a decision: each candidate's kind and score, the chosen
+    one, and the planner's tie set (the candidates within ``tie_tolerance`` of the best).
+
+    Non-finite scores (ineligible slots) become None.
+    """
+    n = cands.n
+    s = np.asarray(scores, dtype=np.float64)[:n]
+    tied = tied_slots(scores, cands.valid, tie_tolerance)[:n]
+    return dict(step=int(step), trigger=trigger, kinds=list(cands.kinds[:n]),
+                scores=[float(v) if np.isfinite(v) else None for v in s], chosen=int(chosen),
+                chosen_kind=cands.kinds[chosen], n_tied=int(tied.sum()),
+                tie=bool(tied.sum() > 1))
 
 
 @functools.lru_cache(maxsize=4)
@@ -279,8 +305,18 @@ class Mission:
                              target=np.asarray(cands.targets[k], dtype=np.float64),
                              kind=cands.kinds[k], n_controls=int(cands.n_controls[k]), steps=0,
                              decision=index)
+            tol = self.config.tie_tolerance if self.config.planner == "renyi" else 0.0
             d = Decision(self.t, index, trigger, self.pose.copy(), cands, choice.scores, k,
-                         cands.termination, time.perf_counter() - t0)
+                         cands.termination, time.perf_counter() - t0,
+                         record=decision_record(self.t, trigger, cands, choice.scores, k, tol))
+            if index < self.config.save_decisions:
+                d.saved = dict(
+                    poses=np.asarray(self.state.poses), log_weights=np.asarray(
+                        self.state.log_weights), logodds=np.asarray(self.state.logodds),
+                    controls=np.asarray(cands.controls), mask=np.asarray(cands.mask),
+                    valid=np.asarray(cands.valid), kinds=np.asarray(cands.kinds[:cands.n]),
+                    path_lengths=np.asarray(cands.path_lengths), step=self.t,
+                    key=np.asarray(jax.random.key_data(key)), chosen=k)
         keep_fig = index in self._figure_slots and d.chosen is not None
         if self.keep_decisions or keep_fig:
             d.prob = self.prob.copy()
@@ -437,6 +473,10 @@ class Mission:
             bans_lifted=int(self.n_lifted),
             shortened_controls=int(self.n_shortened),
             clusters_left=len(self.frontiers.kept),
+            decision_log=[d.record for d in self.decisions if d.record is not None],
+            ties=sum(bool(d.record["tie"]) for d in self.decisions if d.record is not None),
+            revisits_chosen=sum(d.record["chosen_kind"] == "revisit"
+                                for d in self.decisions if d.record is not None),
             wall_time_s=float(time.perf_counter() - self.t_start),
             decision_time_s=float(sum(d.seconds for d in self.decisions)),
             filter_time_s=float(self._filter_seconds),

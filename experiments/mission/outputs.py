@@ -22,8 +22,9 @@ METRIC_KEYS = (
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
     "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
-    "tight_plans", "clusters_left", "wall_time_s", "decision_time_s", "filter_time_s", "seed",
-    "alpha", "planner", "world", "start_pose", "config", "settings",
+    "tight_plans", "clusters_left", "decision_log", "ties", "revisits_chosen", "wall_time_s",
+    "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world", "start_pose",
+    "config", "settings",
 )
 """Every key of ``metrics.json``."""
 
@@ -153,9 +154,15 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
         for d in result.figure_decisions:
             plot_decision(out / f"decision_{d.index:03d}.png", d.prob,
                           result.grid, d.pose, d.candidates, chosen=d.chosen,
-                          robot_radius=result.config.robot_radius,
+                          scores=d.scores, robot_radius=result.config.robot_radius,
                           title=f"decision {d.index} at step {d.step} ({d.trigger}): "
                                 f"{d.candidates.n} candidates, {result.config.planner}")
+    saved = [d for d in result.decisions if d.saved is not None]
+    if saved:
+        folder = out / "decisions"
+        folder.mkdir(exist_ok=True)
+        for d in saved:
+            np.savez_compressed(folder / f"decision_{d.index:03d}.npz", **d.saved)
     write_json_atomic(final, result.metrics)
     return final
 

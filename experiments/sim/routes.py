@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import UserError
-from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World, wrap_angle_np
+from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World
+from jaxslam.se2_np import wrap_angle as wrap_angle_np
 
 __all__ = [
     "MAX_STEP_DEFAULT",

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import UserError
+from experiments.sim.robot import TrueRobot
 from experiments.sim.routes import (
     MAX_STEP_DEFAULT,
     RouteFollower,
@@ -25,7 +26,7 @@ from experiments.sim.routes import (
 )
 from experiments.sim.scenarios import DEFAULT_SCENARIO, load_scenario
 from experiments.sim.simlog import save_log
-from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, TrueRobot, World
+from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import MOTION_NOISE_DEFAULT, Scan
 
 __all__ = ["SimResult", "check_start", "parse_start", "simulate", "simulate_to_folder"]

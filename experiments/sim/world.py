@@ -1,4 +1,4 @@
-"""The simulated world: the ground-truth map, the ranging sensor and the true robot.
+"""The simulated world: the ground-truth map and the ranging sensor (the robot: ``robot.py``).
 
 Everything here is host-side float64 NumPy, driven by a ``numpy.random.Generator``
 (``np.random.default_rng(seed)``); nothing is jitted. docs/model.md, "Simulated world and sensor",
@@ -23,16 +23,10 @@ is followed exactly:
   n_beams`` holds beam ``b``'s return (masked out when there is none), slots ``n_beams ...``
   hold the clutter returns first, then padding. Padding has range and bearing 0. The filter
   must not rely on this order (it treats a scan as a set); tests do.
-* Motion (:class:`TrueRobot`): the robot executes a noisy version of the commanded control,
-  drawn from the density of :mod:`jaxslam.motion` (same formula, NumPy draws). It is a disc
-  of radius ``radius`` (default :data:`ROBOT_RADIUS_DEFAULT`). Turning in place never
-  collides; the straight part is checked every ``resolution / 4``: if any point of it would
-  bring the disc closer than ``radius`` to an occupied cell (or outside the map), the robot
-  stops at the last point that keeps its clearance, the move counts as a collision, and the
-  second half-turn is still executed. ``TrueRobot.executed`` records the control actually
-  carried out, so ``apply_control(pose_before, executed) == pose_after``, and
-  ``TrueRobot.fraction`` the fraction of the straight part done before the stop (a bumper
-  and the wheel encoders tell a real robot as much).
+
+Why one file of over 400 lines: :class:`World` is one object, the raster, its geometry and
+what the sensor sees in it (the exact grid traversal serves both the free-space tests and the
+scans); the robot that moves on it is in ``robot.py``.
 """
 
 from __future__ import annotations
@@ -43,57 +37,18 @@ import math
 import cv2
 import numpy as np
 
-from jaxslam.spec import MOTION_NOISE_DEFAULT, GridSpec, Scan, SensorSpec, default_params
+from jaxslam.se2_np import wrap_angle as wrap_angle_np
+from jaxslam.spec import GridSpec, Scan, SensorSpec, default_params
 
 __all__ = [
     "ROBOT_RADIUS_DEFAULT",
     "SensorConfig",
-    "TrueRobot",
     "World",
-    "apply_control_np",
     "filter_grid_spec",
-    "sample_executed_control",
-    "wrap_angle_np",
 ]
 
 ROBOT_RADIUS_DEFAULT = 0.15
 """Radius of the (disc) robot in a.u., used for collisions, free-space checks and planning."""
-
-
-def wrap_angle_np(a):
-    """Wrap angles to (-pi, pi] (NumPy float64)."""
-    w = np.mod(np.asarray(a, dtype=np.float64) + np.pi, 2.0 * np.pi) - np.pi
-    return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
-
-
-def apply_control_np(pose, control):
-    """Noise-free motion (turn dphi/2, move d, turn dphi/2), float64. ``(..., 3), (..., 2)``."""
-    pose = np.asarray(pose, dtype=np.float64)
-    control = np.asarray(control, dtype=np.float64)
-    mid = pose[..., 2] + 0.5 * control[..., 1]
-    return np.stack([pose[..., 0] + control[..., 0] * np.cos(mid),
-                     pose[..., 1] + control[..., 0] * np.sin(mid),
-                     wrap_angle_np(pose[..., 2] + control[..., 1])], axis=-1)
-
-
-def sample_executed_control(rng: np.random.Generator, control, motion_noise=MOTION_NOISE_DEFAULT):
-    """Draw the executed control ``[d', dphi']`` for a commanded one (:mod:`jaxslam.motion`).
-
-    ``d' = d + (a0 |d| + a1 |dphi|) e1``, ``dphi' = dphi + (a2 |d| + a3 |dphi|) e2``.
-
-    Args:
-        rng: NumPy generator.
-        control: ``(..., 2)`` commanded ``[d, dphi]``.
-        motion_noise: ``(4,)`` coefficients.
-
-    Returns:
-        ``(..., 2)`` float64.
-    """
-    control = np.asarray(control, dtype=np.float64)
-    a = np.asarray(motion_noise, dtype=np.float64)
-    ad, aphi = np.abs(control[..., 0]), np.abs(control[..., 1])
-    std = np.stack([a[0] * ad + a[1] * aphi, a[2] * ad + a[3] * aphi], axis=-1)
-    return control + std * rng.standard_normal(control.shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,9 +190,7 @@ class World:
     @property
     def extent(self) -> tuple[float, float, float, float]:
         """``(x0, x1, y0, y1)`` of the raster."""
-        h, w = self.shape
-        return (self.origin_x, self.origin_x + w * self.resolution,
-                self.origin_y, self.origin_y + h * self.resolution)
+        return self.grid_spec.extent
 
     @property
     def grid_spec(self) -> GridSpec:
@@ -247,9 +200,7 @@ class World:
 
     def cell_of(self, x, y):
         """Integer cell ``(row, col)`` containing each point (may be outside the raster)."""
-        col = np.floor((np.asarray(x, dtype=np.float64) - self.origin_x) / self.resolution)
-        row = np.floor((np.asarray(y, dtype=np.float64) - self.origin_y) / self.resolution)
-        return row.astype(np.int64), col.astype(np.int64)
+        return self.grid_spec.cell_of(x, y)
 
     def inside(self, x, y):
         """Whether each point lies on the raster."""
@@ -392,8 +343,7 @@ class World:
 
     def cell_centre(self, row, col):
         """World ``(x, y)`` of cell centres."""
-        return (self.origin_x + (np.asarray(col) + 0.5) * self.resolution,
-                self.origin_y + (np.asarray(row) + 0.5) * self.resolution)
+        return self.grid_spec.cell_centre(row, col)
 
     def visible_cells(self, pose, config: SensorConfig):
         """The noise-free detectable cell of every beam.
@@ -458,66 +408,6 @@ def sample_clutter(rng: np.random.Generator, config: SensorConfig):
     k = min(int(rng.poisson(config.clutter_rate)), config.max_clutter)
     u = rng.random((2, k))
     return k, config.r_max * np.sqrt(u[0]), np.pi - 2.0 * np.pi * u[1]
-
-
-class TrueRobot:
-    """The robot moving on the true map (collision rule in the module docstring).
-
-    Args:
-        world: the ground truth.
-        pose: ``(3,)`` start pose (world frame); must be free for ``radius``.
-        motion_noise: ``(4,)`` coefficients of :mod:`jaxslam.motion`.
-        radius: disc radius (a.u.).
-
-    Attributes:
-        pose: current ``(3,)`` float64 pose.
-        collisions: number of moves that hit a wall so far.
-        executed: the last executed control ``(2,)``.
-        fraction: the fraction of the last move's straight part that was carried out before
-            a wall stopped it (1.0 when it did not collide): what a bumper and the wheel
-            encoders tell the robot.
-    """
-
-    def __init__(self, world: World, pose, motion_noise=MOTION_NOISE_DEFAULT,
-                 radius: float = ROBOT_RADIUS_DEFAULT):
-        self.world = world
-        self.pose = np.asarray(pose, dtype=np.float64).copy()
-        if self.pose.shape != (3,):
-            raise ValueError(f"pose must have shape (3,), got {self.pose.shape}")
-        self.motion_noise = np.asarray(motion_noise, dtype=np.float64)
-        self.radius = float(radius)
-        if not world.is_free(self.pose[0], self.pose[1], self.radius):
-            raise ValueError(f"start pose {self.pose.tolist()} is not free for a robot of "
-                             f"radius {self.radius}")
-        self.collisions = 0
-        self.executed = np.zeros(2)
-        self.fraction = 1.0
-
-    def move(self, rng: np.random.Generator, control) -> bool:
-        """Execute ``control`` with motion noise; return whether it collided."""
-        control = np.asarray(control, dtype=np.float64)
-        d, dphi = sample_executed_control(rng, control, self.motion_noise)
-        return self.move_exact(np.array([d, dphi]))
-
-    def move_exact(self, executed) -> bool:
-        """Execute a control exactly (no noise), stopping at a wall; return whether it hit."""
-        d, dphi = float(executed[0]), float(executed[1])
-        x, y, phi = self.pose
-        mid = phi + 0.5 * dphi
-        n = max(1, int(math.ceil(abs(d) / (self.world.resolution / 4))))
-        s = np.arange(1, n + 1) / n * d
-        ok = self.world.is_free(x + s * math.cos(mid), y + s * math.sin(mid), self.radius)
-        collided = not bool(np.all(ok))
-        self.fraction = 1.0
-        if collided:
-            first_bad = int(np.argmin(ok))
-            d_cut = 0.0 if first_bad == 0 else float(s[first_bad - 1])
-            self.fraction = d_cut / d if d != 0.0 else 0.0
-            d = d_cut
-            self.collisions += 1
-        self.executed = np.array([d, dphi])
-        self.pose = apply_control_np(self.pose, self.executed)
-        return collided
 
 
 def filter_grid_spec(world: World, start_pose, resolution: float = 0.02,

@@ -11,7 +11,8 @@ import pytest
 from experiments.errors import UserError
 from experiments.sim.routes import route_length, validate_route, waypoints_to_controls
 from experiments.sim.scenarios import SCENARIO_DIR, SCENARIOS, build_all, load_scenario
-from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World, apply_control_np
+from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World
+from jaxslam.se2_np import apply_control as apply_control_np
 
 NAMES = list(SCENARIOS)
 

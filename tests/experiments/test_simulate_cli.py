@@ -11,7 +11,7 @@ from experiments.io.mapio import save_map
 from experiments.sim.routes import RouteFollower, read_route, write_route
 from experiments.sim.scenarios import load_scenario
 from experiments.sim.simlog import load_log
-from experiments.sim.world import apply_control_np
+from jaxslam.se2_np import apply_control as apply_control_np
 
 
 def _run(capsys, *argv):

@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from experiments.sim.robot import TrueRobot
 from experiments.sim.scenarios import load_scenario
 from experiments.sim.world import (
     ROBOT_RADIUS_DEFAULT,
     SensorConfig,
-    TrueRobot,
     World,
-    apply_control_np,
     filter_grid_spec,
     sample_clutter,
-    wrap_angle_np,
 )
+from jaxslam.se2_np import apply_control as apply_control_np
+from jaxslam.se2_np import wrap_angle as wrap_angle_np
 from jaxslam.spec import Params, SensorSpec
 
 Z = 5.33  # two-sided normal quantile, false-failure probability 1e-7

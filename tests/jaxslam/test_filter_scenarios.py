@@ -10,8 +10,9 @@ import pytest
 
 from experiments import metrics
 from experiments.mapping import filter_spec_for_log, map_log, score, simulate_log
-from experiments.sim.world import SensorConfig, World, apply_control_np
+from experiments.sim.world import SensorConfig, World
 from jaxslam import filter as F
+from jaxslam.se2_np import apply_control as apply_control_np
 from jaxslam.spec import FilterSpec, GridSpec, Scan
 
 

@@ -12,8 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from experiments.sim.world import apply_control_np, sample_executed_control, wrap_angle_np
+from experiments.sim.robot import sample_executed_control
 from jaxslam import motion, se2
+from jaxslam.se2_np import apply_control as apply_control_np
+from jaxslam.se2_np import wrap_angle as wrap_angle_np
 from jaxslam.spec import MOTION_NOISE_DEFAULT
 
 finite = st.floats(-10, 10, allow_nan=False)

@@ -1,0 +1,1 @@
+"""Studies on saved missions: re-scoring decisions at other alphas and reward variants."""
