@@ -1,29 +1,30 @@
-"""Batches of missions (Monte Carlo runs, sweeps): resumable, in parallel, summarised.
+"""Batches of missions (Monte Carlo runs, sweeps): resumable, on a Dask cluster, summarised.
 
 A batch is a list of :class:`RunSpec` (a folder name under the batch's output folder and a
 :class:`experiments.mission.MissionConfig`). :func:`run_batch` runs those that are not
-finished, each writing its own folder as it finishes; a run is **finished** when its folder
-holds a complete, parseable ``metrics.json`` (every key of
-:data:`experiments.mission.METRIC_KEYS`) whose ``config`` equals the run's configuration.
-``metrics.json`` is written last and atomically (temp file + ``os.replace``), so a run killed
-half-way leaves no ``metrics.json``; any folder without a valid one (partial, corrupt, or from
-another configuration) is deleted and redone, never trusted. Rerunning the same command
-therefore skips the finished runs and redoes only the rest.
+finished on the batch engine (:mod:`experiments.batch.engine`: a local cluster of ``workers``
+processes, one worker thread in this process for ``workers=1``, or the cluster of
+``scheduler``). A run is **finished** when its folder holds a complete, parseable
+``metrics.json`` (every key of :data:`experiments.mission.METRIC_KEYS`) whose ``config``
+equals the run's configuration. Any folder without one (partial, corrupt, or from another
+configuration) is deleted before the batch and redone, never trusted; rerunning the same
+command therefore skips the finished runs and redoes only the rest.
 
-Parallelism: ``workers > 1`` runs missions in a ``concurrent.futures.ProcessPoolExecutor``
-with the ``spawn`` start method (JAX is not fork-safe). Each worker is pinned to one core
-(``os.sched_setaffinity``, where the platform has it and there are enough cores), so XLA in
-each worker sizes its thread pool to one core instead of all workers fighting over all cores;
-the compiled filter and reward are cached per worker process and in the persistent
-compilation cache. ``workers == 1`` runs in this process. Workers do not outlive the batch:
-on Linux each asks the kernel for SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
-which covers a parent killed by any signal, even SIGKILL), and an interrupted parent
-(Ctrl-C, an exception) cancels the queued runs and terminates the running ones before it
-re-raises. Their half-written folders are redone on the next run of the command.
+No shared file system: a worker runs its mission into a scratch folder of its own
+(:func:`run_mission_files`) and returns the folder's files as bytes; this process writes them
+(:func:`write_run_folder`) into ``.<name>.partial-<id>/`` beside the run's folder and renames
+that to the run's folder (``os.replace``) as each run finishes, so a run folder is complete
+or absent, never half-written, whatever is killed when.
+
+Faults (the engine's): a worker that dies mid-run has its run redone elsewhere, each run's
+folder is written once; a run that raises, or whose workers keep dying, is a failure: the
+others go on, the failures (with their seeds and tracebacks) go to ``failures.json`` in the
+batch folder and :func:`run_batch` raises :class:`BatchFailed` at the end. Rerunning the
+command retries them.
 
 Seeds of the runs of one batch: ``derive_seed(base_seed, i)`` (NumPy ``SeedSequence``), so
 run ``i`` has the same seed in every batch with the same base seed (a sweep compares alphas on
-common seeds).
+common seeds), on whichever cluster it runs.
 """
 
 from __future__ import annotations
@@ -33,12 +34,15 @@ import dataclasses
 import json
 import os
 import shutil
-import sys
+import uuid
 from pathlib import Path
 
 import numpy as np
 
+from experiments.batch.engine import Failure, Rejected, Task, run_tasks, scratch_dir
+from experiments.errors import UserError
 from experiments.mission import (
+    METRIC_KEYS,
     MissionConfig,
     enable_compilation_cache,
     load_metrics,
@@ -49,15 +53,20 @@ from experiments.mission import (
 __all__ = [
     "ROW_KEYS",
     "STAT_KEYS",
+    "BatchFailed",
     "RunSpec",
     "derive_seed",
     "finished_metrics",
     "fmt_stat",
     "mc_figures",
+    "mc_runs",
+    "report_failures",
     "run_batch",
+    "run_mission_files",
     "statistics",
     "write_batch_summary",
     "write_rows_csv",
+    "write_run_folder",
 ]
 
 STAT_KEYS = ("steps", "final_entropy", "final_entropy_observable", "coverage", "map_accuracy",
@@ -73,6 +82,8 @@ ROW_KEYS = ("run", "planner", "alpha", "seed", "steps", "terminated", "terminati
             "wall_time_s", "decision_time_s", "filter_time_s")
 """The columns of a batch's per-run CSV."""
 
+FAILURES_FILE = "failures.json"
+
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
@@ -82,6 +93,21 @@ class RunSpec:
     config: MissionConfig
 
 
+class BatchFailed(RuntimeError):
+    """Some runs of a batch failed; the others finished and were written.
+
+    Attributes:
+        failures: the :class:`experiments.batch.engine.Failure` of each failed run.
+        metrics: ``{run name: metrics}`` of the runs that finished.
+    """
+
+    def __init__(self, failures: list[Failure], metrics: dict[str, dict], total: int):
+        self.failures = failures
+        self.metrics = metrics
+        super().__init__(f"{len(failures)} of {total} runs failed: "
+                         + "; ".join(f.line() for f in failures))
+
+
 def derive_seed(base_seed: int, index: int) -> int:
     """The seed of run ``index`` of a batch with ``base_seed`` (a 31-bit integer)."""
     if base_seed < 0 or index < 0:
@@ -89,135 +115,171 @@ def derive_seed(base_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1)[0] >> 1)
 
 
+def mc_runs(base: MissionConfig, n_runs: int) -> list[RunSpec]:
+    """The runs of a Monte Carlo batch of ``base`` (its seed is the base seed): ``run_<i>``."""
+    width = max(3, len(str(n_runs - 1)))
+    return [RunSpec(f"run_{i:0{width}d}",
+                    dataclasses.replace(base, seed=derive_seed(base.seed, i)))
+            for i in range(n_runs)]
+
+
 def _normalised(config: MissionConfig) -> dict:
     """The config dict as it reads back from JSON (tuples become lists)."""
     return json.loads(json.dumps(config.to_dict()))
 
 
+def _valid(m, config: MissionConfig) -> bool:
+    return (isinstance(m, dict) and all(k in m for k in METRIC_KEYS)
+            and m.get("config") == _normalised(config))
+
+
 def finished_metrics(folder, config: MissionConfig) -> dict | None:
     """The run's metrics if ``folder`` holds a finished run of ``config``, else None."""
     m = load_metrics(Path(folder) / "metrics.json")
-    if m is None or m.get("config") != _normalised(config):
-        return None
-    return m
+    return m if m is not None and _valid(m, config) else None
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Linux: have the kernel send this process SIGTERM when its parent exits."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-    import signal
+def run_mission_files(config_dict: dict) -> dict[str, bytes]:
+    """Worker side: run one mission in a scratch folder; return ``{relative path: bytes}``.
 
+    Every file :func:`experiments.mission.write_outputs` writes (metrics, map, trajectories,
+    figures) comes back; the scratch folder is removed.
+    """
+    enable_compilation_cache()
+    config = MissionConfig.from_dict(config_dict)
+    with scratch_dir("jaxslam-run-") as d:
+        run_mission(config, d)
+        return {p.relative_to(d).as_posix(): p.read_bytes()
+                for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _fsync_dir(path: Path) -> None:
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):  # no prctl: fall back on the parent's own clean-up
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
         return
-    if os.getppid() != parent_pid:  # the parent died before the request was made
-        os._exit(1)
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
-def _worker_init(cores, parent_pid: int) -> None:
-    _die_with_parent(parent_pid)
-    if cores is not None and hasattr(os, "sched_setaffinity"):
-        import queue
+def write_run_folder(folder, files: dict[str, bytes], config: MissionConfig) -> dict:
+    """Write a run's files as ``folder``, atomically (temp folder + ``os.replace``).
 
-        try:
-            os.sched_setaffinity(0, {cores.get_nowait()})
-        except (queue.Empty, OSError):  # no core left or a refused affinity: run unpinned
-            cores = None
-    enable_compilation_cache()
+    Returns:
+        The run's metrics (as :func:`finished_metrics` reads them back).
+
+    Raises:
+        ValueError: the files hold no finished run of ``config`` (nothing is written), or a
+            path leaves the folder.
+    """
+    try:
+        metrics = json.loads(files["metrics.json"])
+    except (KeyError, ValueError):
+        raise ValueError("the run returned no readable metrics.json") from None
+    if not _valid(metrics, config):
+        raise ValueError("the run's metrics.json does not match its configuration "
+                         "(does the worker run the same jaxslam?)")
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.with_name(f".{folder.name}.partial-{uuid.uuid4().hex[:12]}")
+    tmp.mkdir()
+    try:
+        for rel, data in files.items():
+            parts = Path(rel).parts
+            if Path(rel).is_absolute() or not parts or ".." in parts:
+                raise ValueError(f"the run returned a file outside its folder: {rel!r}")
+            path = tmp.joinpath(*parts)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(folder.parent)
+    return metrics
 
 
-def _run_one(config_dict: dict, folder: str) -> dict:
-    """Worker entry point: run one mission into ``folder``; return its metrics."""
-    enable_compilation_cache()
-    return run_mission(MissionConfig.from_dict(config_dict), folder).metrics
+def _remove_partials(root: Path, runs: list[RunSpec]) -> None:
+    """Temp folders left by a client killed while writing a run folder."""
+    for r in runs:
+        folder = root / r.name
+        if folder.parent.is_dir():
+            for p in folder.parent.glob(f".{folder.name}.partial-*"):
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def run_batch(runs: list[RunSpec], out_root, workers: int = 1, progress: bool = True,
-              desc: str = "runs") -> list[dict]:
+              desc: str = "runs", scheduler=None) -> list[dict]:
     """Run every unfinished run of a batch; return all runs' metrics in order.
 
     Args:
         runs: the batch (distinct names).
         out_root: the batch folder.
-        workers: local processes (1 = in this process).
-        progress: show a tqdm bar over the runs.
-        desc: the bar's label.
+        workers: processes of the local cluster (1 = one worker thread in this process);
+            not used with ``scheduler``.
+        progress: report runs done, failed and the time left on stderr.
+        desc: the report's label.
+        scheduler: None (a local cluster), ``tcp://HOST:PORT`` of a running Dask scheduler
+            or its scheduler file, a ``distributed`` cluster object or a ``Client``.
 
     Returns:
         ``[metrics dict]`` in the order of ``runs``.
 
     Raises:
-        ValueError: ``workers < 1`` or duplicate run names.
+        ValueError: (:class:`~experiments.errors.UserError`) ``workers < 1``, duplicate run
+            names, an unreachable scheduler.
+        BatchFailed: some runs failed (after all the others finished).
     """
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    if scheduler is None and (isinstance(workers, bool) or not isinstance(workers, int)
+                              or workers < 1):
+        raise UserError(f"workers must be an integer >= 1, got {workers!r}")
     names = [r.name for r in runs]
     if len(set(names)) != len(names):
-        raise ValueError("run names must be distinct")
+        raise UserError("run names must be distinct")
     root = Path(out_root)
     root.mkdir(parents=True, exist_ok=True)
-    results: dict[int, dict] = {}
-    todo = []
-    for i, r in enumerate(runs):
+    results: dict[str, dict] = {}
+    todo: list[RunSpec] = []
+    for r in runs:
         m = finished_metrics(root / r.name, r.config)
         if m is not None:
-            results[i] = m
+            results[r.name] = m
         else:
-            todo.append(i)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(runs), initial=len(results), desc=desc, unit="run", disable=None)
-        if todo:
-            bar.set_postfix(skipped=len(results), refresh=True)
-    for i in todo:  # a folder without a valid metrics.json is not trusted: start it afresh
-        folder = root / runs[i].name
+            todo.append(r)
+    _remove_partials(root, runs)
+    for r in todo:  # a folder without a valid metrics.json is not trusted: start it afresh
+        folder = root / r.name
         if folder.exists():
             shutil.rmtree(folder)
-    try:
-        if workers == 1 or len(todo) <= 1:
-            enable_compilation_cache()
-            for i in todo:
-                results[i] = run_mission(runs[i].config, root / runs[i].name).metrics
-                if bar is not None:
-                    bar.update(1)
-        else:
-            import concurrent.futures as cf
-            import multiprocessing as mp
+    by_name = {r.name: r for r in todo}
 
-            ctx = mp.get_context("spawn")
-            n = min(workers, len(todo))
-            cores = None
-            avail = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-            if len(avail) >= n:
-                cores = ctx.Queue()
-                for c in avail[:n]:
-                    cores.put(c)
-            with cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_worker_init,
-                                        initargs=(cores, os.getpid())) as pool:
-                futures = {pool.submit(_run_one, runs[i].config.to_dict(),
-                                       str(root / runs[i].name)): i for i in todo}
-                try:
-                    for fut in cf.as_completed(futures):
-                        results[futures[fut]] = fut.result()
-                        if bar is not None:
-                            bar.update(1)
-                except BaseException:
-                    # Without this the pool's exit waits for every running mission to end.
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    for proc in ctx.active_children():
-                        proc.terminate()
-                    raise
-    finally:
-        if bar is not None:
-            bar.close()
-    return [results[i] for i in range(len(runs))]
+    def keep(task: Task, files: dict[str, bytes]) -> dict:
+        try:
+            return write_run_folder(root / task.name, files, by_name[task.name].config)
+        except ValueError as exc:  # nothing was written; an OSError stops the batch
+            raise Rejected(str(exc)) from None
+
+    tasks = [Task(r.name, (r.config.to_dict(),), f"seed {r.config.seed}") for r in todo]
+    outcome = run_tasks(run_mission_files, tasks, keep, workers=workers, scheduler=scheduler,
+                        progress=progress, desc=desc, initial=len(results))
+    results.update(outcome.results)
+    failures_path = root / FAILURES_FILE
+    if outcome.failures:
+        write_json_atomic(failures_path, dict(failed=[dataclasses.asdict(f)
+                                                      for f in outcome.failures]))
+        raise BatchFailed(outcome.failures, results, len(runs))
+    if failures_path.exists():
+        failures_path.unlink()
+    return [results[n] for n in names]
 
 
 def statistics(metrics: list[dict], keys=STAT_KEYS) -> dict:
@@ -316,3 +378,15 @@ def fmt_stat(s: dict, scale: float = 1.0, digits: int = 3) -> str:
     return (f"{s['mean'] * scale:.{digits}f} +- {s['std'] * scale:.{digits}f} "
             f"(median {s['median'] * scale:.{digits}f})")
 
+
+
+def report_failures(exc: BatchFailed, out_root, command: str) -> int:
+    """Print a batch's failed runs on stderr (one line each); the exit status, 1."""
+    import sys
+
+    print(f"{command}: {len(exc.failures)} run(s) failed ({len(exc.metrics)} finished); "
+          f"tracebacks in {Path(out_root) / FAILURES_FILE}; rerunning the command retries "
+          f"them:", file=sys.stderr)
+    for f in exc.failures:
+        print(f"  {f.line()}", file=sys.stderr)
+    return 1

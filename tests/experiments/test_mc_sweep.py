@@ -1,4 +1,6 @@
-"""Monte Carlo batches and sweeps: resumption, distrust of partial folders, workers, summaries."""
+"""Monte Carlo batches and sweeps: resumption, distrust of partial folders, summaries, and the
+local cluster's workers dying with a killed command. The engine's faults (killed workers,
+raising runs, Ctrl-C) and the two-worker end-to-end check are in ``test_batch_engine.py``."""
 
 import csv
 import json
@@ -9,10 +11,15 @@ import numpy as np
 import pytest
 
 from experiments import cli
-from experiments.cli.mc import mc_runs
+from experiments.batch.montecarlo import (
+    derive_seed,
+    finished_metrics,
+    mc_runs,
+    run_batch,
+    statistics,
+)
 from experiments.mission import TIMING_KEYS, Mission, MissionConfig
 from experiments.mission.loop import _reward_engine
-from experiments.batch.montecarlo import derive_seed, finished_metrics, run_batch, statistics
 
 DATA = Path(__file__).parents[1] / "data"
 ROOM = str(DATA / "small_room.yaml")
@@ -91,18 +98,6 @@ def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
             {k: v for k, v in b.items() if k not in drop}
 
 
-def test_two_spawned_workers_give_the_in_process_results(tmp_path):
-    base = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, planner="random",
-                         seed=5, decision_figures=0, figures=False)
-    runs = mc_runs(base, 2)
-    par = run_batch(runs, tmp_path / "par", workers=2, progress=False)
-    seq = run_batch(runs, tmp_path / "seq", workers=1, progress=False)
-    drop = TIMING_KEYS
-    for a, b in zip(par, seq):
-        assert {k: v for k, v in a.items() if k not in drop} == \
-            {k: v for k, v in b.items() if k not in drop}
-
-
 def test_statistics_by_hand():
     ms = [dict(steps=s, terminated=t, collisions=c, final_entropy=e)
           for s, t, c, e in ((10, True, 0, 0.5), (20, True, 1, 0.7), (60, False, 0, None))]
@@ -171,7 +166,10 @@ def _alive(pid):
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_workers_die_with_a_killed_mc(tmp_path):
-    """SIGKILL the parent mid-batch: its mission workers must not run on."""
+    """SIGKILL the command mid-batch: the local cluster's worker processes must not run on.
+
+    (They watch a pipe from the process that spawned them, ``distributed.process``, and exit
+    when it closes; the nannies and the scheduler die with the command, being in it.)"""
     import signal
     import subprocess
     import sys
@@ -186,7 +184,7 @@ def test_workers_die_with_a_killed_mc(tmp_path):
         workers = []
         deadline = time.time() + 60
         while time.time() < deadline and proc.poll() is None:
-            # the pool's two workers (the resource tracker is a child too)
+            # the local cluster's two worker processes (the resource tracker is a child too)
             workers = [p for p in _children(proc.pid)
                        if "spawn_main" in (Path("/proc") / str(p) / "cmdline").read_bytes()
                        .decode(errors="replace")]
