@@ -45,19 +45,10 @@ FREE_BELOW = 0.3
 OCCUPIED_ABOVE = 0.7
 
 
-def map_to_world(prob, grid, start_pose, world) -> np.ndarray:
-    """Resample a start-frame map estimate onto the world grid.
-
-    Args:
-        prob: ``(H, W)`` occupancy probabilities on ``grid`` (start frame).
-        grid: the filter's :class:`~jaxslam.spec.GridSpec`.
-        start_pose: ``(3,)`` the true start pose in the world frame.
-        world: the :class:`~experiments.sim.world.World`.
-
-    Returns:
-        ``(Hw, Ww)`` float32 probabilities; 0.5 where the estimate does not reach.
-    """
-    prob = np.asarray(prob, np.float32)
+def world_remap(grid, start_pose, world) -> tuple[np.ndarray, np.ndarray]:
+    """Where each world cell centre falls on the filter's grid: ``(col, row)`` float32
+    ``(Hw, Ww)`` continuous cell coordinates, for :func:`map_to_world` (compute once per
+    mission)."""
     xs, ys = world.grid_spec.cell_centres()
     wx, wy = np.meshgrid(xs, ys)
     sx, sy, sphi = np.asarray(start_pose, np.float64)
@@ -65,9 +56,31 @@ def map_to_world(prob, grid, start_pose, world) -> np.ndarray:
     lx = c * (wx - sx) + s * (wy - sy)
     ly = -s * (wx - sx) + c * (wy - sy)
     col, row = grid.world_to_cell(lx, ly)
-    col, row = col.astype(np.float32), row.astype(np.float32)
-    return cv2.remap(prob, col, row, interpolation=cv2.INTER_LINEAR,
+    return col.astype(np.float32), row.astype(np.float32)
+
+
+def map_to_world(prob, grid, start_pose, world, remap=None) -> np.ndarray:
+    """Resample a start-frame map estimate onto the world grid.
+
+    Args:
+        prob: ``(H, W)`` occupancy probabilities on ``grid`` (start frame).
+        grid: the filter's :class:`~jaxslam.spec.GridSpec`.
+        start_pose: ``(3,)`` the true start pose in the world frame.
+        world: the :class:`~experiments.sim.world.World`.
+        remap: :func:`world_remap` of the same three, when the caller has it.
+
+    Returns:
+        ``(Hw, Ww)`` float32 probabilities; 0.5 where the estimate does not reach.
+    """
+    col, row = world_remap(grid, start_pose, world) if remap is None else remap
+    return cv2.remap(np.asarray(prob, np.float32), col, row, interpolation=cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.5)
+
+
+def steps_to_fraction(series, fraction: float) -> int | None:
+    """The first index at which ``series`` reaches ``fraction`` (None if it never does)."""
+    hit = np.nonzero(np.asarray(series) >= fraction)[0]
+    return int(hit[0]) if hit.size else None
 
 
 def trajectory_to_world(poses, start_pose) -> np.ndarray:

@@ -158,6 +158,8 @@ class Mission:
         self.world, self.start_pose, self.source = resolve_world(config)
         self.sensor = config.sensor()
         self.grid = filter_grid_spec(self.world, self.start_pose)
+        self._remap = mx.world_remap(self.grid, self.start_pose, self.world)
+        self._free = mx.reachable_free(self.world, self.start_pose)
         self.spec = config.filter_spec(self.grid)
         self.params = self.sensor.params(alpha=float(config.alpha))
         self.settings = config.planner_settings()
@@ -204,6 +206,7 @@ class Mission:
         self._est = [self.pose.copy()]
         self._entropy = [self.entropy]
         self._clusters = [len(self.frontiers.kept)]
+        self._coverage = [self.coverage]
 
     # -- state on the host --------------------------------------------------------------------
     def _execute(self, u) -> bool:
@@ -216,6 +219,7 @@ class Mission:
         self._true.append(self.robot.pose.copy())
         self._est.append(self.pose.copy())
         self._entropy.append(self.entropy)
+        self._coverage.append(self.coverage)
         self._clusters.append(len(self.frontiers.kept))
         if self._bar is not None:
             self._bar.update(1)
@@ -262,6 +266,10 @@ class Mission:
         self.frontiers = find_frontiers(self.prob, self.settings)
         self.scan = scan
         self._filter_seconds += time.perf_counter() - t0
+        # bookkeeping for the metrics (not the filter's time): coverage of the true free space
+        prob_world = mx.map_to_world(self.prob, self.grid, self.start_pose, self.world,
+                                     self._remap)
+        self.coverage = float(np.mean(prob_world[self._free] < mx.FREE_BELOW))
 
     # -- the loop -----------------------------------------------------------------------------
     def decide(self, trigger: str = "start") -> Decision:
@@ -447,7 +455,8 @@ class Mission:
         true_world = np.asarray(self._true, dtype=np.float64)
         est_world = mx.trajectory_to_world(est_map, self.start_pose)
         pos_err, head_err = mx.pose_errors(est_world, true_world)
-        prob_world = mx.map_to_world(self.prob, self.grid, self.start_pose, self.world)
+        prob_world = mx.map_to_world(self.prob, self.grid, self.start_pose, self.world,
+                                     self._remap)
         travelled = float(np.sum(np.hypot(*np.diff(true_world[:, :2], axis=0).T)))
         cfg = self.config
         m = dict(
@@ -473,6 +482,8 @@ class Mission:
             bans_lifted=int(self.n_lifted),
             shortened_controls=int(self.n_shortened),
             clusters_left=len(self.frontiers.kept),
+            steps_to_coverage_90=mx.steps_to_fraction(self._coverage, 0.90),
+            steps_to_coverage_95=mx.steps_to_fraction(self._coverage, 0.95),
             decision_log=[d.record for d in self.decisions if d.record is not None],
             ties=sum(bool(d.record["tie"]) for d in self.decisions if d.record is not None),
             revisits_chosen=sum(d.record["chosen_kind"] == "revisit"
@@ -504,6 +515,7 @@ class Mission:
             controls=np.asarray(self._controls, dtype=np.float64).reshape(-1, 2),
             collided=np.asarray(self._collided, dtype=bool),
             entropy=np.asarray(self._entropy), n_clusters=np.asarray(self._clusters),
+            coverage=np.asarray(self._coverage),
             pos_err=pos_err, head_err_deg=head_err, decisions=self.decisions,
             figure_decisions=self.figure_decisions)
 

@@ -22,9 +22,9 @@ METRIC_KEYS = (
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
     "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
-    "tight_plans", "clusters_left", "decision_log", "ties", "revisits_chosen", "wall_time_s",
-    "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world", "start_pose",
-    "config", "settings",
+    "tight_plans", "clusters_left", "steps_to_coverage_90", "steps_to_coverage_95",
+    "decision_log", "ties", "revisits_chosen", "wall_time_s", "decision_time_s",
+    "filter_time_s", "seed", "alpha", "planner", "world", "start_pose", "config", "settings",
 )
 """Every key of ``metrics.json``."""
 
@@ -51,6 +51,7 @@ class MissionResult:
         collided: ``(T,)`` bool.
         entropy: ``(T+1,)`` whole-grid entropy (bits per cell) after each step.
         n_clusters: ``(T+1,)`` frontier clusters with more than 14 cells after each step.
+        coverage: ``(T+1,)`` fraction of the true reachable free space mapped free.
         pos_err, head_err_deg: ``(T+1,)`` pose errors.
         decisions: the :class:`Decision` list.
         figure_decisions: the decisions kept for pictures.
@@ -70,6 +71,7 @@ class MissionResult:
     collided: np.ndarray
     entropy: np.ndarray
     n_clusters: np.ndarray
+    coverage: np.ndarray
     pos_err: np.ndarray
     head_err_deg: np.ndarray
     decisions: list
@@ -135,7 +137,8 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
              mode="trinary", occupied_thresh=mx.OCCUPIED_ABOVE, free_thresh=mx.FREE_BELOW)
     np.savez_compressed(out / "map_prob.npz", prob_world=result.prob_world.astype(np.float32))
     np.savez_compressed(out / "history.npz", entropy=result.entropy,
-                        n_clusters=result.n_clusters, pos_err=result.pos_err,
+                        n_clusters=result.n_clusters, coverage=result.coverage,
+                        pos_err=result.pos_err,
                         head_err_deg=result.head_err_deg, controls=result.controls,
                         collided=result.collided)
     steps = np.arange(len(result.est_world), dtype=np.float64)

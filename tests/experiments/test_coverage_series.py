@@ -1,0 +1,41 @@
+"""Coverage over a mission's steps, and the steps it takes to reach a fraction of it."""
+
+from pathlib import Path
+
+import numpy as np
+
+from experiments import metrics as mx
+from experiments.mission import MissionConfig, Mission
+from experiments.sim.scenarios import load_scenario
+from experiments.sim.world import filter_grid_spec
+
+ROOM = str(Path(__file__).parents[1] / "data" / "small_room.yaml")
+
+
+def test_steps_to_fraction_hand_cases():
+    s = [0.1, 0.5, 0.89, 0.9, 0.97, 0.95]
+    assert mx.steps_to_fraction(s, 0.9) == 3
+    assert mx.steps_to_fraction(s, 0.95) == 4
+    assert mx.steps_to_fraction(s, 0.99) is None
+    assert mx.steps_to_fraction(s, 0.0) == 0
+
+
+def test_map_to_world_with_a_precomputed_remap_is_the_same():
+    sc = load_scenario("loop")
+    grid = filter_grid_spec(sc.world, sc.start_pose)
+    prob = np.random.default_rng(0).uniform(size=grid.shape).astype(np.float32)
+    remap = mx.world_remap(grid, sc.start_pose, sc.world)
+    np.testing.assert_array_equal(mx.map_to_world(prob, grid, sc.start_pose, sc.world, remap),
+                                  mx.map_to_world(prob, grid, sc.start_pose, sc.world))
+
+
+def test_the_missions_coverage_series_ends_at_its_coverage():
+    cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2,
+                        max_steps=40, decision_figures=0, figures=False)
+    result = Mission(cfg).run()
+    m = result.metrics
+    assert len(result.coverage) == m["steps"] + 1
+    assert result.coverage[-1] == m["coverage"]
+    assert result.coverage[0] < 0.9 * result.coverage[-1]  # one scan does not map the room
+    for f, key in ((0.90, "steps_to_coverage_90"), (0.95, "steps_to_coverage_95")):
+        assert m[key] == mx.steps_to_fraction(result.coverage, f)
