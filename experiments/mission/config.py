@@ -266,12 +266,13 @@ def add_mission_options(p: argparse.ArgumentParser, sweep: bool = False,
     """
     defaults = dict(defaults or {})
     exclude = tuple(exclude) + (("alpha", "planner") if sweep else ())
-    p.add_argument("--scenario", choices=list(SCENARIOS), default=None,
-                   help=f"built-in scenario (default {DEFAULT_SCENARIO})")
-    p.add_argument("--world", metavar="MAP.yaml",
-                   help="a ROS map_server YAML file as the world (needs --start)")
-    p.add_argument("--start", metavar="X,Y,HEADING_DEG", type=_parse_start_option,
-                   help="start pose (world frame)")
+    if "scenario" not in exclude:  # the world: a scenario, or a map file and a start pose
+        p.add_argument("--scenario", choices=list(SCENARIOS), default=None,
+                       help=f"built-in scenario (default {DEFAULT_SCENARIO})")
+        p.add_argument("--world", metavar="MAP.yaml",
+                       help="a ROS map_server YAML file as the world (needs --start)")
+        p.add_argument("--start", metavar="X,Y,HEADING_DEG", type=_parse_start_option,
+                       help="start pose (world frame)")
     for f in dataclasses.fields(MissionConfig):
         md = f.metadata
         if not md.get("cli", True) or f.name in exclude:
@@ -303,13 +304,14 @@ def config_from_args(args: argparse.Namespace, **overrides) -> MissionConfig:
     Raises:
         UserError: the first bad option.
     """
-    if args.world is not None and args.scenario is not None:
+    world, scenario = getattr(args, "world", None), getattr(args, "scenario", None)
+    if world is not None and scenario is not None:
         raise UserError("give either --scenario or --world, not both")
-    if args.world is not None and args.start is None:
-        raise UserError(f"{args.world}: --world needs --start x,y,heading_deg")
+    if world is not None and getattr(args, "start", None) is None:
+        raise UserError(f"{world}: --world needs --start x,y,heading_deg")
     kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(MissionConfig)
           if hasattr(args, f.name)}
-    kw["scenario"] = args.scenario or DEFAULT_SCENARIO
+    kw["scenario"] = scenario or DEFAULT_SCENARIO
     kw.update(overrides)
     cfg = MissionConfig(**kw)
     cfg.validate()
