@@ -31,3 +31,42 @@ def plot_rescore(path, summary: list[dict]) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_compare(path, table: list[dict], baseline: str) -> None:
+    """Each metric's mean paired difference to ``baseline`` with its 95 % interval, one
+    panel per metric, planners along x, one colour per scenario (rows of
+    :func:`experiments.study.compare.paired_table`)."""
+    import numpy as np
+
+    from experiments.study.compare import COMPARE_METRICS
+
+    scenarios = list(dict.fromkeys(r["scenario"] for r in table))
+    planners = [p for p in dict.fromkeys(r["planner"] for r in table) if p != baseline]
+    fig, axes = plt.subplots(1, len(COMPARE_METRICS), figsize=(3.4 * len(COMPARE_METRICS), 3.4))
+    width = 0.8 / max(len(scenarios), 1)
+    for ax, k in zip(axes, COMPARE_METRICS):
+        for j, sc in enumerate(scenarios):
+            for i, p in enumerate(planners):
+                row = next((r for r in table if r["scenario"] == sc and r["planner"] == p), None)
+                if row is None or row.get(f"{k}_diff") is None:
+                    continue
+                d = row[f"{k}_diff"]
+                lo, hi = row[f"{k}_ci_low"], row[f"{k}_ci_high"]
+                err = None if lo is None else np.array([[d - lo], [hi - d]])
+                ax.errorbar(i + (j - (len(scenarios) - 1) / 2) * width, d, yerr=err, fmt="o",
+                            color=f"C{j}", capsize=3, label=sc if i == 0 else None)
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.set_xticks(range(len(planners)))
+        ax.set_xticklabels(planners, rotation=30, ha="right", fontsize=7)
+        ax.set_title(f"{k}\nminus {baseline}", fontsize=8)
+        ax.grid(alpha=0.3)
+    labels = {}
+    for ax in axes:
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            labels.setdefault(label, h)
+    if labels:
+        fig.legend(list(labels.values()), list(labels), fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

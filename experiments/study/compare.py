@@ -1,0 +1,122 @@
+"""The comparison the note implies: planners on common seeds, paired differences to a baseline.
+
+For each scenario, every planner (a ``renyi`` entry carries its alpha) runs the same ``n``
+seeds (``derive_seed(base_seed, i)``). Per planner and scenario the table gives, over runs,
+the mean of steps to 90 % and 95 % coverage, mean position error, map accuracy and the
+collisions; and for each metric the mean paired difference to the baseline planner (default
+``nearest``) with its two-sided 95 % confidence interval (Student's t on the per-seed
+differences). A run that never reaches a coverage level leaves its seed out of that metric's
+pairs; the count of pairs is reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy import stats
+
+from experiments.batch.montecarlo import RunSpec, mc_runs
+from experiments.errors import UserError
+from experiments.mission.config import MissionConfig
+from planning.planners import PLANNERS
+
+__all__ = ["COMPARE_METRICS", "PlannerEntry", "compare_runs", "paired_table", "parse_planners"]
+
+COMPARE_METRICS = ("steps_to_coverage_90", "steps_to_coverage_95", "mean_position_error",
+                   "map_accuracy", "collisions")
+"""The metrics compared; lower is better for all but ``map_accuracy``."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerEntry:
+    """A planner of the comparison (``alpha`` for ``renyi`` only)."""
+
+    planner: str
+    alpha: float | None = None
+
+    @property
+    def label(self) -> str:
+        return self.planner if self.alpha is None else f"{self.planner}_a{self.alpha:g}"
+
+
+def parse_planners(text: str) -> list[PlannerEntry]:
+    """``"renyi:0.5,renyi:2,nearest,explore_lite"`` -> entries.
+
+    Raises:
+        UserError: an unknown planner, a bad or negative alpha, an alpha on a baseline.
+    """
+    out = []
+    for item in (s.strip() for s in text.split(",") if s.strip()):
+        name, _, alpha = item.partition(":")
+        if name not in PLANNERS:
+            raise UserError(f"--planners: unknown planner {name!r}; known: {', '.join(PLANNERS)}")
+        if alpha and name != "renyi":
+            raise UserError(f"--planners: only renyi takes an alpha, got {item!r}")
+        if name == "renyi":
+            try:
+                a = float(alpha) if alpha else 0.5
+            except ValueError:
+                raise UserError(f"--planners: bad alpha in {item!r}") from None
+            if not (math.isfinite(a) and a >= 0):
+                raise UserError(f"--planners: alpha must be finite and >= 0, got {item!r}")
+            out.append(PlannerEntry("renyi", a))
+        else:
+            out.append(PlannerEntry(name))
+    if len({e.label for e in out}) != len(out):
+        raise UserError(f"--planners: an entry is given twice in {text!r}")
+    return out
+
+
+def compare_runs(base: MissionConfig, scenarios: Sequence[str],
+                 planners: Sequence[PlannerEntry], n_runs: int) -> list[RunSpec]:
+    """The batch: ``<scenario>/<planner label>/run_<i>``, run ``i`` on the same seed in every
+    scenario and planner."""
+    runs = []
+    for sc in scenarios:
+        for e in planners:
+            cfg = dataclasses.replace(base, scenario=sc, world=None, start=None,
+                                      planner=e.planner,
+                                      alpha=base.alpha if e.alpha is None else e.alpha)
+            runs += [RunSpec(f"{sc}/{e.label}/{r.name}", r.config) for r in mc_runs(cfg, n_runs)]
+    return runs
+
+
+def _ci(diff: np.ndarray) -> tuple[float | None, float | None, float | None]:
+    if diff.size == 0:
+        return None, None, None
+    mean = float(diff.mean())
+    if diff.size < 2:
+        return mean, None, None
+    half = float(stats.t.ppf(0.975, diff.size - 1) * diff.std(ddof=1) / math.sqrt(diff.size))
+    return mean, mean - half, mean + half
+
+
+def paired_table(runs: Sequence[RunSpec], metrics: Sequence[dict],
+                 baseline: str = "nearest") -> list[dict]:
+    """One row per scenario and planner: each metric's mean over runs, and its mean paired
+    difference to ``baseline`` (a planner label) with the 95 % interval and the pair count."""
+    by = {}
+    for r, m in zip(runs, metrics):
+        sc, label, _ = r.name.split("/")
+        by.setdefault((sc, label), {})[m["seed"]] = m
+    rows = []
+    for (sc, label), ms in by.items():
+        base = by.get((sc, baseline))
+        row = dict(scenario=sc, planner=label, runs=len(ms))
+        for k in COMPARE_METRICS:
+            vals = np.array([float(m[k]) for m in ms.values() if m.get(k) is not None])
+            row[k] = float(vals.mean()) if vals.size else None
+            row[f"{k}_reached"] = int(vals.size)
+            if base is None or label == baseline:
+                continue
+            pairs = [(float(m[k]), float(base[s][k])) for s, m in ms.items()
+                     if s in base and m.get(k) is not None and base[s].get(k) is not None]
+            d = np.array([a - b for a, b in pairs])
+            mean, lo, hi = _ci(d)
+            row[f"{k}_diff"], row[f"{k}_ci_low"], row[f"{k}_ci_high"] = mean, lo, hi
+            row[f"{k}_pairs"] = len(pairs)
+        rows.append(row)
+    return rows
