@@ -132,7 +132,7 @@ def mc_notebook():
                           "Figures 4a, 4b, 5a and 5b."),
         new_code_cell(SETUP),
         new_code_cell('''\
-from experiments.cli.mc import mc_runs
+from experiments.batch.montecarlo import mc_runs
 from experiments.batch.montecarlo import run_batch, mc_figures, statistics, fmt_stat
 from experiments.mission import resolve_world
 N_RUNS = 2 if SMALL else 10
@@ -171,7 +171,7 @@ def sweep_notebook():
                           "parameter of the reward, so every alpha shares one compiled reward."),
         new_code_cell(SETUP),
         new_code_cell('''\
-from experiments.cli.sweep import sweep_runs
+from experiments.batch.sweep import sweep_runs
 from experiments.batch.montecarlo import run_batch, statistics
 from experiments.figures.batch import plot_sweep
 ALPHAS = (0.5, 2.0) if SMALL else (0.25, 0.5, 1.0, 2.0)
