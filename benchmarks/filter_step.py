@@ -7,7 +7,7 @@ filter is warmed up on the first scans, then each timed step processes the next 
     python benchmarks/filter_step.py [--particles 40] [--repeats 30] [--json]
 
 The NumPy reference is an independent float64 implementation of the same step (a loop over
-particles, vectorised within a particle); ``tests/test_benchmark_reference.py`` checks that
+particles, vectorised within a particle); ``tests/jaxslam/test_benchmark_reference.py`` checks that
 it computes what the filter computes (without motion noise, on a small box world).
 """
 

@@ -58,7 +58,7 @@ map and are weighted by the normalised Poisson likelihood of
 ``exp(-P_d N)``, returns scored against the cells the beams meet). On simulated logs it lands on
 the realised clutter rate and detection fraction with the true poses, and within 20 % of the
 true ``lambda``, ``P_d`` and ``sigma_r`` with 32 particles under the default motion noise
-(``tests/test_rfs_calibration.py``). With the map unknown (SLAM from an empty map) the
+(``tests/jaxslam/test_rfs_calibration.py``). With the map unknown (SLAM from an empty map) the
 likelihood of a return from a not-yet-mapped wall is the clutter's, which biases ``lambda``
 upward; that set-up is not a calibration this library supports.
 

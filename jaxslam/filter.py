@@ -2,26 +2,30 @@
 
 Each particle carries a pose and its own occupancy grid (log-odds). One step:
 
-1. sample every particle's pose through the motion model ``pi(theta_k | theta_{k-1}, u_k)``;
-2. gate each return to its own cell (or a stencil of cells around it) and scatter ``S_n = sum_z g_n / (lambda c)`` (eq. 3);
+1. sample every particle's pose through the motion model ``pi(theta_k | theta_{k-1}, u_k)``
+   (:func:`jaxslam.motion.move`; optionally refined up eq. 4, ``FilterSpec.refine_steps``);
+2. eq. 3: gate each return to its own cell (or a stencil of cells around it) and scatter
+   ``S_n = sum_z g_n / (lambda c)`` (:func:`jaxslam.measurement.ratio_sums`);
 3. cast a polar depth buffer in the particle's own map (opaque: prior occupancy above the
-   threshold, or ``S_n > 1`` from this scan, MODEL.md) and find the visible cells;
-4. weight the particle by eq. 4 against its *prior* map;
-5. update its map by eq. 2 in log-odds form in the visible cells within ``R_max``, clamped;
+   threshold, or a return of this scan, ``docs/model.md``) and find the visible cells;
+4. eq. 4: weight the particle against its *prior* map (:func:`jaxslam.measurement.log_likelihood`);
+5. eq. 2: update its map in log-odds form in the visible cells within ``R_max``, clamped
+   (:func:`jaxslam.grid.update_logodds`);
 6. resample systematically when the effective sample size drops below ``threshold * S``.
 
 Resampling uses the stop-gradient construction of Scibior and Wood (2021): after resampling,
 the log weights are ``lw[a] - stop_gradient(lw[a]) - log S``, equal to ``-log S`` in value,
 whose gradient carries the score of the ancestor weights. The forward pass is unchanged.
 
-``make_filter(spec)`` returns ``(init, step)`` in the manner of optax and blackjax; ``run``
-replays a whole log as one ``lax.scan``.
+``make_filter(spec)`` returns a :class:`Filter` ``(init, step)`` in the manner of optax and
+blackjax; ``run`` replays a whole log as one ``lax.scan``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -32,6 +36,7 @@ from jaxslam import measurement, motion, raycast, resampling, runtime
 from jaxslam.spec import FilterSpec, Params, Scan
 
 __all__ = [
+    "Filter",
     "FilterState",
     "StepInfo",
     "make_filter",
@@ -165,10 +170,17 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     eigen-decomposition ``-H = V L V^T`` of the 3 x 3 Hessian (``mu`` = 0.1 of the largest
     ``|L|`` plus 1e-3), clips it to :data:`_REFINE_MAX_STEP`, tries it and its halvings
     (:data:`_REFINE_BACKTRACK`) and keeps the best of them only if the likelihood rises.
-    The plain damped Newton step ``(-H + mu diag|H|)^-1 grad`` it replaced was rejected
-    whenever the heading was off by more than about 0.003 rad, where eq. 4 is not concave;
-    on the loop route (S = 40, five seeds) the mean position error went from 0.052 with it
-    to 0.034. Returns the refined ``(3,)`` pose.
+    Saddle-free, because eq. 4 is not concave a few milliradians off its peak, where a plain
+    damped Newton step is rejected (``docs/decisions.md``).
+
+    Args:
+        pose: ``(3,)`` the sampled pose to start from.
+        logodds: ``(H, W)`` the particle's prior map.
+        scan: padded scan ``(M,)``.
+        params, spec: model (``spec.refine_steps``, ``spec.refine_stride``).
+
+    Returns:
+        The refined ``(3,)`` pose.
     """
     terms = _bilinear_terms(logodds, scan, params, spec)
 
@@ -199,9 +211,8 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
 
 
 # The outer product over-estimates the curvature away from the peak (every return's gradient
-# counts fully), so the step is also tried at two and four times its length. On the box world
-# of tests/test_refine.py, 3 steps shrink a one-step displacement to 0.62 of it with (1, 0.5)
-# and damping 0.1, to 0.14 with these (saddle-free Newton: 0.13).
+# counts fully), so the step is also tried at two and four times its length (measured on the
+# box world of tests/jaxslam/test_refine.py: docs/decisions.md).
 _BHHH_SCALES = (4.0, 2.0, 1.0)
 _BHHH_DAMP = 0.01
 
@@ -216,7 +227,7 @@ def refine_pose_bhhh(pose, logodds, scan: Scan, params: Params, spec: FilterSpec
     :data:`_BHHH_DAMP`. The per-return gradients come from one forward-mode pass with three
     tangents. The step is tried at the multiples :data:`_BHHH_SCALES` of its length, each
     clipped to :data:`_REFINE_MAX_STEP`, and the best is kept only if eq. 4 rises.
-    Returns the refined ``(3,)`` pose.
+    Arguments as :func:`refine_pose`; returns the refined ``(3,)`` pose.
     """
     terms = _bilinear_terms(logodds, scan, params, spec)
 
@@ -248,17 +259,18 @@ def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
     Args:
         pose: ``(3,)`` previous pose.
         logodds: ``(H, W)`` prior map.
-        normals: ``(2,)`` standard normals driving the motion noise.
-        control: ``(2,)``.
+        normals: ``(D,)`` standard normals driving the motion noise
+            (``D = motion.noise_dim(spec.motion_model)``).
+        control: ``(2,)`` (``(3,)`` for the odometry model).
         scan: ``(M,)`` padded scan.
         params, spec: model.
 
     Returns:
         ``(pose (3,), logodds (H, W), loglik ())``.
     """
-    new_pose = motion.sample_from_normals(pose, control, params.motion_noise, normals)
+    new_pose = motion.move(pose, control, params.motion_noise, normals, spec.motion_model)
     flat, value, nearest = measurement.ratio_stencil(new_pose, scan, params, spec)
-    ratio = measurement.scatter_ratio(flat, value, spec.grid)
+    ratio = measurement.scatter_ratio(flat, value, spec.grid.n_cells).reshape(spec.grid.shape)
     new_map, loglik = _weigh_and_update(new_pose, logodds, ratio, nearest, scan, params, spec)
     return new_pose, new_map, loglik
 
@@ -269,7 +281,8 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     Args:
         key: PRNG key (split into motion and resampling subkeys).
         state: the particle set.
-        control: ``(2,)`` the commanded control ``u_k``.
+        control: the control ``u_k``: ``(2,)`` commanded ``(d, dphi)``, or ``(3,)`` an
+            odometry increment with ``spec.motion_model == "odometry"``.
         scan: ``(M,)`` padded scan ``Z_k``.
         params: traced model parameters.
         spec: static filter spec.
@@ -277,11 +290,13 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     Returns:
         ``(state, info)``.
     """
+    motion.check_control(control, spec.motion_model)
     key_motion, key_resample = jax.random.split(key)
     s = spec.n_particles
-    normals = jax.random.normal(key_motion, (s, 2), jnp.float32)
-    poses = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))(
-        state.poses, control, params.motion_noise, normals)
+    normals = jax.random.normal(key_motion, (s, motion.noise_dim(spec.motion_model)),
+                                jnp.float32)
+    poses = jax.vmap(motion.move, in_axes=(0, None, None, 0, None))(
+        state.poses, control, params.motion_noise, normals, spec.motion_model)
     if spec.refine_steps > 0:
         refine = refine_pose_bhhh if spec.refine_method == "bhhh" else refine_pose
         refined = jax.vmap(refine, in_axes=(0, 0, None, None, None))(
@@ -296,18 +311,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
             poses, state.logodds, scan, params, spec)
         return _reweigh_and_resample(key_resample, state.log_weights, poses, state.logodds,
                                      loglik, params, spec)
-    hw = spec.grid.n_cells
-
-    # Eq. 3 sums: one flat scatter over all particles (faster than a vmapped scatter).
-    flat, value, nearest = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
-        poses, scan, params, spec)
-    offset = (jnp.arange(s, dtype=jnp.int32) * hw)[:, None, None]
-    # The barrier stops XLA from fusing the stencil's arithmetic into the (serial) scatter
-    # loop, which made the scatter ~5x slower on the CPU.
-    index, value = jax.lax.optimization_barrier(((flat + offset).reshape(-1), value.reshape(-1)))
-    ratio = jnp.zeros((s * hw,), value.dtype).at[index].add(value, mode="promise_in_bounds")
-    ratio = ratio.reshape((s,) + spec.grid.shape)
-
+    ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
     logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
         poses, state.logodds, ratio, nearest, scan, params, spec)
     return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, loglik,
@@ -336,21 +340,34 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, par
     return FilterState(log_w, poses, logodds), info
 
 
-def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = True):
-    """Build ``(init, step)`` for a spec, with ``step`` jitted once.
+class Filter(NamedTuple):
+    """A filter for one spec, as :func:`make_filter` builds it (optax's ``init``/``update`` pair).
+
+    Attributes:
+        init: ``init(pose=None) -> FilterState``, :func:`init_state` for the spec.
+        step: ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``, the
+            compiled :func:`step` for the spec (a ``jax.jit`` function: ``step._cache_size()``
+            counts its compilations). ``key`` typed or raw: a typed key is unwrapped inside the
+            compiled function (:func:`jaxslam.runtime.as_raw_key`), which runs as fast as raw
+            key data and gives the same random numbers (the two kinds are two argument types:
+            one compilation each).
+    """
+
+    init: Callable
+    step: Callable
+
+
+def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = True) -> Filter:
+    """Build the :class:`Filter` ``(init, step)`` of a spec, with ``step`` jitted once.
 
     Args:
         spec: static filter spec.
         donate: donate the state's buffers to the step (the grids are reused in place).
         retain_memory: apply :func:`jaxslam.runtime.retain_freed_memory` (process-wide), so
-            that the step's large temporaries are not page-faulted in afresh on every call
-            (10 of 27 ms at the note's settings on 2 cores).
+            that the step's large temporaries are not page-faulted in afresh on every call.
 
     Returns:
-        ``init(pose=None) -> FilterState`` and
-        ``step(key, state, control, scan, params) -> (FilterState, StepInfo)``; ``key`` typed
-        or raw (a typed key is unwrapped before the compiled step,
-        :func:`jaxslam.runtime.as_raw_key`); ``step.jitted`` is the compiled function.
+        ``Filter(init, step)``; ``init, step = make_filter(spec)`` unpacks it.
     """
 
     if retain_memory:
@@ -360,15 +377,9 @@ def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = Tru
         return init_state(spec, pose)
 
     def _step(key, state, control, scan, params):
-        return step(key, state, control, scan, params, spec)
+        return step(runtime.as_raw_key(key), state, control, scan, params, spec)
 
-    jitted = jax.jit(_step, donate_argnums=(1,) if donate else ())
-
-    def step_fn(key, state, control, scan, params):
-        return jitted(runtime.as_raw_key(key), state, control, scan, params)
-
-    step_fn.jitted = jitted
-    return _init, step_fn
+    return Filter(init=_init, step=jax.jit(_step, donate_argnums=(1,) if donate else ()))
 
 
 def pose_estimate(state: FilterState):

@@ -1,13 +1,19 @@
-"""The RFS measurement model of a ranging sensor (note eq. 2-4, MODEL.md).
+"""The RFS measurement model of a ranging sensor (note eq. 3-4; ``docs/model.md``).
 
-Single-particle, single-scan functions; callers ``vmap`` them across particles and draws.
+Single-particle, single-scan functions; callers ``vmap`` them across particles and draws
+(:func:`ratio_sums` is the one batched form: the filter's eq. 3 for all particles at once).
 
 * ``g_n(z | theta)``: the normalised 2-D Gaussian density in (range, bearing) of a return
   from the centre of cell ``n``, bearing difference wrapped to (-pi, pi].
 * ``c(z) = rho / (pi R_max^2)``: clutter uniform over the disc, in (range, bearing).
 * ``S_n = sum_z g_n(z | theta) / (lambda c(z))`` (eq. 3), gated to the cell each return lands
-  in (``FilterSpec.gate_cells = 0``, the default) or to a stencil of cells around it.
-* eq. 4: ``log f(Z | r, theta) = sum_z log([1 - d r_nz] lambda c(z) + d r_nz g_nz(z | theta))``.
+  in (``FilterSpec.gate_cells = 0``, the default) or to a stencil of cells around it:
+  :func:`ratio_stencil` gives each return's summands, :func:`scatter_ratio` is the one
+  scatter-add that sums them (the filter, :func:`ratio_sum`, :func:`ratio_sums` and the
+  planner's joint reward all use it).
+* eq. 4: ``log f(Z | r, theta) = sum_z log([1 - d r_nz] lambda c(z) + d r_nz g_nz(z | theta))``,
+  :func:`log_likelihood` (per return: :func:`log_likelihood_terms`). Eq. 2, the map update it
+  feeds, is :func:`jaxslam.grid.update_logodds`.
 
 Eq. 4 is the note's weight "up to proportionality"; :func:`rfs_log_likelihood` is the
 normalised alternative (``FilterSpec(likelihood="rfs")``) that calibration needs.
@@ -28,8 +34,11 @@ __all__ = [
     "endpoints",
     "log_clutter",
     "log_g",
+    "likelihood_visibility",
+    "log_gauss",
     "ratio_stencil",
     "ratio_sum",
+    "ratio_sums",
     "scatter_ratio",
     "log_likelihood",
     "log_likelihood_terms",
@@ -60,19 +69,33 @@ def log_g(pose, cell_xy, ranges, bearings, params: Params):
     b_n = atan2(dy, dx) - pose[2]
     er = (ranges - rho_n) / params.sigma_r
     eb = wrap_angle(bearings - b_n) / params.sigma_b
+    return log_gauss(er, eb, params)
+
+
+def log_gauss(er, eb, params: Params):
+    """``log g`` from the standardised residuals: the normalised 2-D Gaussian in (range,
+    bearing), ``-(er^2 + eb^2) / 2 - log(2 pi sigma_r sigma_b)``. Any shape."""
     return (-0.5 * (er * er + eb * eb) - _LOG_2PI - jnp.log(params.sigma_r)
             - jnp.log(params.sigma_b))
 
 
-def _nearest_cell(xy, grid: GridSpec):
-    col = jnp.floor((xy[..., 0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
-    row = jnp.floor((xy[..., 1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
-    return row, col
+def likelihood_visibility(dx, dy, depth, params: Params, spec: FilterSpec):
+    """Where eq. 4's ``d_n`` is ``P_d``: cell centres at offsets ``(dx, dy)`` from the pose.
+
+    Within ``R_max`` when ``spec.likelihood_vis_sigmas`` is None (the default: no occlusion
+    test, ``depth`` unused); else also visible in the depth buffer ``depth`` up to that many
+    ``sigma_r`` behind the first opaque cell (:func:`jaxslam.raycast.points_visible`).
+    Any shape; bool.
+    """
+    if spec.likelihood_vis_sigmas is None:
+        return dx * dx + dy * dy <= spec.sensor.r_max ** 2
+    return raycast.points_visible(dx, dy, depth, spec.grid, spec.sensor,
+                                  slack=spec.likelihood_vis_sigmas * params.sigma_r)
 
 
 def _centre(row, col, grid: GridSpec):
-    return jnp.stack([grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution,
-                      grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution], -1)
+    """Cell centres ``(..., 2)`` of cells ``(row, col)``."""
+    return jnp.stack(grid.cell_centre(row, col), -1)
 
 
 def ratio_stencil(pose, scan: Scan, params: Params, spec: FilterSpec):
@@ -93,35 +116,81 @@ def ratio_stencil(pose, scan: Scan, params: Params, spec: FilterSpec):
     grid = spec.grid
     g = spec.gate_cells
     xy = endpoints(pose, scan)
-    row0, col0 = _nearest_cell(xy, grid)
+    row0, col0 = grid.cell_of(xy[..., 0], xy[..., 1])
     off = jnp.arange(-g, g + 1, dtype=jnp.int32)
     drow = jnp.repeat(off, 2 * g + 1)
     dcol = jnp.tile(off, 2 * g + 1)
     rows = row0[:, None] + drow[None, :]
     cols = col0[:, None] + dcol[None, :]
-    inside = (rows >= 0) & (rows < grid.height) & (cols >= 0) & (cols < grid.width)
+    inside = grid.contains(rows, cols)
     lg = log_g(pose, _centre(rows, cols, grid), scan.ranges[:, None], scan.bearings[:, None],
                params)
     lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]
     ok = inside & scan.mask[:, None]
     value = jnp.where(ok, jnp.exp(lg - lc), 0.0)
-    flat = jnp.where(inside, rows * grid.width + cols, 0)
-    in0 = (row0 >= 0) & (row0 < grid.height) & (col0 >= 0) & (col0 < grid.width)
-    nearest = jnp.where(in0 & scan.mask, row0 * grid.width + col0, -1)
+    flat = jnp.where(inside, grid.flat_index(rows, cols), 0)
+    in0 = grid.contains(row0, col0)
+    nearest = jnp.where(in0 & scan.mask, grid.flat_index(row0, col0), -1)
     return flat, value, nearest
 
 
-def scatter_ratio(flat, value, grid: GridSpec):
-    """Sum the stencil values of :func:`ratio_stencil` into ``S_n``, ``(H, W)``."""
-    out = jnp.zeros((grid.n_cells,), value.dtype)
-    out = out.at[flat.reshape(-1)].add(value.reshape(-1), mode="promise_in_bounds")
-    return out.reshape(grid.shape)
+def scatter_ratio(flat, value, n_cells: int):
+    """Eq. 3's sum: scatter-add ``value`` into a flat buffer of ``n_cells`` cells.
+
+    The one scatter of eq. 3 (the filter's over all particles at once, :func:`ratio_sum`'s
+    for one particle, the joint reward's per draw). Indices must lie in ``[0, n_cells)``
+    (:func:`ratio_stencil` clips them and gives a 0 value where it did).
+
+    Args:
+        flat: int32 flat cell indices, any shape.
+        value: the contributions ``g_n(z) / (lambda c(z))``, ``flat``'s shape.
+        n_cells: size of the buffer (``H * W``, or ``S * H * W`` for a stack of grids).
+
+    Returns:
+        ``(n_cells,)`` the sums ``S_n``, in ``value``'s dtype.
+    """
+    out = jnp.zeros((n_cells,), value.dtype)
+    return out.at[flat.reshape(-1)].add(value.reshape(-1), mode="promise_in_bounds")
 
 
 def ratio_sum(pose, scan: Scan, params: Params, spec: FilterSpec):
-    """``S_n`` of eq. 3 for every cell, ``(H, W)`` (scatter-add of the stencils)."""
+    """``S_n`` of eq. 3 for every cell of one particle's grid, ``(H, W)``.
+
+    Args:
+        pose: ``(3,)``.
+        scan: padded scan ``(M,)``.
+        params: model parameters.
+        spec: filter spec (grid, sensor, ``gate_cells``).
+    """
     flat, value, _ = ratio_stencil(pose, scan, params, spec)
-    return scatter_ratio(flat, value, spec.grid)
+    return scatter_ratio(flat, value, spec.grid.n_cells).reshape(spec.grid.shape)
+
+
+def ratio_sums(poses, scan: Scan, params: Params, spec: FilterSpec):
+    """Eq. 3 for all particles at once: one flat scatter over the ``(S, H, W)`` stack.
+
+    Faster than a ``vmap`` of :func:`ratio_sum` (a vmapped scatter) on the CPU.
+
+    Args:
+        poses: ``(S, 3)``.
+        scan: padded scan ``(M,)``.
+        params: model parameters.
+        spec: filter spec.
+
+    Returns:
+        ``(ratio (S, H, W), nearest (S, M))``: the sums ``S_n`` and, per return, the flat index
+        of its own cell in its particle's grid (-1 outside the grid or for padding).
+    """
+    s = poses.shape[0]
+    hw = spec.grid.n_cells
+    flat, value, nearest = jax.vmap(ratio_stencil, in_axes=(0, None, None, None))(
+        poses, scan, params, spec)
+    offset = (jnp.arange(s, dtype=jnp.int32) * hw)[:, None, None]
+    # The barrier stops XLA from fusing the stencil's arithmetic into the (serial) scatter
+    # loop, which made the scatter about 5x slower on the CPU.
+    index, value = jax.lax.optimization_barrier(((flat + offset).reshape(-1), value.reshape(-1)))
+    ratio = scatter_ratio(index, value, s * hw)
+    return ratio.reshape((s,) + spec.grid.shape), nearest
 
 
 def _corners(xy, grid: GridSpec, how: str):
@@ -133,7 +202,7 @@ def _corners(xy, grid: GridSpec, how: str):
     Returns ``(rows, cols, weights)``, each ``(M, C)`` with C = 1 or 4.
     """
     if how == "nearest":
-        row, col = _nearest_cell(xy, grid)
+        row, col = grid.cell_of(xy[..., 0], xy[..., 1])
         return row[:, None], col[:, None], jnp.ones(row.shape + (1,), jnp.float32)
     fc, fr = grid.world_to_cell(xy[..., 0], xy[..., 1])
     c0 = jnp.floor(fc)
@@ -153,10 +222,8 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
 
     ``d_n = P_d`` when cell ``n`` lies in the grid and within ``R_max`` (and, when
     ``spec.likelihood_vis_sigmas`` is set, is visible by the depth buffer ``depth`` up to that
-    many ``sigma_r`` behind the first opaque cell), else 0: the return can then only be
-    clutter. :class:`~jaxslam.spec.FilterSpec` explains why the occlusion test is off by
-    default (eq. 3 blurs mapped walls towards the viewer and a strict test hides the true
-    wall cell behind the blur). With
+    many ``sigma_r`` behind the first opaque cell; :func:`likelihood_visibility`), else 0: the
+    return can then only be clutter. With
     ``spec.likelihood == "bilinear"`` the bracket of eq. 4 is interpolated bilinearly over the
     four cells around the end point (each with its own ``r``, ``d`` and ``g``).
 
@@ -176,13 +243,9 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     xy = endpoints(pose, scan)
     rows, cols, wts = _corners(xy, grid, spec.likelihood)  # (M, C)
     centre = _centre(rows, cols, grid)  # (M, C, 2)
-    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    inside = grid.contains(rows, cols)
     dx, dy = centre[..., 0] - pose[0], centre[..., 1] - pose[1]
-    if spec.likelihood_vis_sigmas is None:
-        vis = dx * dx + dy * dy <= spec.sensor.r_max ** 2
-    else:
-        vis = raycast.points_visible(dx, dy, depth, grid, spec.sensor,
-                                     slack=spec.likelihood_vis_sigmas * params.sigma_r)
+    vis = likelihood_visibility(dx, dy, depth, params, spec)
     r = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
     d = jnp.where(vis & inside, params.p_d, 0.0)
     lg = log_g(pose, centre, scan.ranges[:, None], scan.bearings[:, None], params)
@@ -197,7 +260,19 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
 
 
 def log_likelihood(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
-    """``log f(Z | r, theta)``: eq. 4 summed over the returns, or the ``"rfs"`` form. Scalar."""
+    """The particle weight's log-likelihood ``log f(Z | r, theta)`` (eq. 4), a scalar.
+
+    Eq. 4 summed over the returns (:func:`log_likelihood_terms`), or the normalised ``"rfs"``
+    form (:func:`rfs_log_likelihood`) when ``spec.likelihood == "rfs"``.
+
+    Args:
+        pose: ``(3,)``.
+        logodds: ``(H, W)`` the particle's prior map.
+        depth: ``(n_vis_bins,)`` its depth buffer (used only with an occlusion test).
+        scan: padded scan ``(M,)``.
+        params: model parameters.
+        spec: filter spec.
+    """
     if spec.likelihood == "rfs":
         return rfs_log_likelihood(pose, logodds, scan, params, spec)
     return jnp.sum(log_likelihood_terms(pose, logodds, depth, scan, params, spec))

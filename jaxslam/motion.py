@@ -1,4 +1,4 @@
-"""The motion model pi(theta_k | theta_{k-1}, u_k) (MODEL.md, "Motion").
+"""The motion model pi(theta_k | theta_{k-1}, u_k) (``docs/model.md``, "Simulated world").
 
 A control ``u = [d, dphi]`` turns by ``dphi / 2``, moves ``d`` and turns by ``dphi / 2``. The
 executed distance and turn are Gaussian around the commanded ones,
@@ -9,6 +9,10 @@ executed distance and turn are Gaussian around the commanded ones,
 with ``e1, e2 ~ N(0, 1)`` independent and ``a = params.motion_noise``. The simulator and the
 filter use this same density (the note assumes it known). A zero control is exactly
 noise-free, so a robot that stands still stays put.
+
+:func:`move` dispatches on ``FilterSpec.motion_model``: ``"note"`` is this module's model,
+``"odometry"`` the rotation-translation-rotation model of :mod:`jaxslam.odometry` (a control is
+then an odometry increment ``(dx, dy, dtheta)`` and ``motion_noise`` its four alphas).
 """
 
 from __future__ import annotations
@@ -18,7 +22,58 @@ import jax.numpy as jnp
 
 from jaxslam import se2
 
-__all__ = ["noise_std", "sample", "sample_from_normals", "log_density"]
+__all__ = ["check_control", "control_dim", "log_density", "move", "noise_dim", "noise_std",
+           "sample", "sample_from_normals"]
+
+_DIMS = {"note": (2, 2), "odometry": (3, 3)}  # (control, noise) dimensions per model
+
+
+def _dims(model: str) -> tuple[int, int]:
+    if model not in _DIMS:
+        raise ValueError(f"motion_model must be one of {', '.join(_DIMS)}, got {model!r}")
+    return _DIMS[model]
+
+
+def control_dim(model: str) -> int:
+    """Length of a control under a motion model: 2 for ``"note"``, 3 for ``"odometry"``."""
+    return _dims(model)[0]
+
+
+def noise_dim(model: str) -> int:
+    """Standard normals per move under a motion model: 2 for ``"note"``, 3 for ``"odometry"``."""
+    return _dims(model)[1]
+
+
+def check_control(control, model: str) -> None:
+    """Raise ``ValueError`` unless ``control``'s last axis fits the motion model (static check)."""
+    want = control_dim(model)
+    shape = tuple(jnp.shape(control))
+    if not shape or shape[-1] != want:
+        what = "(d, dphi)" if model == "note" else "an odometry increment (dx, dy, dtheta)"
+        raise ValueError(f"motion_model {model!r} takes a control of length {want}, {what}; "
+                         f"got shape {shape}")
+
+
+def move(pose, control, motion_noise, normals, model: str = "note"):
+    """Move poses under the chosen motion model with given standard normals.
+
+    Args:
+        pose: ``(..., 3)``.
+        control: ``(..., C)``: ``(d, dphi)`` for ``"note"`` (C = 2), an odometry increment
+            ``(dx, dy, dtheta)`` for ``"odometry"`` (C = 3).
+        motion_noise: ``(4,)`` the model's coefficients.
+        normals: ``(..., noise_dim(model))`` standard normal draws.
+        model: ``"note"`` or ``"odometry"`` (``FilterSpec.motion_model``).
+
+    Returns:
+        ``(..., 3)``.
+    """
+    _dims(model)
+    if model == "note":
+        return sample_from_normals(pose, control, motion_noise, normals)
+    from jaxslam import odometry
+
+    return odometry.sample_from_normals(pose, control, motion_noise, normals)
 
 
 def noise_std(control, motion_noise):

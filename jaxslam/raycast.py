@@ -1,10 +1,10 @@
 """Visibility by ray casting: a polar depth buffer, then a per-cell range comparison.
 
-MODEL.md, "Measurement model inside the filter": a cell is visible from a pose when it lies
+``docs/model.md``, "Measurement model inside the filter": a cell is visible from a pose when it lies
 within ``R_max`` and no opaque cell stands before it on the ray from the pose. The first
 opaque cell on a ray is itself visible; unknown cells are transparent.
 
-The fast form used here (JAX-CPU-NOTES): cast one ray per fine bearing bin and keep the range
+The fast form used here (``docs/jax-cpu-notes.md``): cast one ray per fine bearing bin and keep the range
 of the *centre* of the first opaque cell it meets (the depth buffer), then compare every
 cell's own centre range with its bin's depth:
 
@@ -90,12 +90,10 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
         s = (k.astype(jnp.float32) + 0.5) * step
         px = position[0] + dirs[:, 0] * s
         py = position[1] + dirs[:, 1] * s
-        col = jnp.floor((px - grid.origin_x) / grid.resolution).astype(jnp.int32)
-        row = jnp.floor((py - grid.origin_y) / grid.resolution).astype(jnp.int32)
-        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-        hit = inside & flat_opaque[jnp.where(inside, row * grid.width + col, 0)]
-        cx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution - position[0]
-        cy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution - position[1]
+        row, col = grid.cell_of(px, py)
+        inside = grid.contains(row, col)
+        hit = inside & flat_opaque[jnp.where(inside, grid.flat_index(row, col), 0)]
+        cx, cy = grid.cell_offset(row, col, position[0], position[1])
         return jnp.where(hit, jnp.sqrt(cx * cx + cy * cy), _BIG)
 
     # A loop along the ray with a running minimum, unrolled by 5: XLA fuses each group of
@@ -109,7 +107,7 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
 def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
     """The first opaque cell each of the sensor's beams enters, for one particle.
 
-    The filter-side twin of the simulator's beam model (MODEL.md: each beam returns the first
+    The filter-side twin of the simulator's beam model (``docs/model.md``: each beam returns the first
     occupied cell it meets, at that cell's centre, when the centre is within ``R_max``): an
     exact grid traversal (Amanatides & Woo), every beam crossing one cell boundary per
     iteration, all beams at once, for the fixed number of crossings a ray of length
@@ -132,6 +130,8 @@ def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
     res = grid.resolution
     ang = pose[2] + jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
     dx, dy = jnp.cos(ang), jnp.sin(ang)
+    # The traversal works in cell units from the grid's corner: the start cell is
+    # ``floor(gx), floor(gy)`` (:meth:`GridSpec.cell_of`) and ``fx, fy`` the offsets inside it.
     gx = (pose[0] - grid.origin_x) / res
     gy = (pose[1] - grid.origin_y) / res
     fx, fy = gx - jnp.floor(gx), gy - jnp.floor(gy)
@@ -151,8 +151,8 @@ def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
 
     def body(_, carry):
         row, col, t_x, t_y, found, hit_r, hit_c = carry
-        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-        occ = inside & flat_opaque[jnp.where(inside, row * grid.width + col, 0)]
+        inside = grid.contains(row, col)
+        occ = inside & flat_opaque[jnp.where(inside, grid.flat_index(row, col), 0)]
         first = occ & ~found
         hit_r = jnp.where(first, row, hit_r)
         hit_c = jnp.where(first, col, hit_c)
@@ -166,8 +166,7 @@ def beam_hits(pose, opaque, grid: GridSpec, sensor: SensorSpec):
 
     init = (row, col, t_x, t_y, jnp.zeros((n_b,), bool), row, col)
     _, _, _, _, found, hit_r, hit_c = jax.lax.fori_loop(0, n_iter, body, init)
-    centres = jnp.stack([grid.origin_x + (hit_c.astype(jnp.float32) + 0.5) * res,
-                         grid.origin_y + (hit_r.astype(jnp.float32) + 0.5) * res], axis=-1)
+    centres = jnp.stack(grid.cell_centre(hit_r, hit_c), axis=-1)
     d = centres - pose[None, :2]
     valid = found & (jnp.sum(d * d, axis=-1) <= sensor.r_max ** 2)
     return centres, valid

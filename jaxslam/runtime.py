@@ -66,10 +66,12 @@ def retain_freed_memory(force: bool = False) -> bool:
 def as_raw_key(key):
     """A PRNG key as raw ``uint32`` key data (a typed key is unwrapped, raw data passes).
 
-    The same random numbers either way (threefry). Measured on the 2-core machine: the
-    compiled filter step called with a typed key (``jax.random.key``) took 75 ms against
-    42 ms with its raw data, same state and scans, so :func:`jaxslam.filter.make_filter`'s
-    step and the planner's reward unwrap keys before they reach the compiled function.
+    The same random numbers either way (threefry). Works on traced keys too. Measured on the
+    2-core machine: the filter step computing with a typed key (``jax.random.key``) took
+    75 ms against 42 ms with its raw data, same state and scans, while unwrapping the typed
+    key first thing inside the compiled function is as fast as raw data (21 ms each, S = 40,
+    loop grid), so :func:`jaxslam.filter.make_filter`'s step and the planner's reward call
+    this at the top of their compiled functions.
     """
     import jax
     import jax.numpy as jnp

@@ -46,6 +46,7 @@ __all__ = [
     "default_params",
     "MOTION_NOISE_DEFAULT",
     "REFINE_METHODS",
+    "MOTION_MODELS",
 ]
 
 
@@ -140,9 +141,21 @@ class GridSpec:
         return (self.origin_x + (xp.asarray(col).astype(ft) + 0.5) * self.resolution,
                 self.origin_y + (xp.asarray(row).astype(ft) + 0.5) * self.resolution)
 
+    def cell_offset(self, row, col, x0, y0):
+        """``(dx, dy)``: the centres of cells ``(row, col)`` less the point ``(x0, y0)``.
+
+        The same values as :meth:`cell_centre` minus the point, computed one coordinate at a
+        time (the order the compiled callers were measured with).
+        """
+        xp = _array_module(row, col)
+        ft = xp.float32 if xp is jnp else xp.float64
+        dx = self.origin_x + (xp.asarray(col).astype(ft) + 0.5) * self.resolution - x0
+        dy = self.origin_y + (xp.asarray(row).astype(ft) + 0.5) * self.resolution - y0
+        return dx, dy
+
     def contains(self, row, col):
         """Whether cells ``(row, col)`` lie in the grid, bool of their shape."""
-        return (row >= 0) & (row < self.height) & (col >= 0) & (col < self.width)
+        return (col >= 0) & (col < self.width) & (row >= 0) & (row < self.height)
 
     def flat_index(self, row, col):
         """Row-major flat index ``row * W + col`` of cells (in the grid: see :meth:`contains`)."""
@@ -213,11 +226,16 @@ class SensorSpec:
 REFINE_METHODS = ("newton", "bhhh")
 """The refined proposal's step rules (:class:`FilterSpec` ``refine_method``), default first."""
 
+MOTION_MODELS = ("note", "odometry")
+"""What a control is (:class:`FilterSpec` ``motion_model``), default first."""
+
 
 @_static_pytree
 @dataclasses.dataclass(frozen=True)
 class FilterSpec:
     """Everything static about a filter: shapes and structural options.
+
+    The measured reasons for each default are in ``docs/decisions.md`` ("Filter").
 
     Attributes:
         grid: the map grid (in the map frame, i.e. the robot's start frame).
@@ -234,65 +252,45 @@ class FilterSpec:
         map_estimate: ``"mean"`` (the note: the particles' plain average) or ``"weighted"``.
         gate_cells: half-width of the stencil of cells around each return that receive its
             ``g_n / (lambda c)`` contribution in eq. 3: 0 (default) the cell the return lands
-            in, the cell eq. 4 scores it on (``n_z``); 2 -> 5 x 5 cells, 4 sigma_r. Eq. 3
-            treats the cells as independent, so over a stencil a return off a wall cell's
-            centre also credits the free cell in front of it, 2 sigma_r away, with
-            ``S_n ~ 1000``: every wall is mapped a cell thick towards the viewer. Measured:
-            known-pose mapping of paper-office classifies 0.954 of the observed cells correctly
-            with 2, 0.962 with 1, 0.996 with 0; the loop route's mean position error (S = 40,
-            five seeds) is 0.034 with 2 and 0.018 with 0 (3 refined steps), 0.086 and 0.027
-            with the note's plain proposal.
+            in, the cell eq. 4 scores it on (``n_z``); 2 gives 5 x 5 cells (4 sigma_r at the
+            note's values). Eq. 3 treats cells as independent, so a wider stencil also credits
+            the free cell in front of a wall and maps walls a cell thick towards the viewer.
         opaque_from_scan: visibility treats a cell as opaque when the current scan puts a
             return on it: ``"endpoint"`` (default: the cell nearest each return), ``"ratio"``
-            (MODEL.md's literal rule, ``S_n > 1``) or ``"none"``. The literal rule is a trap:
-            with ``sigma_r`` half a cell, ``S_n`` exceeds 1 one or two cells *in front of* the
-            wall too, so the first opaque cell on the ray is the free cell before the wall,
-            the true wall cell is hidden and never updated, and every wall is mapped one cell
-            towards the viewer (``tests/test_filter_reference.py`` shows it).
+            (the literal rule ``S_n > 1``, which with ``sigma_r`` half a cell also makes the
+            free cell before a wall opaque and hides the wall cell behind it) or ``"none"``.
         beam_footprint_bins: the depth buffer is min-filtered over this many bins on each
             side (:func:`jaxslam.raycast.widen_depth`), so a return occludes its beam's
-            angular footprint and a wall is not seen through between two returns or behind
-            one missed detection. ``None`` (default): one beam spacing in mean bin widths,
-            rounded up (3 for 450 beams and 1024 bins). 0 is MODEL.md's literal per-bin depth.
+            angular footprint and a wall is not seen through between two returns. ``None``
+            (default): one beam spacing in mean bin widths, rounded up (3 for 450 beams and
+            1024 bins). 0 is the literal per-bin depth.
         update_vis_slack: in the map update (eq. 2), a cell is visible up to this far (a.u.,
-            plus half a cell) behind the first opaque cell of its bearing bin; default 0.02,
-            two ``sigma_r`` at the note's values. A fixed length (not a multiple of the traced
-            ``sigma_r``), so that gradients in ``sigma_r`` meet no visibility jumps.
-            The range noise blurs a wall over the cell in front of it (``S_n >> 1`` there too,
-            so it turns occupied and opaque after one scan); with a strict test (0) the true
-            wall cell behind that blur is hidden from then on and stays unknown. With 2 sigma
-            (one more cell at the note's values) the whole blurred band is updated, while the
-            space behind a wall of three or more cells stays hidden.
+            plus half a cell) behind the first opaque cell of its bearing bin (default 0.02,
+            two ``sigma_r`` at the note's values), so the cells of a wall blurred by the range
+            noise are all updated. A fixed length, not a multiple of the traced ``sigma_r``,
+            so that gradients in ``sigma_r`` meet no visibility jumps.
         refine_steps: a gradient-refined proposal (in the spirit of GMapping's scan-matched
             proposal): after sampling from the motion model, each particle's pose takes this
-            many saddle-free Newton steps (with backtracking) up the bilinear eq. 4 against its
-            own prior map before it is weighted. 0 (default) is the note's plain proposal; 3
-            brings the loop route's mean position error (S = 40, five seeds) from 0.027 to
-            0.018 a.u. (with ``gate_cells=2``: from 0.086 to 0.034). The weights are not
-            corrected for the changed proposal (as in GMapping), so this is an approximation.
+            many steps up the bilinear eq. 4 against its own prior map before it is weighted.
+            0 (default) is the note's plain proposal. The weights are *not* corrected for the
+            changed proposal, so this is an approximation.
         refine_method: how the refined proposal climbs eq. 4: ``"newton"`` (default: the
             saddle-free Newton steps on the exact Hessian, :func:`jaxslam.filter.refine_pose`)
             or ``"bhhh"`` (the outer product of the per-return gradients as the curvature,
-            :func:`jaxslam.filter.refine_pose_bhhh`). On the loop route (S = 40, keys 1-5) with
-            3 steps ``"newton"`` reaches 0.018 a.u. and ``"bhhh"`` 0.029 (with
-            ``gate_cells=2``: 0.034 and 0.035), and a step costs 48 ms against 35 ms on two
-            cores (plain: 12; ``benchmarks/filter_step.py``). With ``gate_cells=2``, in missions
-            ``"bhhh"`` did worse (10 paper-office runs, ``mean`` step weights: mean position
-            error 0.125 against 0.054, 49 collisions against 2), so it is not the default.
-            A Gauss-Newton scan-to-map matcher in the manner of Hector SLAM (residual
-            ``1 - M(e_z)`` on the bilinear occupancy) was measured too and dropped: 0.064.
+            :func:`jaxslam.filter.refine_pose_bhhh`; cheaper, less accurate).
         refine_stride: the refinement climbs eq. 4 on every ``refine_stride``-th return of
             the scan (1: all); the weights always use all of them.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
-            cell. Eq. 3 blurs every mapped wall by one or two cells towards the viewer (the
-            cell in front of a wall has ``S_n >> 1`` too); with a strict test the true wall
-            cell, where the correct pose's returns land, is hidden behind that blur and the
-            correct pose scores *worse* than a displaced one, and recent clutter phantoms
-            (one return lifts a cell to the clamp) hide more. ``None`` (default) drops the
-            occlusion test from eq. 4: ``d_n = P_d`` for every cell within ``R_max``. Measured
-            on the paper-office route, S = 40, first 120 steps, mean position error: strict
-            (0) 0.34, 3 sigma 0.14, 6 sigma 0.10, ``None`` 0.036 (dead reckoning 0.10).
+            cell. ``None`` (default) drops the occlusion test from eq. 4: ``d_n = P_d`` for
+            every cell within ``R_max`` (a strict test scores the correct pose below displaced
+            ones, since eq. 3 blurs mapped walls towards the viewer).
+        motion_model: what a step's ``control`` is and which density moves the particles:
+            ``"note"`` (default, :mod:`jaxslam.motion`): ``u = (d, dphi)`` with
+            ``Params.motion_noise`` the four coefficients of :data:`MOTION_NOISE_DEFAULT`;
+            ``"odometry"`` (:mod:`jaxslam.odometry`): a ``(dx, dy, dtheta)`` odometry increment
+            in the frame of the earlier odometry pose, with ``Params.motion_noise`` the four
+            rotation-translation-rotation alphas of *Probabilistic Robotics*, table 5.6.
     """
 
     grid: GridSpec
@@ -309,6 +307,7 @@ class FilterSpec:
     refine_method: str = "newton"
     refine_stride: int = 1
     update_map: bool = True
+    motion_model: str = "note"
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -326,6 +325,9 @@ class FilterSpec:
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ValueError(f"motion_model must be one of {', '.join(MOTION_MODELS)}, "
+                             f"got {self.motion_model!r}")
         if self.opaque_from_scan not in ("ratio", "endpoint", "none"):
             raise ValueError(f"opaque_from_scan must be 'ratio', 'endpoint' or 'none', "
                              f"got {self.opaque_from_scan!r}")
@@ -356,7 +358,8 @@ class Params(NamedTuple):
         clutter_rate: lambda, mean clutter count per scan.                      shape=()
         sigma_r: range noise standard deviation (a.u.).                         shape=()
         sigma_b: bearing noise standard deviation (rad).                        shape=()
-        motion_noise: ``[a_dd, a_dphi_to_d, a_d_to_phi, a_phiphi]``.            shape=(4,)
+        motion_noise: ``[a_dd, a_dphi_to_d, a_d_to_phi, a_phiphi]`` (``motion_model``
+            ``"note"``) or the odometry model's ``alpha1..alpha4``.              shape=(4,)
         logodds_clamp: bound on |log-odds| of a cell, so a wrong cell can recover. shape=()
         opaque_logodds: a cell is opaque for visibility when its prior log-odds exceed
             this (0 <=> occupancy 0.5).                                          shape=()
@@ -377,7 +380,7 @@ class Params(NamedTuple):
 
 
 def default_params(**overrides) -> Params:
-    """The note's values (section 4) and MODEL.md's defaults, as float32 arrays.
+    """The note's values (section 4) and the defaults of ``docs/model.md``, as float32 arrays.
 
     Args:
         **overrides: any :class:`Params` field, e.g. ``clutter_rate=2.0``.

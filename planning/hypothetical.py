@@ -1,4 +1,5 @@
-"""Hypothetical scans: draws from the predictive density of a scan (note section 3, MODEL.md).
+"""Hypothetical scans: draws from the predictive density of a scan (note section 3.2;
+``docs/model.md``, "Reward").
 
 A hypothetical scan for a predicted pose and one particle's map is drawn the way the simulator
 makes a real one, on a *drawn* map:
@@ -17,7 +18,7 @@ makes a real one, on a *drawn* map:
 The result is a padded :class:`jaxslam.spec.Scan` of ``M = B + max_clutter`` slots: slot ``b < B``
 is beam ``b`` (masked when it returns nothing), the clutter follows in slots ``B, B+1, ...``.
 
-Randomness. ``jax.random`` costs too much per cell sample on the CPU (JAX-CPU-NOTES), so the
+Randomness. ``jax.random`` costs too much per cell sample on the CPU (``docs/jax-cpu-notes.md``), so the
 per-cell occupancy draws come from a cheap integer hash: ``u_n = fmix32((n * 0x9E3779B1) ^ seed)``
 (the MurmurHash3 finaliser) with a 32-bit ``seed`` per scan, and cell ``n`` is occupied when
 ``u_n < floor(r_n 2^32)``. Everything else (one seed, B detection uniforms, 2B normals and the
@@ -164,11 +165,9 @@ def first_hit_samples(origin, cos_a, sin_a, n_samp: int, step: float, grid: Grid
     """
     def cells_at(k):
         t = (k.astype(jnp.float32) + 0.5) * step
-        col = jnp.floor((origin[0] + cos_a * t - grid.origin_x) / grid.resolution)
-        row = jnp.floor((origin[1] + sin_a * t - grid.origin_y) / grid.resolution)
-        col, row = col.astype(jnp.int32), row.astype(jnp.int32)
-        inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-        return jnp.where(inside, row * grid.width + col, 0), row, col, inside
+        row, col = grid.cell_of(origin[0] + cos_a * t, origin[1] + sin_a * t)
+        inside = grid.contains(row, col)
+        return jnp.where(inside, grid.flat_index(row, col), 0), row, col, inside
 
     def first_hit(k, first):
         return jnp.minimum(first, jnp.where(is_hit(*cells_at(k)), k, n_samp))
@@ -186,8 +185,7 @@ def _first_returns_flat(pose, thresholds_flat, base, seed, grid: GridSpec, senso
     ang = pose[2] + jnp.asarray(sensor.beam_bearings(), jnp.float32)  # (B,)
     # The robot stands in its own cell, so that cell never returns (the simulator's robot is
     # never inside an occupied cell).
-    pcol = jnp.floor((pose[0] - grid.origin_x) / grid.resolution).astype(jnp.int32)
-    prow = jnp.floor((pose[1] - grid.origin_y) / grid.resolution).astype(jnp.int32)
+    prow, pcol = grid.cell_of(pose[0], pose[1])
 
     def drawn_return(flat, row, col, inside):
         own = (row == prow) & (col == pcol)
@@ -196,9 +194,7 @@ def _first_returns_flat(pose, thresholds_flat, base, seed, grid: GridSpec, senso
     first, cell = first_hit_samples(pose[:2], jnp.cos(ang), jnp.sin(ang), n_samp,
                                     ray_step * grid.resolution, grid, drawn_return)
     hit = first < n_samp
-    crow, ccol = cell // grid.width, cell % grid.width
-    dx = grid.origin_x + (ccol.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
-    dy = grid.origin_y + (crow.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]
+    dx, dy = grid.cell_offset(*grid.unflatten(cell), pose[0], pose[1])
     rng = jnp.sqrt(dx * dx + dy * dy)
     brg = se2.wrap_angle(se2.atan2(dy, dx) - pose[2])
     hit = hit & (rng <= sensor.r_max)

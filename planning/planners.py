@@ -277,9 +277,11 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
         spec: the filter's spec (grid, sensor, S).
         reward_settings: for ``renyi`` (default ``RewardSettings()``).
         baseline: for the baselines (default ``BaselineSettings()``).
-        reward_fn: for ``renyi``, an already built :func:`planning.reward.make_reward`
-            function to reuse (so several missions share one compiled reward); built from
-            ``spec`` and ``reward_settings`` when None.
+        reward_fn: for ``renyi``, an already built :class:`planning.reward.Reward` (from
+            :func:`planning.reward.make_reward`) to reuse, so several missions share one
+            compiled reward; any callable with its signature
+            ``(key, state, controls, mask, params) -> (K,)`` will do. Built from ``spec`` and
+            ``reward_settings`` when None.
 
     Returns:
         ``planner(key, state, candidates, prob, params) -> Choice``; ``key`` a PRNG key,

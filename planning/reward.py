@@ -1,4 +1,4 @@
-"""The Renyi-divergence reward of candidate paths (note eq. 5-7, MODEL.md "Reward").
+"""The Renyi-divergence reward of candidate paths (note eq. 5-7; ``docs/model.md``, "Reward").
 
 For one step with control ``u``, every particle ``i`` is moved through the motion model to
 ``theta_i``; ``J`` hypothetical scans ``Z^j`` are drawn from the predictive density (a particle
@@ -8,11 +8,20 @@ picked by weight, its map ray-cast, :mod:`planning.hypothetical`); eq. 4 gives
     log gamma_beta(Z^j) = logsumexp_i(log w_i + beta l_ij)                         (eq. 7)
     D_alpha(Z^j) = (log gamma_alpha(Z^j) - alpha log gamma_1(Z^j)) / (alpha - 1).
 
-The step's reward is the plain mean ``(1/J) sum_j D_alpha(Z^j)`` (default, ``estimator="mean"``:
-the draws come from the predictive density, so this is the consistent estimate), or eq. 6 as
-printed, ``sum_j v_j D_alpha(Z^j)`` with ``v_j = gamma_1(Z^j) / sum_j' gamma_1(Z^j')``
-(``estimator="eq6"``: it counts the predictive density twice and is biased, see the tests).
-A path's reward is the sum of its single-step rewards (the note).
+The step's reward (eq. 6, :func:`step_reward_from_draws`) is the plain mean
+``(1/J) sum_j D_alpha(Z^j)`` (default, ``estimator="mean"``: the draws come from the predictive
+density, so this is the consistent estimate), or eq. 6 as printed, ``sum_j v_j D_alpha(Z^j)``
+with ``v_j = gamma_1(Z^j) / sum_j' gamma_1(Z^j')`` (``estimator="eq6"``: it counts the
+predictive density twice and is biased, see the tests); from a likelihood table both are
+:func:`divergence`. A path's reward approximates eq. 5 for the whole path by a weighted sum
+of its single-step rewards (the note, end of section 3.2; :func:`path_reward`).
+
+Where each equation is: eq. 4 (the likelihood of a draw under a particle) is
+:func:`jaxslam.measurement.log_likelihood` (a private fast form of the nearest-cell case,
+:func:`_log_likelihood_fast`, built from the same pieces, serves the inner loop); eq. 7 and
+``D_alpha`` per draw, :func:`divergence_per_draw`; eq. 6, :func:`step_reward_from_draws` and
+:func:`divergence`; eq. 5 over a path, :func:`path_reward`; eq. 3 inside the joint form,
+:func:`jaxslam.measurement.ratio_stencil` and :func:`jaxslam.measurement.scatter_ratio`.
 
 Stable form of ``D_alpha``. With ``pi_i = w_i f_i / gamma_1`` (the posterior weights) and
 ``x_i = l_i - log gamma_1``, ``gamma_alpha / gamma_1^alpha = sum_i pi_i exp((alpha - 1) x_i)``, so
@@ -35,7 +44,7 @@ Likelihood inside gamma (``likelihood=``):
   (the clutter factor cancels in ``D_alpha``). The same stable form is used with
   ``eps x_i = A_i(alpha) - A_i(1) - eps log gamma_1``, each cell's
   ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as ``log1p(r L expm1(eps log L) / (1 - r + r L))``.
-  It costs a scatter of eq. 3 per (particle, draw): about 20x the default.
+  It costs a scatter of eq. 3 per (particle, draw).
 
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
@@ -65,7 +74,7 @@ first put in a canonical order (by weight, pose and a fingerprint of the map) be
 random numbers are attached to them, so the reward is a function of the particle *set*: it
 does not change when the particles are permuted.
 
-Compilation. ``make_reward(spec, settings)`` jits once; ``controls (K, L, 2)``/``mask (K, L)`` of
+Compilation. ``make_reward(spec, settings)`` returns a :class:`Reward` and jits once; ``controls (K, L, 2)``/``mask (K, L)`` of
 fixed padded shapes and traced :class:`jaxslam.spec.Params` (``alpha`` included) never recompile:
 a sweep over ``alpha`` is one ``vmap`` of the returned function.
 """
@@ -74,6 +83,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -90,6 +100,7 @@ from planning import hypothetical
 __all__ = [
     "STEP_WEIGHTS",
     "Randomness",
+    "Reward",
     "RewardSettings",
     "canonical_order",
     "divergence",
@@ -99,9 +110,11 @@ __all__ = [
     "eval_schedule",
     "footprint_bins",
     "make_reward",
+    "path_reward",
     "reward_from_randomness",
     "reward_spec",
     "select",
+    "step_reward_from_draws",
 ]
 
 _TINY_EPS = 1e-5
@@ -238,16 +251,45 @@ def divergence_per_draw(log_lik, log_w, alpha):
     return d, lam + shift[0]
 
 
-def _combine(d, log_gamma1, estimator: str):
-    """Average per-draw divergences ``(J,)`` with the chosen estimator."""
+def step_reward_from_draws(d, log_gamma1, estimator: str = "mean"):
+    """Eq. 6: a step's reward from the divergences of its draws.
+
+    Args:
+        d: ``(J,)`` ``D_alpha(Z^j)`` (:func:`divergence_per_draw`).
+        log_gamma1: ``(J,)`` ``log gamma_1(Z^j)``, the predictive density of each draw (up to
+            a common factor).
+        estimator: ``"mean"`` (``(1/J) sum_j D_alpha(Z^j)``, consistent for draws from the
+            predictive density) or ``"eq6"`` (eq. 6 as printed, weights ``gamma_1``
+            normalised over the draws).
+
+    Returns:
+        scalar.
+    """
+    if estimator not in ("mean", "eq6"):
+        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
     if estimator == "mean":
         return jnp.mean(d)
     v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
     return jnp.sum(v * d)
 
 
+def path_reward(step_rewards, weights):
+    """A path's reward: the weighted sum of its evaluated steps' rewards (the note's
+    approximation of eq. 5 over the path by single-step rewards, end of its section 3.2).
+
+    Args:
+        step_rewards: ``(E,)`` eq. 6 rewards of the evaluated steps.
+        weights: ``(E,)`` how many steps each stands for (:func:`eval_schedule`; 0 in unused
+            slots).
+
+    Returns:
+        scalar.
+    """
+    return jnp.sum(weights * step_rewards)
+
+
 def divergence(log_lik, log_w, alpha, estimator: str = "mean"):
-    """The single-step reward from a likelihood table (note eq. 6-7 and MODEL.md).
+    """The single-step reward from a likelihood table (note eq. 6-7; ``docs/model.md``).
 
     Args:
         log_lik: ``(S, J)`` eq. 4 log-likelihood of draw ``j`` under particle ``i``.
@@ -262,7 +304,7 @@ def divergence(log_lik, log_w, alpha, estimator: str = "mean"):
     if estimator not in ("mean", "eq6"):
         raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
     d, lam = divergence_per_draw(log_lik, log_w, alpha)
-    return _combine(d, lam, estimator)
+    return step_reward_from_draws(d, lam, estimator)
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,9 +427,7 @@ def _depth_buffer_fast(position, opaque_flat, base, vspec: FilterSpec):
     first, cell = hypothetical.first_hit_samples(
         position, dirs[:, 0], dirs[:, 1], n_samp, sensor.ray_step * grid.resolution, grid,
         lambda flat, row, col, inside: inside & (opaque_flat[base + flat] > 0))
-    cx = grid.origin_x + ((cell % grid.width).astype(jnp.float32) + 0.5) * grid.resolution
-    cy = grid.origin_y + ((cell // grid.width).astype(jnp.float32) + 0.5) * grid.resolution
-    dx, dy = cx - position[0], cy - position[1]
+    dx, dy = grid.cell_offset(*grid.unflatten(cell), position[0], position[1])
     return jnp.where(first < n_samp, jnp.sqrt(dx * dx + dy * dy), 1e6)
 
 
@@ -399,14 +439,20 @@ def _scan_terms(scan, params: Params, spec: FilterSpec):
 
 def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Params,
                          vspec: FilterSpec):
-    """Eq. 4 (nearest cell), the same value as :func:`jaxslam.measurement.log_likelihood`.
+    """Eq. 4 (nearest cell): :func:`jaxslam.measurement.log_likelihood` up to float32 rounding.
 
-    A private form for the reward's inner loop (S x J x E x K evaluations): the heading's
-    sine and cosine are combined with the returns' (``pre``, shared by all particles) instead
-    of a ``cos``/``sin`` per (particle, return); the bearing difference is the ``atan2`` of the
-    cross and dot products of the return's and the cell's directions (no wrap); eq. 4's bracket
-    is ``lambda c (1 + d r expm1(log g - log lambda c))``. ``tests/test_reward.py`` checks it
-    against the library's function.
+    A private form for the reward's inner loop (S x J x E x K evaluations). It shares the
+    library's pieces (the cell of a return and its centre, :class:`~jaxslam.spec.GridSpec`;
+    ``d_n``, :func:`jaxslam.measurement.likelihood_visibility`; ``log g`` from the residuals,
+    :func:`jaxslam.measurement.log_gauss`; ``log lambda c``) and differs in three cheaper
+    arrangements of the same arithmetic: the heading's sine and cosine are combined with the
+    returns' (``pre``, shared by all particles) instead of a ``cos``/``sin`` per (particle,
+    return); the bearing difference is the ``atan2`` of the cross and dot products of the
+    return's and the cell's directions (no wrap); eq. 4's bracket is
+    ``lambda c (1 + d r expm1(log g - log lambda c))``. It stays separate because replacing
+    it by the library's function changes the rewards in their last float32 digits (relative
+    1e-5, ``tests/planning/test_reward.py``) and with them the missions' tie-breaks, and costs
+    more per evaluation.
 
     Args:
         pose: ``(3,)``; logodds_flat: ``(S*H*W,)`` stacked maps, this one at ``base``;
@@ -419,23 +465,16 @@ def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Par
     uy = sp * cb + cp * sb
     ex = pose[0] + scan.ranges * ux
     ey = pose[1] + scan.ranges * uy
-    col = jnp.floor((ex - grid.origin_x) / grid.resolution).astype(jnp.int32)
-    row = jnp.floor((ey - grid.origin_y) / grid.resolution).astype(jnp.int32)
-    inside = (col >= 0) & (col < grid.width) & (row >= 0) & (row < grid.height)
-    flat = jnp.clip(row, 0, grid.height - 1) * grid.width + jnp.clip(col, 0, grid.width - 1)
+    row, col = grid.cell_of(ex, ey)
+    inside = grid.contains(row, col)
+    flat = grid.flat_index(jnp.clip(row, 0, grid.height - 1), jnp.clip(col, 0, grid.width - 1))
     r = jax.nn.sigmoid(logodds_flat[base + flat])
-    dx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution - pose[0]
-    dy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution - pose[1]
+    dx, dy = grid.cell_offset(row, col, pose[0], pose[1])
     rho = jnp.sqrt(dx * dx + dy * dy)
-    if vspec.likelihood_vis_sigmas is None:  # the library's default: no occlusion test
-        vis = dx * dx + dy * dy <= vspec.sensor.r_max ** 2
-    else:
-        vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor,
-                                     slack=vspec.likelihood_vis_sigmas * params.sigma_r)
+    vis = measurement.likelihood_visibility(dx, dy, depth, params, vspec)
     eb = atan2(dx * uy - dy * ux, dx * ux + dy * uy) / params.sigma_b
     er = (scan.ranges - rho) / params.sigma_r
-    lg = (-0.5 * (er * er + eb * eb) - math.log(2.0 * math.pi) - jnp.log(params.sigma_r)
-          - jnp.log(params.sigma_b))
+    lg = measurement.log_gauss(er, eb, params)
     dr = jnp.where(vis & inside, params.p_d, 0.0) * r
     term = lc + jnp.log1p(dr * jnp.expm1(jnp.minimum(lg - lc, 80.0)))
     return jnp.sum(jnp.where(scan.mask, term, 0.0))
@@ -469,14 +508,11 @@ def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, 
     flat = flat.reshape(-1)
     value = value.reshape(-1)
     ok = value > 0
-    ratio = jnp.zeros((hw,), jnp.float32).at[flat].add(value, mode="promise_in_bounds")
-    count = jnp.zeros((hw,), jnp.float32).at[flat].add(ok.astype(jnp.float32),
-                                                       mode="promise_in_bounds")
+    ratio = measurement.scatter_ratio(flat, value, hw)  # eq. 3
+    count = measurement.scatter_ratio(flat, ok.astype(jnp.float32), hw)
     s_n = ratio[flat]
     cnt = jnp.maximum(count[flat], 1.0)
-    row, col = flat // grid.width, flat % grid.width
-    cx = grid.origin_x + (col.astype(jnp.float32) + 0.5) * grid.resolution
-    cy = grid.origin_y + (row.astype(jnp.float32) + 0.5) * grid.resolution
+    cx, cy = grid.cell_centre(*grid.unflatten(flat))
     vis = raycast.points_visible(cx - pose[0], cy - pose[1], depth, grid, vspec.sensor,
                                  slack=_update_slack(vspec, params))
     r = jax.nn.sigmoid(logodds.reshape(-1)[flat])
@@ -510,14 +546,14 @@ def _joint_base(pose, logodds, depth, params: Params, vspec: FilterSpec, eps):
     return jnp.sum(a1), jnp.sum(da), jnp.sum(da0)
 
 
-def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
-                      spec: FilterSpec, settings: RewardSettings):
-    """``D_alpha(Z^j)`` ``(J,)`` and ``log gamma_1`` ``(J,)`` for one evaluated step.
+def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
+                 spec: FilterSpec, settings: RewardSettings):
+    """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
 
     Args:
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
-        thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8; chosen: ``(J,)`` particle of each draw;
-        noise: ScanNoise with leading ``(J,)``.
+        thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
+        chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``.
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
@@ -532,6 +568,7 @@ def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, nois
                      in_axes=(0, None, 0, 0, None, None, None))(
         poses[chosen], thr_flat, chosen, noise, params, spec, settings.scan_ray_step)
     pre = jax.vmap(_scan_terms, in_axes=(0, None, None))(scans, params, spec)
+    # Eq. 4 of every draw under every particle, (S, J).
     lo_flat = logodds.reshape(-1)
     if spec.likelihood == "nearest":
         per_draw = jax.vmap(_log_likelihood_fast,
@@ -546,8 +583,7 @@ def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, nois
             poses, logodds, depth_l, scans, params, vspec)
     alpha = params.alpha
     if settings.likelihood == "eq7":
-        d, lam = divergence_per_draw(log_lik, log_w, alpha)
-        return d, lam
+        return divergence(log_lik, log_w, alpha, settings.estimator)  # eq. 6-7
     eps = alpha - 1.0
     base = jax.vmap(_joint_base, in_axes=(0, 0, 0, None, None, None))(
         poses, logodds, depth, params, vspec, eps)  # 3 x (S,)
@@ -564,7 +600,7 @@ def _step_divergences(poses, log_w, logodds, thr_flat, opaque_flat, chosen, nois
     # For eq. 6 weights, gamma_1 needs the clutter factor that cancels inside D.
     lc = jax.vmap(lambda sc: jnp.sum(jnp.where(
         sc.mask, measurement.log_clutter(sc.ranges, params, spec.sensor), 0.0)))(scans)
-    return d, lam + lc
+    return step_reward_from_draws(d, lam + lc, settings.estimator)  # eq. 6
 
 
 def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, params: Params,
@@ -597,12 +633,11 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
             poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
             poses_eval = poses_path[st]  # (E, S, 3)
             chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
-            d, lam = jax.vmap(_step_divergences, in_axes=(0, None, None, None, None, 0, 0, None,
-                                                          None, None))(
+            per_step = jax.vmap(_step_reward, in_axes=(0, None, None, None, None, 0, 0, None,
+                                                       None, None))(
                 poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise, params,
-                spec, settings)
-            per_step = jax.vmap(lambda a, b: _combine(a, b, settings.estimator))(d, lam)  # (E,)
-            return jnp.sum(wt * per_step)
+                spec, settings)  # (E,)
+            return path_reward(per_step, wt)
 
         # A padding slot (no control) has no evaluated step and reward 0; with candidates
         # evaluated one at a time the cond skips its work (batched, it becomes a select).
@@ -644,21 +679,43 @@ def _check_inputs(state: FilterState, controls, mask, params: Params, spec: Filt
         raise ValueError("controls must be finite")
 
 
-def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()):
-    """Build the jitted reward of candidate paths.
+class Reward(NamedTuple):
+    """The reward of candidate paths for one (spec, settings), as :func:`make_reward` builds it.
+
+    Calling it calls ``evaluate``: ``reward(key, state, controls, mask, params)``.
+
+    Attributes:
+        evaluate: ``(key, state, controls, mask, params) -> rewards (K,)`` float32: ``key`` a
+            PRNG key, ``state`` a :class:`jaxslam.filter.FilterState`, ``controls (K, L, 2)``,
+            ``mask (K, L)`` bool (real controls first), ``params`` with ``alpha >= 0``.
+            Concrete inputs are checked on the host (a clear ``ValueError``). Candidates
+            without a real control get 0.
+        jitted: the compiled core, same arguments, no checks (``vmap`` it, e.g. over
+            ``params.alpha``; ``jitted._cache_size()`` counts its compilations).
+        trace_count: ``() -> int``, how many times the core was traced.
+        spec: the filter spec it was built for.
+        settings: its :class:`RewardSettings`.
+    """
+
+    evaluate: Callable
+    jitted: Callable
+    trace_count: Callable
+    spec: FilterSpec
+    settings: RewardSettings
+
+    def __call__(self, key, state, controls, mask, params):
+        return self.evaluate(key, state, controls, mask, params)
+
+
+def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()) -> Reward:
+    """Build the jitted reward of candidate paths (eq. 5-7 over a batch of candidates).
 
     Args:
         spec: the filter's static spec (grid, sensor, S).
         settings: :class:`RewardSettings`.
 
     Returns:
-        ``reward_fn(key, state, controls, mask, params) -> rewards (K,)`` float32: ``key`` a PRNG
-        key, ``state`` a :class:`jaxslam.filter.FilterState`, ``controls (K, L, 2)``,
-        ``mask (K, L)`` bool (real controls first), ``params`` with ``alpha >= 0``. Concrete
-        inputs are checked on the host (a clear ``ValueError``); the function may also be
-        ``vmap``-ed (e.g. over ``params.alpha``), skipping the checks. Candidates without a real
-        control get 0. Attributes: ``reward_fn.jitted`` (the compiled core),
-        ``reward_fn.trace_count()`` (how many times it was traced).
+        A :class:`Reward`; ``reward(key, state, controls, mask, params) -> (K,)``.
     """
     if not isinstance(spec, FilterSpec):
         raise TypeError(f"spec must be a FilterSpec, got {type(spec).__name__}")
@@ -669,25 +726,22 @@ def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()):
     def core(key, state, controls, mask, params):
         traces[0] += 1
         k, l = controls.shape[0], controls.shape[1]
-        rnd = draw_randomness(key, spec, settings, params, k, l)
+        rnd = draw_randomness(runtime.as_raw_key(key), spec, settings, params, k, l)
         return reward_from_randomness(rnd, state, controls.astype(jnp.float32),
                                       mask.astype(bool), params, spec, settings)
 
     jitted = jax.jit(core)
 
-    def reward_fn(key, state, controls, mask, params):
+    def evaluate(key, state, controls, mask, params):
         state = FilterState(*state)
         controls = jnp.asarray(controls, jnp.float32) if not isinstance(
             controls, jax.core.Tracer) else controls
         mask = jnp.asarray(mask, bool) if not isinstance(mask, jax.core.Tracer) else mask
         _check_inputs(state, controls, mask, params, spec)
-        return jitted(runtime.as_raw_key(key), state, controls, mask, params)
+        return jitted(key, state, controls, mask, params)
 
-    reward_fn.jitted = jitted
-    reward_fn.trace_count = lambda: traces[0]
-    reward_fn.spec = spec
-    reward_fn.settings = settings
-    return reward_fn
+    return Reward(evaluate=evaluate, jitted=jitted, trace_count=lambda: traces[0], spec=spec,
+                  settings=settings)
 
 
 def select(rewards, valid) -> int:

@@ -1,8 +1,11 @@
-"""Float64 NumPy references of the filter's pieces, written from MODEL.md and the note alone.
+"""Float64 NumPy references of the filter's pieces, written from the note and ``docs/model.md``.
 
 Nothing here imports from ``jaxslam`` (except plain value objects in the callers); loops
-are used where they make the reference obviously right. ``benchmarks/filter_step.py``
-uses :func:`step` as the NumPy reference of a whole filter step.
+are used where they make the reference obviously right. :func:`particle_step` is the reference
+of one particle's whole step (move, eq. 3, visibility, eq. 4, eq. 2), checked against
+:func:`jaxslam.filter.particle_step` in ``tests/jaxslam/test_filter_reference.py``. (The speed
+benchmark, ``benchmarks/filter_step.py``, has its own vectorised NumPy step, checked by
+``tests/jaxslam/test_benchmark_reference.py``.)
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ def bin_direction(b, n_bins):
 
 
 def depth_buffer(x, y, opaque, res, ox, oy, r_max, n_bins, ray_step=1.0):
-    """First opaque cell centre range per bin (MODEL.md's polar depth buffer)."""
+    """First opaque cell centre range per bin (the polar depth buffer of ``docs/model.md``)."""
     h, w = opaque.shape
     step = ray_step * res
     n_samp = int(math.ceil(r_max / step))

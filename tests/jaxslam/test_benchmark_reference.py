@@ -1,7 +1,7 @@
 """The NumPy reference of ``benchmarks/filter_step.py`` computes the filter's step.
 
 Without motion noise and without resampling, on the small box world of
-``tests/test_filter_reference.py``: the same poses, eq. 4 log-likelihoods and maps.
+``tests/jaxslam/test_filter_reference.py``: the same poses, eq. 4 log-likelihoods and maps.
 """
 
 import importlib.util

@@ -6,7 +6,7 @@ reaches the maximiser of that same objective found independently by a dense grid
 loss figure; bad logs, options and parameter files give one-line errors (exit 2).
 
 Recovery of the simulator's lambda, P_d and sigma_r is checked in
-``tests/test_rfs_calibration.py``, with the normalised RFS likelihood against a known map. It
+``tests/jaxslam/test_rfs_calibration.py``, with the normalised RFS likelihood against a known map. It
 does not hold for the note's eq. 4 (the SLAM filter's weights): its normalisers omit the
 Poisson and missed-detection factors, so their maximiser lies away from the truth (see
 :mod:`jaxslam.calibration`).

@@ -273,7 +273,7 @@ def test_static_robot_map_converges_at_the_eq2_rate():
 
 
 def _static_map(mode, n_scans=5, gate=2):
-    if mode == "ratio":  # MODEL.md to the letter
+    if mode == "ratio":  # the model page's literal rule (docs/model.md, decisions.md)
         spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, opaque_from_scan="ratio",
                           beam_footprint_bins=0, update_vis_slack=0.0, gate_cells=gate)
     else:
@@ -290,8 +290,9 @@ def _static_map(mode, n_scans=5, gate=2):
 
 
 def test_literal_ratio_opacity_hides_the_true_wall():
-    """MODEL.md's literal visibility ('opaque when S_n > 1', per-bin depth, strict range test)
-    hides true wall cells behind the cell in front; the default options do not.
+    """The literal visibility rule ('opaque when S_n > 1', per-bin depth, strict range test;
+    ``docs/decisions.md``, "Opacity from return end points") hides true wall cells behind the
+    cell in front; the default options do not.
 
     The box wall occupies the column of cells with centre x = 0.31, seen from the origin. The
     endpoint rule marks most of that column occupied after five scans. The literal rule leaves
@@ -340,7 +341,7 @@ def test_no_recompile_for_new_params_or_new_log():
         for k in range(2):
             state, _ = step(jax.random.PRNGKey(k), state, jnp.array([0.01, 0.0]),
                             as_scan(*box_scan(rng, np.zeros(3))), p)
-    assert step.jitted._cache_size() == 1
+    assert step._cache_size() == 1
 
     run = jax.jit(F.run, static_argnums=(5,))
     for seed in (0, 1):

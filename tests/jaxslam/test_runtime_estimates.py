@@ -53,9 +53,10 @@ def test_map_estimate_equals_the_float64_average(weighted):
     np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
 
 
-def test_typed_and_raw_keys_give_the_same_step_and_one_compile():
-    """``make_filter``'s step unwraps a typed key (``as_raw_key``): the same random numbers as
-    its raw data, and one compiled function for both."""
+def test_typed_and_raw_keys_give_the_same_step_and_one_compile_each():
+    """``make_filter``'s step unwraps a typed key inside the compiled function
+    (``as_raw_key``): the same random numbers as its raw data; a typed and a raw key are two
+    argument types, so one compilation each, and no more when called again."""
     import jax
 
     from jaxslam.runtime import as_raw_key
@@ -75,4 +76,7 @@ def test_typed_and_raw_keys_give_the_same_step_and_one_compile():
     b, _ = step(raw, init(), u, scan, default_params())
     np.testing.assert_array_equal(np.asarray(a.poses), np.asarray(b.poses))
     assert float(np.ptp(np.asarray(a.poses)[:, 0])) > 0  # the motion noise was drawn
-    assert step.jitted._cache_size() == 1
+    assert step._cache_size() == 2
+    step(jax.random.fold_in(typed, 1), init(), u, scan, default_params())
+    step(jax.random.key_data(jax.random.fold_in(typed, 2)), init(), u, scan, default_params())
+    assert step._cache_size() == 2

@@ -1,7 +1,7 @@
 """Hypothetical scans (planning.hypothetical): the statistics of the draws.
 
 Every statistical assertion is a test at a stated false-failure probability (about 1e-6 each),
-against probabilities computed by hand from the model (MODEL.md, "Simulated world and sensor").
+against probabilities computed by hand from the model (``docs/model.md``, "Simulated world and sensor").
 """
 
 import math

@@ -26,7 +26,7 @@ P_FAIL = 1e-6
 # ------------------------------------------------------------------ float64 NumPy references
 
 def np_divergence_per_draw(log_lik, log_w, alpha):
-    """D_alpha(Z^j) straight from the definition (eq. 7 and MODEL.md), float64."""
+    """D_alpha(Z^j) straight from the definition (eq. 7 and docs/model.md), float64."""
     ll = np.asarray(log_lik, np.float64)
     lw = np.asarray(log_w, np.float64)
     lw = lw - np_lse(lw)
@@ -198,6 +198,28 @@ def test_alpha_zero_gives_zero_and_identical_particles_give_zero():
 def test_divergence_rejects_unknown_estimator():
     with pytest.raises(ValueError, match="estimator"):
         R.divergence(jnp.zeros((2, 2)), jnp.zeros(2), 0.5, "median")
+    with pytest.raises(ValueError, match="estimator"):
+        R.step_reward_from_draws(jnp.zeros(2), jnp.zeros(2), "median")
+
+
+def test_step_and_path_reward_hand_computed():
+    """Eq. 6 from per-draw divergences (plain mean, or gamma_1-weighted) and a path's reward
+    as the weighted sum of its steps', on numbers worked by hand."""
+    d = jnp.asarray([1.0, 2.0, 6.0])
+    lg = jnp.log(jnp.asarray([1.0, 1.0, 2.0]))  # gamma_1 up to a factor: weights 1/4, 1/4, 1/2
+    assert float(R.step_reward_from_draws(d, lg, "mean")) == pytest.approx(3.0)
+    assert float(R.step_reward_from_draws(d, lg + 7.0, "eq6")) == pytest.approx(
+        0.25 + 0.5 + 3.0, rel=1e-6)
+    assert float(R.path_reward(jnp.asarray([1.5, 2.0, 9.0]), jnp.asarray([2.0, 1.0, 0.0]))) \
+        == pytest.approx(5.0)
+    # divergence() is the composition of the two named pieces
+    rng = np.random.default_rng(1)
+    tab = jnp.asarray(rng.normal(0, 3, (5, 4)), jnp.float32)
+    lw = jnp.asarray(rng.normal(0, 1, 5), jnp.float32)
+    per, lam = R.divergence_per_draw(tab, lw, 0.5)
+    for est in ("mean", "eq6"):
+        assert float(R.divergence(tab, lw, 0.5, est)) == float(
+            R.step_reward_from_draws(per, lam, est))
 
 
 # ------------------------------------------------------------------ schedule and selection
