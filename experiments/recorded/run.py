@@ -1,0 +1,541 @@
+"""Map a recorded log end to end: choose scans, run the windowed filter, pose every scan.
+
+:func:`map_log` takes a :class:`~experiments.recorded.log.RecordedLog` and
+:class:`MapOptions` and returns a :class:`LogMapResult`; :func:`write_outputs` writes
+``map.pgm``/``map.yaml`` (ROS ``map_server``, the odometry frame of the first scan),
+``trajectory_est.tum`` (one robot pose per scan, TUM time stamps = the scans' times),
+``corrected.log`` (CARMEN, the scans with the corrected poses), ``map.png`` and
+``metrics.json``.
+
+* **Which scans** (:func:`select_scans`): the first, then each scan after the robot has
+  travelled ``linear_update`` metres or turned ``angular_update`` radians (accumulated over
+  the odometry between consecutive scans, as GMapping's ``linearUpdate``/``angularUpdate``),
+  or ``temporal_update`` seconds have passed.
+* **The filter**: :mod:`jaxslam.window` on tiled maps sized from the odometry's extent plus the
+  sensor's range (grown when the robot leaves them); the control of a step is the odometry
+  increment since the last integrated scan; the sensor's beams, field of view and range come
+  from the log (``r_max`` caps the range the filter uses: returns beyond it count as no
+  returns there, as GMapping's ``maxUrange``).
+* **Every scan gets a pose**: the trajectory of the best particle at the end (its ancestors'
+  poses at the integrated scans, as GMapping reports), or the weighted mean after each step
+  (``trajectory="mean"``); a scan between two integrated ones gets the last integrated scan's
+  corrected pose carried forward by the odometry increment since then.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import resource
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.errors import UserError
+from experiments.recorded.log import RecordedLog, laser_to_robot, relative_odometry
+from jaxslam import window as W
+from jaxslam.spec import REFINE_METHODS, FilterSpec, GridSpec, Scan, SensorSpec, default_params
+
+__all__ = [
+    "LogMapResult",
+    "MapOptions",
+    "carry_forward",
+    "map_log",
+    "scan_arrays",
+    "select_scans",
+    "write_outputs",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class MapOptions:
+    """Options of :func:`map_log` (defaults: the Intel settings of docs/decisions.md).
+
+    Attributes:
+        particles: S.
+        resolution: cell side (m).
+        r_max: the range the filter uses (m); capped at the log's maximum range.
+        linear_update: integrate a scan after this much travel (m).
+        angular_update: ... or this much turning (rad).
+        temporal_update: ... or this much time (s); ``None``: never by time alone.
+        beam_stride: use every k-th beam.
+        likelihood: eq. 4 on the ``"nearest"`` cell or ``"bilinear"``.
+        refine_steps, refine_method, refine_stride: the refined proposal
+            (:class:`~jaxslam.spec.FilterSpec`).
+        gate_cells: eq. 3's stencil half-width.
+        alphas: the odometry model's ``(a1, a2, a3, a4)``.
+        p_d, clutter_rate, sigma_r, sigma_b, logodds_clamp, resample_threshold: the model's
+            :class:`~jaxslam.spec.Params`.
+        prior_occupancy: the occupancy of a cell never seen (:func:`jaxslam.window.init_tiled`).
+        temperature: weights ``f(Z)^(1 / temperature)``.
+        tile: cells per tile side of the tiled maps.
+        visibility: which cells a scan updates (:class:`~jaxslam.window.StepSpec`).
+        search: the scan-matching search before the refinement, ``(heading_half,
+            heading_step, xy_half, xy_step)`` in rad and m, or ``None``
+            (:func:`jaxslam.window.search_pose`).
+        search_sigma: its kernel width (m).
+        window_margin: the window covers ``r_max`` plus this round its centre (m).
+        map_margin: the map covers the odometry's extent plus ``r_max`` plus this (m).
+        trajectory: ``"best"`` (the best particle's path) or ``"mean"`` (filtered means).
+        seed: PRNG seed.
+        max_scans: use only the first N scans of the log.
+    """
+
+    particles: int = 30
+    resolution: float = 0.05
+    r_max: float = 8.0
+    linear_update: float = 1.0
+    angular_update: float = 0.5
+    temporal_update: float | None = None
+    beam_stride: int = 1
+    likelihood: str = "nearest"
+    refine_steps: int = 3
+    refine_method: str = "newton"
+    refine_stride: int = 1
+    gate_cells: int = 0
+    alphas: tuple[float, float, float, float] = (0.01, 0.005, 0.01, 0.001)
+    p_d: float = 0.8
+    prior_occupancy: float = 0.5
+    clutter_rate: float = 1.0
+    sigma_r: float = 0.05
+    sigma_b: float = 0.01
+    logodds_clamp: float = 7.0
+    resample_threshold: float = 0.5
+    temperature: float = 1.0
+    tile: int = 32
+    visibility: str = "beams"
+    search: tuple[float, float, float, float] | None = (0.06, 0.01, 0.06, 0.03)
+    search_sigma: float = 0.05
+    window_margin: float = 1.0
+    map_margin: float = 5.0
+    trajectory: str = "best"
+    seed: int = 0
+    max_scans: int | None = None
+
+    def check(self) -> None:
+        """Raise :class:`UserError` naming the first bad option."""
+        ints = {"particles": 1, "beam_stride": 1, "refine_steps": 0, "refine_stride": 1,
+                "gate_cells": 0, "tile": 1}
+        for name, least in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+                raise UserError(f"{name} must be an integer >= {least}, got {v!r}")
+        positive = ("resolution", "r_max", "sigma_r", "sigma_b", "clutter_rate",
+                    "logodds_clamp", "temperature")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise UserError(f"{name} must be a positive number, got {v!r}")
+        for name in ("linear_update", "angular_update", "window_margin", "map_margin",
+                     "resample_threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise UserError(f"{name} must be a number >= 0, got {v!r}")
+        if self.temporal_update is not None and not self.temporal_update > 0:
+            raise UserError(f"temporal_update must be > 0, got {self.temporal_update}")
+        if not 0 < self.prior_occupancy < 1:
+            raise UserError(f"prior_occupancy must lie in (0, 1), got {self.prior_occupancy}")
+        if not 0 < self.p_d < 1:
+            raise UserError(f"p_d must lie in (0, 1), got {self.p_d}")
+        if len(self.alphas) != 4 or not all(math.isfinite(a) and a >= 0 for a in self.alphas):
+            raise UserError(f"alphas must be four numbers >= 0, got {self.alphas}")
+        if self.likelihood not in ("nearest", "bilinear"):
+            raise UserError(f"likelihood must be 'nearest' or 'bilinear', got "
+                            f"{self.likelihood!r}")
+        if self.refine_method not in REFINE_METHODS:
+            raise UserError(f"refine_method must be one of {', '.join(REFINE_METHODS)}")
+        if self.visibility not in W.VISIBILITIES:
+            raise UserError(f"visibility must be one of {', '.join(W.VISIBILITIES)}, got "
+                            f"{self.visibility!r}")
+        if self.trajectory not in ("best", "mean"):
+            raise UserError(f"trajectory must be 'best' or 'mean', got {self.trajectory!r}")
+        if self.max_scans is not None and self.max_scans < 1:
+            raise UserError(f"max_scans must be >= 1, got {self.max_scans}")
+
+
+@dataclasses.dataclass
+class LogMapResult:
+    """What mapping a recorded log produced (host arrays).
+
+    Attributes:
+        log: the (possibly truncated) log.
+        options: the options used.
+        robot_poses: ``(N, 3)`` the estimated robot pose at every scan, map frame (= the
+            odometry frame of the first scan).
+        integrated: ``(N,)`` bool, the scans the filter integrated.
+        step_poses: ``(K, 3)`` the robot pose at each integrated scan (the reported path).
+        mean_poses: ``(K, 3)`` the filter's weighted mean robot pose after each step.
+        ess: ``(K,)`` effective sample size of each step (before resampling).
+        resampled: ``(K,)`` bool.
+        prob: ``(H, W)`` the map estimate (mean occupancy over the particles), cropped to the
+            observed cells (NaN: never observed).
+        best_prob: ``(H, W)`` the best particle's occupancy, same crop.
+        origin: ``(x, y)`` of ``prob``'s lower-left corner.
+        wall_time_s: the filter's wall time, compilation included.
+        first_step_s: the first step's wall time (mostly compilation).
+        compiles: how many times the step was compiled (1 + map growths).
+        peak_rss_mib: the process's peak resident memory after the run.
+    """
+
+    log: RecordedLog
+    options: MapOptions
+    robot_poses: np.ndarray
+    integrated: np.ndarray
+    step_poses: np.ndarray
+    mean_poses: np.ndarray
+    ess: np.ndarray
+    resampled: np.ndarray
+    prob: np.ndarray
+    best_prob: np.ndarray
+    origin: tuple[float, float]
+    wall_time_s: float
+    first_step_s: float
+    compiles: int
+    peak_rss_mib: float
+
+    def metrics(self) -> dict:
+        """The ``metrics.json`` numbers."""
+        k = int(np.sum(self.integrated))
+        s = self.options.particles
+        steady = (self.wall_time_s - self.first_step_s) / max(k - 1, 1)
+        ess = np.asarray(self.ess, np.float64)
+        return {
+            "source": self.log.source,
+            "format": self.log.format,
+            "scans_read": int(self.log.n_scans),
+            "scans_integrated": k,
+            "beams": int(self.log.n_beams),
+            "particles": s,
+            "wall_time_s": round(float(self.wall_time_s), 3),
+            "first_step_s": round(float(self.first_step_s), 3),
+            "ms_per_integrated_scan": round(1000.0 * float(self.wall_time_s) / max(k, 1), 2),
+            "ms_per_integrated_scan_after_compile": round(1000.0 * steady, 2),
+            "compiles": int(self.compiles),
+            "ess_median": round(float(np.median(ess)), 3),
+            "ess_mean": round(float(np.mean(ess)), 3),
+            "ess_min": round(float(np.min(ess)), 3),
+            "ess_median_over_particles": round(float(np.median(ess)) / s, 4),
+            "resample_fraction": round(float(np.mean(self.resampled)), 4),
+            "peak_rss_mib": round(float(self.peak_rss_mib), 1),
+            "map_cells": [int(self.prob.shape[0]), int(self.prob.shape[1])],
+            "log_warnings": list(self.log.warnings),
+            "options": dataclasses.asdict(self.options),
+        }
+
+
+def select_scans(log: RecordedLog, linear_update: float, angular_update: float,
+                 temporal_update: float | None = None) -> np.ndarray:
+    """Indices of the scans to integrate (module docstring), ``(K,)`` int, starting with 0.
+
+    The travel and turn are accumulated over the odometry increments between consecutive
+    scans (as GMapping does), and reset at every integrated scan.
+    """
+    inc = relative_odometry(log.odom[:-1], log.odom[1:])
+    step_lin = np.hypot(inc[:, 0], inc[:, 1])
+    step_ang = np.abs(inc[:, 2])
+    chosen = [0]
+    lin = ang = 0.0
+    t_last = log.times[0]
+    for i in range(1, log.n_scans):
+        lin += step_lin[i - 1]
+        ang += step_ang[i - 1]
+        due = lin >= linear_update or ang >= angular_update
+        if temporal_update is not None and log.times[i] - t_last >= temporal_update:
+            due = True
+        if due:
+            chosen.append(i)
+            lin = ang = 0.0
+            t_last = log.times[i]
+    return np.asarray(chosen, np.int64)
+
+
+def carry_forward(odom: np.ndarray, chosen: np.ndarray, step_poses: np.ndarray) -> np.ndarray:
+    """A pose at every scan: the last integrated scan's pose moved on by the odometry.
+
+    Args:
+        odom: ``(N, 3)`` odometry pose at each scan.
+        chosen: ``(K,)`` increasing indices of the integrated scans, ``chosen[0] == 0``.
+        step_poses: ``(K, 3)`` corrected poses at those scans.
+
+    Returns:
+        ``(N, 3)`` float64.
+    """
+    from experiments.recorded.log import _compose
+
+    n = odom.shape[0]
+    anchor = np.searchsorted(chosen, np.arange(n), side="right") - 1
+    if np.any(anchor < 0):
+        raise ValueError("the first scan must be integrated")
+    rel = relative_odometry(odom[chosen[anchor]], odom)
+    return _compose(np.asarray(step_poses, np.float64)[anchor], rel)
+
+
+def scan_arrays(log: RecordedLog, indices: np.ndarray, r_max: float, beam_stride: int = 1):
+    """The filter's scans of the chosen scans (NumPy, ``(K, B')`` each).
+
+    Returns whose range is at or beyond ``r_max`` (and the log's no returns) are masked out;
+    the bearings are wrapped to (-pi, pi].
+
+    Returns:
+        ``(ranges, bearings, mask, reach, blockable)``: the scans and their
+        :class:`~jaxslam.window.Beams` fields.
+    """
+    cols = np.arange(0, log.n_beams, beam_stride)
+    r = log.ranges[indices][:, cols].astype(np.float32)
+    returned = ~log.no_return[indices][:, cols]
+    ok = returned & (r < r_max)
+    b = np.asarray(log.bearings[cols], np.float64)
+    b = np.where(b <= -np.pi, b + 2 * np.pi, np.where(b > np.pi, b - 2 * np.pi, b))
+    bearings = np.broadcast_to(b.astype(np.float32), r.shape)
+    reach = np.where(ok, r, np.float32(r_max)).astype(np.float32)
+    return (np.where(ok, r, 0.0).astype(np.float32), np.ascontiguousarray(bearings), ok,
+            reach, ~returned)
+
+
+def _specs(log: RecordedLog, opts: MapOptions, r_max: float):
+    cols = np.arange(0, log.n_beams, opts.beam_stride)
+    b = log.bearings[cols]
+    spacing = log.beam_spacing
+    fov_span = float(b[-1] - b[0] + spacing * opts.beam_stride)
+    full = fov_span >= 2 * math.pi - 1e-6
+    sensor = SensorSpec(n_beams=len(cols), r_max=float(r_max),
+                        fov=2 * math.pi if full else min(fov_span, 2 * math.pi), max_clutter=0)
+    ts = opts.tile * opts.resolution
+    k = W.window_tiles(r_max, opts.window_margin, ts)
+    fspec = FilterSpec(
+        grid=GridSpec(k * opts.tile, k * opts.tile, opts.resolution, 0.0, 0.0),
+        sensor=sensor, n_particles=opts.particles, likelihood=opts.likelihood,
+        gate_cells=opts.gate_cells, refine_steps=opts.refine_steps,
+        refine_method=opts.refine_method, refine_stride=opts.refine_stride)
+    half = 0.5 * log.beam_spacing
+    fov = None if full else (float(log.bearings[0] - half), float(log.bearings[-1] + half))
+    # The map: the odometry's extent (relative to the first scan's pose, where the map frame
+    # starts) plus the sensor's range and a margin, on whole tiles.
+    ext = r_max + opts.window_margin + opts.map_margin
+    xy = log.odom[:, :2]
+    x0, y0 = xy.min(axis=0) - ext
+    x1, y1 = xy.max(axis=0) + ext
+    c0 = math.floor(x0 / ts)
+    r0 = math.floor(y0 / ts)
+    cols_n = max(math.ceil(x1 / ts) - c0, k)
+    rows_n = max(math.ceil(y1 / ts) - r0, k)
+    return W.TiledSpec(filter=fspec, tile=opts.tile, rows=rows_n, cols=cols_n,
+                       origin_x=c0 * ts, origin_y=r0 * ts,
+                       mount=tuple(float(v) for v in log.laser_pose), fov=fov,
+                       temperature=float(opts.temperature), visibility=opts.visibility,
+                       search=None if opts.search is None else tuple(float(v) for v in opts.search),
+                       search_sigma=float(opts.search_sigma))
+
+
+def _growth(info_window, spec: W.TiledSpec):
+    """Tiles to add on each side when the window touched the map's edge (a quarter more)."""
+    r, c = int(info_window[0]), int(info_window[1])
+    add_r = max(spec.rows // 4, spec.win_rows)
+    add_c = max(spec.cols // 4, spec.win_cols)
+    return (add_r if r <= 0 else 0, add_r if r >= spec.rows - spec.win_rows else 0,
+            add_c if c <= 0 else 0, add_c if c >= spec.cols - spec.win_cols else 0)
+
+
+def map_log(log: RecordedLog, options: MapOptions = MapOptions(), progress=None,
+            params=None) -> LogMapResult:
+    """Map a recorded log with the windowed filter (module docstring).
+
+    Args:
+        log: the recorded log.
+        options: see :class:`MapOptions`.
+        progress: optional ``progress(n)`` called with the number of scans just done.
+        params: a :class:`~jaxslam.spec.Params` overriding the model numbers of ``options``
+            (e.g. from ``jaxslam calibrate``); its ``motion_noise`` must be the odometry alphas.
+
+    Returns:
+        A :class:`LogMapResult`.
+    """
+    options.check()
+    if options.max_scans is not None and options.max_scans < log.n_scans:
+        log = _truncate(log, options.max_scans)
+    r_max = float(min(options.r_max, log.max_range))
+    if params is None:
+        params = default_params(
+            p_d=options.p_d, clutter_rate=options.clutter_rate, sigma_r=options.sigma_r,
+            sigma_b=options.sigma_b, motion_noise=tuple(options.alphas),
+            logodds_clamp=options.logodds_clamp, resample_threshold=options.resample_threshold)
+    spec = _specs(log, options, r_max)
+    chosen = select_scans(log, options.linear_update, options.angular_update,
+                          options.temporal_update)
+    ranges, bearings, mask, reach, blockable = scan_arrays(log, chosen, r_max,
+                                                           options.beam_stride)
+    incs = np.zeros((len(chosen), 3), np.float32)
+    incs[1:] = relative_odometry(log.odom[chosen[:-1]], log.odom[chosen[1:]])
+    t0 = time.perf_counter()
+    l0 = math.log(options.prior_occupancy / (1.0 - options.prior_occupancy))
+    state = W.init_tiled(spec, robot_pose=log.odom[0], prior_logodds=l0)
+    step = W.make_windowed_step(spec)
+    compiles = 1
+    key = jax.random.PRNGKey(options.seed)
+    keys = jax.random.split(key, len(chosen))
+    k = len(chosen)
+    before = np.zeros((k, spec.filter.n_particles, 3), np.float32)
+    ancestors = np.zeros((k, spec.filter.n_particles), np.int32)
+    ess = np.zeros((k,), np.float32)
+    resampled = np.zeros((k,), bool)
+    mean_laser = np.zeros((k, 3), np.float64)
+    first_step = 0.0
+    done = 0
+    for i in range(k):
+        scan = Scan(jnp.asarray(ranges[i]), jnp.asarray(bearings[i]), jnp.asarray(mask[i]))
+        beams = W.Beams(jnp.asarray(reach[i]), jnp.asarray(blockable[i]))
+        state, info = step(keys[i], state, jnp.asarray(incs[i]), scan, beams, params)
+        before[i] = np.asarray(info.poses)
+        ancestors[i] = np.asarray(info.ancestors)
+        ess[i] = float(info.ess)
+        resampled[i] = bool(info.resampled)
+        lw = np.asarray(state.log_weights, np.float64)
+        mean_laser[i] = _weighted_mean(np.asarray(state.poses, np.float64), lw)
+        if i == 0:
+            first_step = time.perf_counter() - t0
+        grow = _growth(info.window, spec) if bool(info.clamped) else (0, 0, 0, 0)
+        if int(info.free_slots) < spec.slots_per_step() or any(grow):
+            state, spec = W.grow(state, spec, *grow)
+            step = W.make_windowed_step(spec)
+            compiles += 1
+        if progress is not None:
+            n_next = chosen[i + 1] if i + 1 < k else log.n_scans
+            progress(int(n_next - done))
+            done = int(n_next)
+    wall = time.perf_counter() - t0
+    lw = np.asarray(state.log_weights, np.float64)
+    best = int(np.argmax(lw))
+    if options.trajectory == "best":
+        laser_path = _backtrack(before, ancestors, best)
+    else:
+        laser_path = mean_laser
+    mount = log.laser_pose
+    step_poses = laser_to_robot(laser_path, mount)
+    robot_poses = carry_forward(log.odom, chosen, step_poses)
+    integrated = np.zeros((log.n_scans,), bool)
+    integrated[chosen] = True
+    prob_full = W.assemble(state, spec)
+    best_full = 1.0 / (1.0 + np.exp(-W.assemble(state, spec, particle=best).astype(np.float64)))
+    known = (np.asarray(state.table) > 0).any(axis=0)
+    prob, best_prob, origin = _crop(prob_full, best_full, known, spec, options.prior_occupancy)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return LogMapResult(log=log, options=options, robot_poses=robot_poses,
+                        integrated=integrated, step_poses=step_poses,
+                        mean_poses=laser_to_robot(mean_laser, mount), ess=ess,
+                        resampled=resampled, prob=prob, best_prob=best_prob, origin=origin,
+                        wall_time_s=wall, first_step_s=first_step, compiles=compiles,
+                        peak_rss_mib=rss)
+
+
+def _truncate(log: RecordedLog, n: int) -> RecordedLog:
+    return dataclasses.replace(log, times=log.times[:n], ranges=log.ranges[:n],
+                               no_return=log.no_return[:n], odom=log.odom[:n])
+
+
+def _weighted_mean(poses, lw):
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    return np.array([np.sum(w * poses[:, 0]), np.sum(w * poses[:, 1]),
+                     math.atan2(np.sum(w * np.sin(poses[:, 2])), np.sum(w * np.cos(poses[:, 2])))])
+
+
+def _backtrack(before, ancestors, final: int) -> np.ndarray:
+    """The laser path of final particle ``final`` through the resampling ancestry, ``(K, 3)``."""
+    k = before.shape[0]
+    path = np.zeros((k, 3), np.float64)
+    m = int(ancestors[k - 1, final])
+    for i in range(k - 1, -1, -1):
+        path[i] = before[i, m]
+        if i > 0:
+            m = int(ancestors[i - 1, m])
+    return path
+
+
+def _crop(prob_full, best_full, known_tiles, spec: W.TiledSpec, prior: float):
+    """Crop to the tiles any particle has visited; NaN where a cell was never observed."""
+    t = spec.tile
+    rows = np.nonzero(known_tiles.any(axis=1))[0]
+    cols = np.nonzero(known_tiles.any(axis=0))[0]
+    if rows.size == 0:
+        rows = cols = np.array([0])
+    r0, r1 = rows[0] * t, (rows[-1] + 1) * t
+    c0, c1 = cols[0] * t, (cols[-1] + 1) * t
+    p = prob_full[r0:r1, c0:c1].astype(np.float64)
+    b = best_full[r0:r1, c0:c1]
+    unknown = np.abs(p - prior) < 1e-6
+    p = np.where(unknown, np.nan, p)
+    b = np.where(np.abs(b - prior) < 1e-6, np.nan, b)
+    origin = (spec.origin_x + c0 * spec.resolution, spec.origin_y + r0 * spec.resolution)
+    return p, b, origin
+
+
+def write_outputs(out, result: LogMapResult, extra_metrics: dict | None = None) -> Path:
+    """Write the map, the trajectory, the corrected log, the figure and ``metrics.json``.
+
+    Args:
+        out: output folder (created).
+        result: from :func:`map_log`.
+        extra_metrics: more numbers for ``metrics.json`` (e.g. the relations error).
+
+    Returns:
+        The folder.
+    """
+    from experiments.io.mapio import save_map
+    from experiments.io.tum import write_tum
+    from experiments.recorded.carmen import write_carmen
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = result.options.resolution
+    save_map(out / "map", np.clip(result.prob, 0.0, 1.0), res,
+             (result.origin[0], result.origin[1], 0.0), mode="trinary")
+    write_tum(out / "trajectory_est.tum", result.log.times, result.robot_poses,
+              header=f"robot poses at every scan of {result.log.source}, map frame "
+                     f"(odometry frame of the first scan); time stamps: the scans'")
+    write_carmen(out / "corrected.log", result.log, result.robot_poses,
+                 comment=f"scans of {result.log.source} with the poses corrected by jaxslam")
+    metrics = result.metrics()
+    if extra_metrics:
+        metrics.update(extra_metrics)
+    _plot(out / "map.png", result, metrics)
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(metrics, indent=2))
+    os.replace(tmp, out / "metrics.json")
+    return out
+
+
+def _plot(path, result: LogMapResult, metrics: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = result.prob
+    h, w = p.shape
+    res = result.options.resolution
+    x0, y0 = result.origin
+    extent = (x0, x0 + w * res, y0, y0 + h * res)
+    fig, ax = plt.subplots(figsize=(8, 8 * h / max(w, 1) + 0.5))
+    img = np.where(np.isnan(p), 0.5, p)
+    ax.imshow(1.0 - img, cmap="gray", vmin=0, vmax=1, origin="lower", extent=extent,
+              interpolation="nearest")
+    sp = result.step_poses
+    ax.plot(sp[:, 0], sp[:, 1], color="tab:blue", lw=0.8, label="estimated path")
+    ax.plot(sp[0, 0], sp[0, 1], "o", color="tab:green", ms=5, label="start")
+    title = (f"{metrics['scans_integrated']} of {metrics['scans_read']} scans, "
+             f"S = {metrics['particles']}, {metrics['wall_time_s']:.0f} s")
+    if "trans_mean_m" in metrics:
+        title += (f"\nrelations: {metrics['trans_mean_m']:.4f} m, "
+                  f"{metrics['rot_mean_deg']:.2f} deg")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
