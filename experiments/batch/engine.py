@@ -9,24 +9,32 @@ the workers). Which cluster (:func:`open_client`):
   worker processes (``processes=True, threads_per_worker=1``) on 127.0.0.1, started for the
   batch and closed after it;
 * ``scheduler=None``, ``workers == 1``: a ``LocalCluster`` with one worker *thread in this
-  process* (``processes=False``). Same client, futures, retries and result path; what it saves
-  is a process start, the import of JAX and the loading of every compiled function for each
-  batch (measured in ``docs/decisions.md``), and the worker shares this process's compiled functions, so notebooks and tests that call
-  the batch again and again compile once;
+  process* (``processes=False``). Same client, futures and result path; it saves a process
+  start, the import of JAX and the loading of every compiled function per batch (a 2-run
+  batch of the tests' small missions: in-process 1.6-2.1 s, the first in a process 3.7-7.0 s;
+  through a one-process ``LocalCluster`` 6.2-23 s, ``docs/decisions.md``), and the worker
+  shares this process's compiled functions, so notebooks and tests that run batch after
+  batch compile once;
 * ``scheduler="tcp://HOST:PORT"`` (or a scheduler file written by ``dask scheduler
   --scheduler-file``): a running cluster; its workers need jaxslam installed;
 * ``scheduler=`` a ``distributed`` cluster object (a ``SLURMCluster``) or a ``Client``: used as
   it is; the caller closes it.
 
 **One core per worker.** Every worker process of a batch gets the :class:`PinCores` plugin:
-it claims ``nthreads`` cores of its host that no other worker of this user holds (one lock file
-per core, ``$TMPDIR/jaxslam-cores-<uid>/cpu<N>.lock`` or ``$JAXSLAM_CORE_LOCK_DIR``, ``flock``
-held for the life of the process, so a dead worker's cores are free again) and pins all its threads to them
-(``os.sched_setaffinity`` on every thread), so XLA, which sizes its thread pool to the cores
-it may use, runs one thread per core instead of every worker's pool fighting over every core.
-With fewer free cores than threads the worker runs unpinned. ``JAXSLAM_PIN_CORES=0`` in a
-worker's environment turns it off. The effect is measured in ``docs/decisions.md``
-(``benchmarks/batch_throughput.py --no-pin``).
+it claims ``nthreads`` cores of its host that no other worker of this user holds (one lock
+file per core in ``$TMPDIR/jaxslam-cores-<uid>/`` or ``$JAXSLAM_CORE_LOCK_DIR``, ``flock``
+held for the life of the process, so a dead worker's cores are free again) and pins all its
+threads to them (``os.sched_setaffinity`` on every thread), so XLA, which sizes its thread pool
+to the cores it may use, runs one thread per core instead of every worker's pool fighting over
+every core. With fewer free cores than threads the worker runs unpinned;
+``JAXSLAM_PIN_CORES=0`` in a worker's environment turns it off. Measured in
+``docs/decisions.md`` (``benchmarks/batch_throughput.py --modes pin nopin``).
+
+**One run per worker thread in flight.** The client submits no more tasks than the cluster
+has worker threads (asked every second, so workers that join later get tasks) and submits the
+next as one finishes. Dask would otherwise place every task on a worker at once: a task queued
+behind a long mission waits there while another worker idles, and when that worker dies, every
+task placed on it counts one death towards its ``allowed-failures``, innocent or not.
 
 **Faults.**
 

@@ -7,6 +7,7 @@ process's ``sys.path`` and import this module by name.
 
 import collections
 import csv
+import io
 import json
 import os
 import signal
@@ -427,6 +428,20 @@ def test_progress_reports_done_failed_and_time_left(capsys):
     assert err[0] == "mc: 1 of 5 already finished"
     assert err[1].startswith("mc: run_001 done; 2/5 (0 failed), ") and "left" in err[1]
     assert err[2].startswith("mc: FAILED run_002 (seed 9): ValueError: x; 3/5 (1 failed)")
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    p = _Progress(total=5, initial=1, desc="mc", enabled=True, stream=term)
+    p.ok("run_001")
+    p.fail(Failure("run_002", "seed 9", "ValueError: x"))
+    assert p.eta_s() is not None and p.eta_s() >= 0
+    p.close()
+    bar = term.getvalue()
+    assert "FAILED run_002 (seed 9): ValueError: x" in bar
+    assert "3/5" in bar and "failed=1" in bar and "skipped=1" in bar and "<" in bar  # time left
 
 
 # ---------------------------------------------------------------- end to end
