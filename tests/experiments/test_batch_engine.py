@@ -395,6 +395,27 @@ def test_run_batch_resumes_skips_finished_runs_and_reports_failures(tmp_path, mo
         assert finished_metrics(tmp_path / r.name, r.config) == m
 
 
+def test_mc_lists_failed_runs_with_their_seeds_and_exits_1(tmp_path, monkeypatch, capsys):
+    seeds = [r.config.seed for r in mc_runs(MissionConfig(seed=4), 3)]
+
+    def fake(config_dict):
+        if config_dict["seed"] == seeds[1]:
+            raise RuntimeError("no luck")
+        return {"metrics.json": json.dumps(_fake_metrics(config_dict, 7), default=list)
+                .encode()}
+
+    monkeypatch.setattr(montecarlo, "run_mission_files", fake)
+    out = tmp_path / "mc"
+    assert cli.main(["mc", "--world", ROOM, "--start", "0.6,0.6,0", "--runs", "3", "--seed",
+                     "4", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "jaxslam mc: 1 run(s) failed (2 finished)" in err
+    assert f"  run_001 (seed {seeds[1]}): RuntimeError: no luck" in err.splitlines()
+    assert (out / "run_000").is_dir() and (out / "run_002").is_dir()
+    assert not (out / "run_001").exists() and not (out / "summary.csv").exists()
+    assert (out / "failures.json").is_file()
+
+
 def test_a_run_folder_is_written_whole_or_not_at_all(tmp_path):
     cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), seed=1, figures=False)
     good = json.dumps(_fake_metrics(cfg.to_dict(), 5)).encode()
