@@ -43,6 +43,7 @@ from experiments.batch.engine import Failure, Rejected, Task, run_tasks, scratch
 from experiments.errors import UserError
 from experiments.mission import (
     METRIC_KEYS,
+    TIMING_KEYS,
     MissionConfig,
     enable_compilation_cache,
     load_metrics,
@@ -79,8 +80,9 @@ ROW_KEYS = ("run", "planner", "alpha", "seed", "steps", "terminated", "terminati
             "final_entropy", "final_entropy_observable", "coverage", "map_accuracy",
             "mean_position_error", "mean_heading_error_deg", "final_position_error",
             "max_position_error", "path_length", "collisions", "decisions", "clusters_left",
-            "wall_time_s", "decision_time_s", "filter_time_s")
-"""The columns of a batch's per-run CSV."""
+            "steps_to_coverage_90", "steps_to_coverage_95", "ties", "revisits_chosen")
+"""The columns of a batch's per-run CSV: what the seed determines, so the same batch gives the
+same CSV on any cluster. Times are in ``summary.json`` (``timings``) and each ``metrics.json``."""
 
 FAILURES_FILE = "failures.json"
 
@@ -366,6 +368,8 @@ def write_batch_summary(out_root, runs: list[RunSpec], metrics: list[dict], extr
     summary = dict(extra)
     summary["statistics"] = statistics(metrics)
     summary["runs"] = rows
+    summary["timings"] = [dict(run=r.name, **{k: m.get(k) for k in TIMING_KEYS})
+                          for r, m in zip(runs, metrics)]
     write_rows_csv(root / f"{name}.csv", rows)
     write_json_atomic(root / f"{name}.json", summary)
     return summary

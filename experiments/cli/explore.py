@@ -21,7 +21,9 @@ def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
     """The options shared by the batch commands ``mc`` and ``sweep`` (after
     :func:`add_mission_options`): runs, workers, the output folder; no decision pictures."""
     p.add_argument("--runs", type=int, default=runs, help=f"{runs_help} (default {runs})")
-    p.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes of the local Dask cluster (default 1: in this process); "
+                        "not used with --scheduler or --cluster slurm")
     p.add_argument("--out", default=out, help=f"output folder (default {out})")
     p.set_defaults(decision_figures=0)
 

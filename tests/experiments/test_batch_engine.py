@@ -479,8 +479,10 @@ def test_real_missions_two_local_workers_give_the_summary_of_one(tmp_path):
     assert cli.main(argv + ["--workers", "2", "--out", str(tmp_path / "two")]) == 0
     assert cli.main(argv + ["--workers", "1", "--out", str(tmp_path / "one")]) == 0
     two = _rows_without_times(tmp_path / "two" / "summary.csv")
-    one = _rows_without_times(tmp_path / "one" / "summary.csv")
-    assert len(two) == 3 and two == one
+    assert len(two) == 3
+    # the CSV holds only what the seeds determine: the same file, byte for byte
+    assert ((tmp_path / "two" / "summary.csv").read_bytes()
+            == (tmp_path / "one" / "summary.csv").read_bytes())
     for name in ("run_000", "run_001", "run_002"):
         a, b = tmp_path / "two" / name, tmp_path / "one" / name
         assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
