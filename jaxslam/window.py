@@ -28,9 +28,11 @@ of the window's centre is inside.
    the odometry increment; the particles carry the *laser* pose (the filter's ray origin), so
    ``laser = robot (+) mount`` before and after (the mount moves the beam origin, not the
    robot);
-2. the filter's own step (:func:`jaxslam.filter.step`) with a zero control (its own motion
-   model is then exactly noise-free) and no resampling: the refined proposal and eq. 4's
-   weights;
+2. the filter's refined proposal (:func:`jaxslam.filter.refine_pose`, after an optional
+   coarse scan-matching search, :func:`search_pose`) and eq. 4's weights
+   (:func:`jaxslam.measurement.log_likelihood`): what :func:`jaxslam.filter.step` does with a
+   zero control and no map update (with ``visibility="filter"`` the filter's step itself runs,
+   with no resampling);
 3. the map update, eq. 2 with eq. 3's sums (:func:`jaxslam.measurement.ratio_stencil`,
    :func:`jaxslam.grid.update_logodds`), on the cells a real laser sees
    (``visibility="beams"``, the default, :func:`beam_visibility`): the cells each beam crosses
@@ -59,10 +61,33 @@ from jaxslam import grid as grid_ops
 from jaxslam import measurement, odometry, resampling, se2
 from jaxslam.spec import FilterSpec, GridSpec, Params, Scan
 
-__all__ = ["VISIBILITIES", "Beams", "StepSpec", "TiledSpec", "TiledState", "WindowInfo",
-           "assemble", "beam_visibility", "beams_of", "core_step", "field_score", "fov_mask",
-           "full_step", "grow", "init_tiled", "make_windowed_step", "search_pose",
-           "tiles_needed", "window_tiles", "windowed_step"]
+__all__ = [
+    "VISIBILITIES",
+    "Beams",
+    "MapUpdate",
+    "StepDiagnostics",
+    "StepSpec",
+    "TiledSpec",
+    "TiledState",
+    "WindowInfo",
+    "apply_update",
+    "assemble",
+    "beam_visibility",
+    "beams_of",
+    "core_step",
+    "field_score",
+    "fov_mask",
+    "full_step",
+    "grow",
+    "init_tiled",
+    "make_windowed_step",
+    "search_pose",
+    "seen_cells",
+    "seen_values",
+    "tiles_needed",
+    "window_tiles",
+    "windowed_step",
+]
 
 
 def _static_pytree(cls):
@@ -127,6 +152,7 @@ class TiledSpec:
         origin_y: y of it.
         mount: ``(x, y, theta)`` of the laser on the robot.
         fov, temperature, visibility, search, search_sigma: as :class:`StepSpec`.
+        max_touched: tiles one particle's scan may write (:attr:`touched_tiles`).
     """
 
     filter: FilterSpec
@@ -141,6 +167,7 @@ class TiledSpec:
     visibility: str = "beams"
     search: tuple[float, float, float, float] | None = None
     search_sigma: float = 0.05
+    max_touched: int | None = None
 
     def __post_init__(self):
         g = self.filter.grid
@@ -185,9 +212,23 @@ class TiledSpec:
         return GridSpec(self.rows * self.tile, self.cols * self.tile, self.resolution,
                         self.origin_x, self.origin_y)
 
+    @property
+    def touched_tiles(self) -> int:
+        """Tiles one particle's scan may write: the window's with ``visibility="filter"``;
+        with ``"beams"`` ``max_touched`` or a bound on the tiles a sector of the field of view
+        and ``R_max`` meets (``fov/2 (R/t + 1.5)^2 + 2 R/t + 4`` for tiles of side ``t``)."""
+        k = self.win_rows * self.win_cols
+        if self.visibility != "beams":
+            return k
+        if self.max_touched is not None:
+            return min(k, int(self.max_touched))
+        q = self.filter.sensor.r_max / self.tile_size
+        fov = self.filter.sensor.fov
+        return min(k, math.ceil(0.5 * fov * (q + 1.5) ** 2 + 2 * q + 4))
+
     def slots_per_step(self) -> int:
-        """Fresh pool slots one step writes: ``S kh kw``."""
-        return self.filter.n_particles * self.win_rows * self.win_cols
+        """Fresh pool slots one step writes: ``S`` times :attr:`touched_tiles`."""
+        return self.filter.n_particles * self.touched_tiles
 
 
 class TiledState(NamedTuple):
@@ -220,6 +261,9 @@ class WindowInfo(NamedTuple):
         window: ``(tile_row, tile_col)`` of the window's corner.    shape=(2,), int32
         clamped: the window was pushed inward by the map's edge.   shape=(), bool
         free_slots: free pool slots after the step (a lower bound). shape=(), int32
+        overflow: the step touched more tiles than it could copy
+            (:attr:`TiledSpec.touched_tiles`; some cells were not
+            written: enlarge it).                                  shape=(), bool
     """
 
     ess: jax.Array
@@ -231,6 +275,35 @@ class WindowInfo(NamedTuple):
     window: jax.Array
     clamped: jax.Array
     free_slots: jax.Array
+    overflow: jax.Array
+
+
+class StepDiagnostics(NamedTuple):
+    """What :func:`core_step` reports.
+
+    Attributes:
+        ess: effective sample size of the tempered weights, before resampling.  shape=()
+        resampled: whether the particles were resampled.                        shape=()
+        log_marginal: log of the tempered marginal likelihood increment.         shape=()
+        log_likelihoods: eq. 4 per particle (untempered).                        shape=(S,)
+    """
+
+    ess: jax.Array
+    resampled: jax.Array
+    log_marginal: jax.Array
+    log_likelihoods: jax.Array
+
+
+class MapUpdate(NamedTuple):
+    """A sparse map update: new log-odds at some cells of each particle's grid.
+
+    Attributes:
+        seen: flat cell indices (``H * W``: none; repeats carry equal values). shape=(S, N)
+        values: the cells' new log-odds.                                     shape=(S, N)
+    """
+
+    seen: jax.Array
+    values: jax.Array
 
 
 class Beams(NamedTuple):
@@ -267,9 +340,10 @@ def window_tiles(r_max: float, margin: float, tile_size: float) -> int:
     return 2 * math.ceil((r_max + margin) / tile_size - 1e-9) + 1
 
 
-def tiles_needed(n_particles: int, rows: int, cols: int, win_rows: int, win_cols: int) -> int:
-    """A pool size that can never run out: every table entry distinct plus one step's slots."""
-    return 1 + n_particles * (rows * cols + win_rows * win_cols)
+def tiles_needed(n_particles: int, rows: int, cols: int, per_step: int) -> int:
+    """A pool size that can never run out: every table entry distinct plus one step's slots
+    (``per_step`` per particle)."""
+    return 1 + n_particles * (rows * cols + per_step)
 
 
 def init_tiled(spec: TiledSpec, robot_pose=(0.0, 0.0, 0.0), pool_size: int | None = None,
@@ -285,7 +359,7 @@ def init_tiled(spec: TiledSpec, robot_pose=(0.0, 0.0, 0.0), pool_size: int | Non
             return landing in unexplored space scores less than one on a mapped wall in eq. 4.
     """
     s = spec.filter.n_particles
-    p = tiles_needed(s, spec.rows, spec.cols, spec.win_rows, spec.win_cols) \
+    p = tiles_needed(s, spec.rows, spec.cols, spec.touched_tiles) \
         if pool_size is None else int(pool_size)
     if p < 1 + spec.slots_per_step():
         raise ValueError(f"pool of {p} tiles is below one step's {1 + spec.slots_per_step()}")
@@ -333,9 +407,8 @@ def fov_mask(poses, grid: GridSpec, fov):
     return inside | here
 
 
-def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
-                    spec: FilterSpec):
-    """The cells one scan's beams see, for one particle, ``(H*W,)`` bool.
+def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: FilterSpec):
+    """The flat indices of the cells one scan's beams see, for one particle.
 
     Each beam is sampled every ``sensor.ray_step`` cells from the pose (the first sample half
     a step out): a sample is seen when it lies before ``reach`` (``reach - res / 2`` for a
@@ -351,6 +424,10 @@ def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
         beams: per-beam reach and blockability.
         params: provides ``opaque_logodds``.
         spec: grid and sensor.
+
+    Returns:
+        ``(M K + M,)`` int32 flat cell indices (``K`` samples per beam), ``H * W`` where a
+        sample is not seen; a cell may appear more than once.
     """
     grid = spec.grid
     res = grid.resolution
@@ -370,8 +447,45 @@ def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
     idx = jnp.where(seen, flat, n).reshape(-1)
     row0, col0, in0 = _cell(*_endpoint_xy(pose, scan), grid)
     idx0 = jnp.where(scan.mask & in0, row0 * grid.width + col0, n)
-    out = jnp.zeros((n + 1,), bool).at[idx].set(True).at[idx0].set(True)
-    return out[:n]
+    return jnp.concatenate([idx, idx0]).astype(jnp.int32)
+
+
+def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
+                    spec: FilterSpec):
+    """The cells one scan's beams see (:func:`seen_cells`) as a mask, ``(H*W,)`` bool."""
+    n = spec.grid.n_cells
+    idx = seen_cells(pose, logodds, scan, beams, params, spec)
+    return jnp.zeros((n + 1,), bool).at[idx].set(True)[:n]
+
+
+def seen_values(logodds, seen, ratio, params: Params):
+    """Eq. 2 (:func:`jaxslam.grid.update_logodds`) at the seen cells, one particle, ``(N,)``.
+
+    Writing them at ``seen`` (:func:`apply_update`) gives the same map as
+    ``update_logodds(logodds, visible, ratio, params)`` with ``visible`` the mask of ``seen``
+    (every other cell keeps its log-odds, which lie within the clamp), for the cost of the
+    seen cells rather than of the grid; a repeated cell gets the same value each time.
+
+    Args:
+        logodds: ``(H*W,)`` prior log-odds.
+        seen: ``(N,)`` flat indices (``H * W``: none), repeats allowed.
+        ratio: ``(H*W,)`` eq. 3's sums.
+        params: model parameters.
+    """
+    safe = jnp.minimum(seen, logodds.shape[0] - 1)
+    return grid_ops.update_logodds(logodds[safe], jnp.ones(seen.shape, bool), ratio[safe],
+                                   params)
+
+
+def apply_update(logodds, update):
+    """Maps ``(S, H, W)`` after an update: dense maps as they are, a :class:`MapUpdate` written
+    into ``logodds``."""
+    if not isinstance(update, MapUpdate):
+        return update
+    s = logodds.shape[0]
+    flat = jax.vmap(lambda m, i, v: m.at[i].set(v, mode="drop"))(
+        logodds.reshape(s, -1), update.seen, update.values)
+    return flat.reshape(logodds.shape)
 
 
 def _cell(x, y, grid: GridSpec):
@@ -483,6 +597,32 @@ def search_pose(pose, logodds, scan: Scan, spec: StepSpec):
     return p.at[2].set(se2.wrap_angle(p[2]))
 
 
+def _refine_and_weigh(key, state: F.FilterState, control, scan: Scan, params: Params,
+                      fspec: FilterSpec):
+    """The filter's step without its map update: refined proposal and eq. 4, ``(poses, loglik)``.
+
+    :func:`jaxslam.filter.step` with ``update_map=False`` computes the same, but passes the
+    ``(S, H, W)`` maps through its resampling ``cond``, a copy of every map per step (a third
+    of the step at Intel's window); eq. 4 without the occlusion test needs no depth buffer, so
+    its pieces are called directly. With the occlusion test (``likelihood_vis_sigmas``) or
+    the ``"rfs"`` likelihood the filter's own step is used.
+    """
+    if fspec.likelihood == "rfs" or fspec.likelihood_vis_sigmas is not None:
+        stepped, info = F.step(key, state, control, scan, params,
+                               dataclasses.replace(fspec, update_map=False))
+        return stepped.poses, info.log_likelihoods
+    poses = state.poses
+    if fspec.refine_steps > 0:
+        refine = F.refine_pose_bhhh if fspec.refine_method == "bhhh" else F.refine_pose
+        refined = jax.vmap(refine, in_axes=(0, 0, None, None, None))(
+            poses, state.logodds, scan, params, fspec)
+        poses = jax.lax.stop_gradient(refined) + (poses - jax.lax.stop_gradient(poses))
+    depth = jnp.zeros((fspec.sensor.n_vis_bins,), jnp.float32)
+    loglik = jax.vmap(measurement.log_likelihood, in_axes=(0, 0, None, None, None, None))(
+        poses, state.logodds, depth, scan, params, fspec)
+    return poses, loglik
+
+
 def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: Params,
               spec: StepSpec):
     """One step on a grid (the window, or a whole grid): motion, filter, map update, weights.
@@ -497,12 +637,12 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
         spec: the step's model.
 
     Returns:
-        ``(log_weights, poses, logodds, info, ancestors, poses_before)``: the new log weights
-        ``(S,)`` and laser poses ``(S, 3)`` (resampled), the updated maps ``(S, H, W)`` *not*
-        resampled (particle ``i``'s map is ``logodds[ancestors[i]]``), the filter's
-        :class:`~jaxslam.filter.StepInfo` with ``ess``, ``resampled`` and ``log_marginal`` of
-        the tempered weights, the ``(S,)`` ancestors and the ``(S, 3)`` poses after the update
-        and before resampling.
+        ``(log_weights, poses, update, info, ancestors, poses_before)``: the new log weights
+        ``(S,)`` and laser poses ``(S, 3)`` (resampled), the map update *not* resampled
+        (particle ``i``'s map is that of ``ancestors[i]``): the ``(S, H, W)`` maps with
+        ``visibility="filter"``, a :class:`MapUpdate` with ``"beams"`` (:func:`apply_update`), a
+        :class:`StepDiagnostics`, the ``(S,)`` ancestors and the ``(S, 3)`` poses after the
+        update and before resampling.
     """
     k_motion, k_filter, k_resample = jax.random.split(key, 3)
     fspec = spec.filter
@@ -518,21 +658,21 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
     no_resampling = params._replace(resample_threshold=jnp.zeros((), jnp.float32))
     zero = jnp.zeros((2,), jnp.float32)
     if spec.visibility == "filter":
-        stepped, info = F.step(k_filter, moved, zero, scan, no_resampling, fspec)
+        stepped, finfo = F.step(k_filter, moved, zero, scan, no_resampling, fspec)
+        loglik = finfo.log_likelihoods
         logodds = stepped.logodds
         if spec.fov is not None:
             logodds = jnp.where(fov_mask(stepped.poses, fspec.grid, spec.fov), logodds,
                                 state.logodds)
     else:
-        weigh_only = dataclasses.replace(fspec, update_map=False)
-        stepped, info = F.step(k_filter, moved, zero, scan, no_resampling, weigh_only)
-        ratio = _ratio(stepped.poses, scan, params, fspec)
-        visible = jax.vmap(beam_visibility, in_axes=(0, 0, None, None, None, None))(
-            stepped.poses, state.logodds, scan, beams, params, fspec)
-        logodds = grid_ops.update_logodds(state.logodds.reshape(s, -1), visible, ratio,
-                                          params).reshape(state.logodds.shape)
-    lw, log_marginal = resampling.normalise(state.log_weights
-                                            + info.log_likelihoods / spec.temperature)
+        poses, loglik = _refine_and_weigh(k_filter, moved, zero, scan, no_resampling, fspec)
+        stepped = moved._replace(poses=poses)
+        ratio = _ratio(poses, scan, params, fspec)
+        seen = jax.vmap(seen_cells, in_axes=(0, 0, None, None, None, None))(
+            poses, state.logodds, scan, beams, params, fspec)
+        logodds = MapUpdate(seen, jax.vmap(seen_values, in_axes=(0, 0, 0, None))(
+            state.logodds.reshape(s, -1), seen, ratio, params))
+    lw, log_marginal = resampling.normalise(state.log_weights + loglik / spec.temperature)
     ess = resampling.effective_sample_size(lw)
     threshold = params.resample_threshold
     do = (ess < threshold * s) | (threshold >= 1.0)
@@ -540,7 +680,8 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
                     jnp.arange(s, dtype=jnp.int32))
     a = lw[idx]
     new_lw = jnp.where(do, a - jax.lax.stop_gradient(a) - math.log(s), lw)
-    info = info._replace(ess=ess, resampled=do, log_marginal=log_marginal)
+    info = StepDiagnostics(ess=ess, resampled=do, log_marginal=log_marginal,
+                           log_likelihoods=loglik)
     return new_lw, stepped.poses[idx], logodds, info, idx, stepped.poses
 
 
@@ -553,8 +694,8 @@ def full_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
     Returns:
         ``(state, info, ancestors, poses_before)`` with the maps resampled.
     """
-    lw, poses, logodds, info, idx, before = core_step(key, state, inc, scan, beams, params, spec)
-    return F.FilterState(lw, poses, logodds[idx]), info, idx, before
+    lw, poses, update, info, idx, before = core_step(key, state, inc, scan, beams, params, spec)
+    return F.FilterState(lw, poses, apply_update(state.logodds, update)[idx]), info, idx, before
 
 
 def _window_corner(poses, spec: TiledSpec):
@@ -621,20 +762,63 @@ def windowed_step(key, state: TiledState, inc, scan: Scan, beams: Beams, params:
                        spec.origin_y + r0.astype(jnp.float32) * spec.tile_size,
                        jnp.zeros((), jnp.float32)])
     local = F.FilterState(state.log_weights, state.poses - shift, grids)
-    lw, poses, logodds, info, idx, before = core_step(key, local, inc, scan, beams, params,
-                                                      spec.step)
-    new_ids, n_free = _free_slots(state.pool.shape[0], state.table, s * kh * kw)
-    pool = state.pool.at[new_ids].set(_split(logodds, spec))
+    lw, poses, update, info, idx, before = core_step(key, local, inc, scan, beams, params,
+                                                     spec.step)
+    n_new = spec.slots_per_step()
+    new_ids, n_free = _free_slots(state.pool.shape[0], state.table, n_new)
+    if isinstance(update, MapUpdate):
+        pool, win_ids, overflow = _write_sparse(state.pool, ids, new_ids, update, spec)
+    else:
+        pool = state.pool.at[new_ids].set(_split(update, spec))
+        win_ids, overflow = new_ids.reshape(s, kh, kw), jnp.zeros((), bool)
     # The fresh tiles belong to the particles before resampling; resampling permutes the
     # table's rows, never the pool.
-    table = jax.lax.dynamic_update_slice(state.table, new_ids.reshape(s, kh, kw), (0, r0, c0))
+    table = jax.lax.dynamic_update_slice(state.table, win_ids, (0, r0, c0))
     table = table[idx]
     out = TiledState(lw, poses + shift, pool, table)
     winfo = WindowInfo(ess=info.ess, resampled=info.resampled, log_marginal=info.log_marginal,
                        log_likelihoods=info.log_likelihoods, poses=before + shift,
                        ancestors=idx, window=jnp.stack([r0, c0]), clamped=clamped,
-                       free_slots=n_free - s * kh * kw)
+                       free_slots=n_free - n_new, overflow=overflow)
     return out, winfo
+
+
+def _write_sparse(pool, ids, new_ids, update: MapUpdate, spec: TiledSpec):
+    """Copy-on-write of the tiles a sparse update touches, then the cells' new values.
+
+    Args:
+        pool: ``(P, T, T)``.
+        ids: ``(S, kh, kw)`` the window's tiles before the step.
+        new_ids: ``(U,)`` free slots (``U = spec.slots_per_step()``).
+        update: window-flat cell indices and values.
+        spec: the tiled spec.
+
+    Returns:
+        ``(pool, ids, overflow)``: the window's tiles after the step (fresh slots where
+        written) and whether more tiles were touched than ``U`` (then some were not written).
+    """
+    s, kh, kw, t = ids.shape[0], spec.win_rows, spec.win_cols, spec.tile
+    w = kw * t
+    n_tiles = s * kh * kw
+    seen = update.seen
+    valid = seen < kh * t * w
+    row, col = seen // w, seen % w
+    tile = jnp.where(valid, (row // t) * kw + col // t, kh * kw)  # (S, N) window tile
+    global_tile = jnp.where(valid, jnp.arange(s, dtype=jnp.int32)[:, None] * (kh * kw) + tile,
+                            n_tiles)
+    touched = jnp.zeros((n_tiles + 1,), bool).at[global_tile.reshape(-1)].set(True)[:n_tiles]
+    u = new_ids.shape[0]
+    which = jnp.nonzero(touched, size=u, fill_value=n_tiles)[0]  # the touched tiles, compacted
+    flat_ids = ids.reshape(-1)
+    ok = which < n_tiles
+    fresh = jnp.where(ok, new_ids, pool.shape[0])
+    pool = pool.at[fresh].set(pool[flat_ids[jnp.minimum(which, n_tiles - 1)]], mode="drop")
+    flat_ids = flat_ids.at[jnp.where(ok, which, n_tiles)].set(new_ids, mode="drop")
+    slot = flat_ids[jnp.minimum(global_tile, n_tiles - 1)]
+    slot = jnp.where(valid, slot, pool.shape[0])
+    pool = pool.at[slot, row % t, col % t].set(update.values, mode="drop")
+    overflow = jnp.sum(touched.astype(jnp.int32)) > u
+    return pool, flat_ids.reshape(s, kh, kw), overflow
 
 
 def make_windowed_step(spec: TiledSpec, donate: bool = True):
@@ -712,8 +896,8 @@ def grow(state: TiledState, spec: TiledSpec, rows_before: int = 0, rows_after: i
         origin_x=spec.origin_x - cols_before * spec.tile_size,
         origin_y=spec.origin_y - rows_before * spec.tile_size)
     p_old = state.pool.shape[0]
-    p = tiles_needed(spec.filter.n_particles, new_spec.rows, new_spec.cols, spec.win_rows,
-                     spec.win_cols) if pool_size is None else int(pool_size)
+    p = tiles_needed(spec.filter.n_particles, new_spec.rows, new_spec.cols,
+                     spec.touched_tiles) if pool_size is None else int(pool_size)
     pool = state.pool
     if p > p_old:  # fresh slots hold the unknown tile's value (slot 0)
         pool = jnp.concatenate([pool, jnp.broadcast_to(pool[0], (p - p_old,) + pool.shape[1:])])
