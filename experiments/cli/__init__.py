@@ -14,8 +14,8 @@ import sys
 
 from experiments.errors import UserError
 
-COMMANDS = ["scenarios", "simulate", "map", "explore", "mc", "sweep", "compare", "calibrate",
-            "rescore"]
+COMMANDS = ["scenarios", "simulate", "map", "evaluate", "explore", "mc", "sweep", "compare",
+            "calibrate", "rescore"]
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,8 +1,17 @@
-"""``jaxslam map``: run RFS-OG-SLAM over a route (simulated first) or a recorded log.
+"""``jaxslam map``: run RFS-OG-SLAM over a route (simulated first) or a log.
 
-Writes into ``--out``: ``map.pgm`` + ``map.yaml`` (the estimate in the world frame, ROS
-``map_server`` format, scale mode), ``trajectory_est.tum``, ``trajectory_true.tum``,
-``map.png`` (estimated map with the true and estimated paths) and ``metrics.json``.
+Two sources, one command:
+
+* a simulated route or a ``log.npz`` of ``jaxslam simulate``: writes into ``--out``
+  ``map.pgm`` + ``map.yaml`` (the estimate in the world frame, ROS ``map_server`` format,
+  scale mode), ``trajectory_est.tum``, ``trajectory_true.tum``, ``map.png`` and
+  ``metrics.json``;
+* a recorded log (``--log`` a CARMEN log or a ROS 1/2 bag, detected): the options and outputs
+  of :mod:`experiments.recorded.cli_map_log` (no ground truth; ``--relations`` scores it).
+
+The filter options the two share (``--particles``, ``--refine-steps``, ...) have a default per
+source: :data:`SIM_DEFAULTS` here, :class:`experiments.recorded.run.MapOptions` for recorded
+logs (a real laser and odometry need other settings than the note's simulated sensor).
 """
 
 from __future__ import annotations
@@ -19,41 +28,58 @@ from experiments.errors import UserError
 __all__ = ["register", "run", "write_outputs"]
 
 
+SIM_DEFAULTS = dict(particles=40, likelihood="nearest", refine_steps=0, refine_method="newton",
+                    refine_stride=1, seed=0, params=None, out="runs/map")
+"""The shared options' defaults for a simulated source (the filter's own; the note's S)."""
+
+
+def _is_recorded(path) -> bool:
+    return path is not None and not str(path).endswith(".npz")
+
+
 def register(subparsers) -> None:
+    from experiments.recorded import cli_map_log
     from experiments.sim.scenarios import SCENARIOS
-    from jaxslam.spec import REFINE_METHODS, FilterSpec
 
     p = subparsers.add_parser(
-        "map", help="run the SLAM filter on a route or a log and write the map",
-        description="Run RFS-OG-SLAM on a log from 'jaxslam simulate' (--log) or on a "
-                    "scenario's route, simulated first (--scenario / --world --start --route).")
-    p.add_argument("--log", metavar="LOG.npz", help="a log written by 'jaxslam simulate'")
-    p.add_argument("--scenario", choices=list(SCENARIOS), default=None)
-    p.add_argument("--world", metavar="MAP.yaml")
-    p.add_argument("--start", metavar="X,Y,HEADING_DEG")
-    p.add_argument("--route", metavar="FILE")
-    p.add_argument("--steps", type=int, default=None, help="use only the first N moves")
-    p.add_argument("--seed", type=int, default=0, help="simulator and filter seed")
-    p.add_argument("--particles", type=int, default=40, help="S (default 40, the note's)")
-    p.add_argument("--likelihood", choices=["nearest", "bilinear"], default="nearest")
-    p.add_argument("--map-estimate", choices=["mean", "weighted"], default="mean")
-    p.add_argument("--gate-cells", type=int, default=FilterSpec.gate_cells,
-                   help="eq. 3 credits each return to the (2 G + 1)^2 cells around it; 0 = only "
-                        f"the cell it lands in (default {FilterSpec.gate_cells})")
-    p.add_argument("--refine-steps", type=int, default=0,
-                   help="gradient-refined proposal steps per filter step (default 0, the "
-                        "note's plain proposal)")
-    p.add_argument("--refine-method", choices=REFINE_METHODS, default="newton",
-                   help="curvature of the refined proposal (default newton)")
-    p.add_argument("--refine-stride", type=int, default=1,
-                   help="the refined proposal climbs eq. 4 on every k-th return (default 1)")
-    p.add_argument("--params", metavar="PARAMS.json",
-                   help="model parameters (e.g. from 'jaxslam calibrate'); default the note's")
-    p.add_argument("--known-poses", action="store_true",
+        "map", help="run the SLAM filter on a route, a simulated log or a recorded log",
+        description="Run RFS-OG-SLAM on a scenario's route, simulated first (--scenario / "
+                    "--world --start --route), on a log from 'jaxslam simulate' (--log "
+                    "LOG.npz) or on a recorded log (--log: a CARMEN log, .gz/.xz, or a ROS 1/2 "
+                    "bag). Shared filter options default per source: for simulated sources "
+                    + ", ".join(f"{k} {v}" for k, v in SIM_DEFAULTS.items()) + ".")
+    p.add_argument("--log", metavar="FILE", help="a log.npz of 'jaxslam simulate', or a recorded "
+                   "log (CARMEN, ROS bag)")
+    cli_map_log.add_arguments(p, log_option=False)
+    for action in p._actions:  # shared options: the default depends on the source (run)
+        if action.dest in SIM_DEFAULTS:
+            action.default = None
+    s = p.add_argument_group("simulated sources")
+    s.add_argument("--scenario", choices=list(SCENARIOS), default=None)
+    s.add_argument("--world", metavar="MAP.yaml")
+    s.add_argument("--start", metavar="X,Y,HEADING_DEG")
+    s.add_argument("--route", metavar="FILE")
+    s.add_argument("--steps", type=int, default=None, help="use only the first N moves")
+    s.add_argument("--map-estimate", choices=["mean", "weighted"], default="mean")
+    s.add_argument("--known-poses", action="store_true",
                    help="map with the true poses (one particle, no motion noise)")
-    p.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
-    p.add_argument("--out", default="runs/map", help="output folder (default runs/map)")
+    s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
     p.set_defaults(func=run)
+
+
+def _fill_defaults(args) -> None:
+    """Give the shared options left unset the default of the log's source."""
+    if _is_recorded(args.log):
+        from experiments.recorded.run import MapOptions
+
+        d = MapOptions()
+        defaults = {k: getattr(d, k, None) for k in SIM_DEFAULTS}
+        defaults["out"] = "runs/map-log"
+    else:
+        defaults = SIM_DEFAULTS
+    for k, v in defaults.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
 
 
 def _load_or_simulate(args):
@@ -84,6 +110,17 @@ def _params(args, log):
 
 
 def run(args) -> int:
+    _fill_defaults(args)
+    if _is_recorded(args.log):
+        if args.scenario or args.world:
+            raise UserError("give either --log or --scenario/--world, not both")
+        from experiments.recorded import cli_map_log
+
+        return cli_map_log.run(args)
+    return _run_simulated(args)
+
+
+def _run_simulated(args) -> int:
     from tqdm import tqdm
 
     from experiments.mapping import filter_spec_for_log, map_log, score
