@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxslam import grid as grid_ops
-from jaxslam import measurement, motion, raycast, resampling, runtime
+from jaxslam import measurement, motion, proposal, raycast, resampling, runtime
+from jaxslam.se2 import wrap_angle
 from jaxslam.spec import FilterSpec, Params, Scan
 
 __all__ = [
@@ -45,6 +46,9 @@ __all__ = [
     "run",
     "map_estimate",
     "pose_estimate",
+    "pose_moments",
+    "pose_in_region",
+    "gmapping_proposal",
     "particle_step",
     "refine_pose",
     "refine_pose_bhhh",
@@ -73,13 +77,24 @@ class StepInfo(NamedTuple):
         resampled: whether the particles were resampled.            shape=(), bool
         log_marginal: ``log sum_i w_{k-1,i} f(Z_k | r_i, theta_i)``,
             the log marginal likelihood increment.                  shape=(), float32
-        log_likelihoods: eq. 4 per particle.                        shape=(S,), float32
+        log_likelihoods: eq. 4 per particle (with ``proposal="gmapping"``: the proposal's
+            log normaliser ``log eta_i``).                          shape=(S,), float32
+        unique_ancestors: how many distinct particles of the step's
+            (moved) set survive resampling (S when it did not
+            resample).                                              shape=(), int32
+        pose_mean: the weighted mean pose after the step
+            (:func:`pose_moments`).                                 shape=(3,), float32
+        pose_cov: the weighted covariance of the poses about it
+            (heading differences wrapped).                          shape=(3, 3), float32
     """
 
     ess: jax.Array
     resampled: jax.Array
     log_marginal: jax.Array
     log_likelihoods: jax.Array
+    unique_ancestors: jax.Array
+    pose_mean: jax.Array
+    pose_cov: jax.Array
 
 
 def init_state(spec: FilterSpec, pose=None) -> FilterState:
@@ -129,19 +144,24 @@ def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     return measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
 
 
+IS_INFLATE = 2.0
+"""``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
+
 _REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
 _REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step tried
 
 
-def _bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec):
+def _bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec,
+                    stride: int | None = None):
     """Eq. 4's per-return terms, bilinear and without the occlusion test, as ``pose -> (M',)``.
 
-    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`),
-    on every ``spec.refine_stride``-th return (``M' = ceil(M / refine_stride)``).
+    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`)
+    and the GMapping proposal's likelihood, on every ``stride``-th return (default
+    ``spec.refine_stride``; ``M' = ceil(M / stride)``).
     """
     smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
     depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
-    k = spec.refine_stride
+    k = spec.refine_stride if stride is None else stride
     if k > 1:
         scan = Scan(scan.ranges[::k], scan.bearings[::k], scan.mask[::k])
     return lambda p: measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
@@ -295,6 +315,23 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     s = spec.n_particles
     normals = jax.random.normal(key_motion, (s, motion.noise_dim(spec.motion_model)),
                                 jnp.float32)
+    if spec.proposal in ("gmapping", "gmapping-is"):
+        draw = jax.random.normal(jax.random.fold_in(key_motion, 1), normals.shape, jnp.float32)
+
+        def one(pose, logodds, start, n):
+            terms = _bilinear_terms(logodds, scan, params, spec, stride=spec.weight_stride)
+            return gmapping_proposal(pose, start, n, control, lambda p: jnp.sum(terms(p)),
+                                     params, spec)
+
+        poses, log_eta = jax.vmap(one)(state.poses, state.logodds, normals, draw)
+        poses, log_eta = jax.lax.stop_gradient((poses, log_eta))
+        logodds = state.logodds
+        if spec.update_map:
+            ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
+            logodds, _ = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
+                poses, state.logodds, ratio, nearest, scan, params, spec)
+        return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, log_eta,
+                                     log_eta, params, spec)
     poses = jax.vmap(motion.move, in_axes=(0, None, None, 0, None))(
         state.poses, control, params.motion_noise, normals, spec.motion_model)
     if spec.refine_steps > 0:
@@ -310,34 +347,85 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         loglik = jax.vmap(_weigh_only, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)
         return _reweigh_and_resample(key_resample, state.log_weights, poses, state.logodds,
-                                     loglik, params, spec)
+                                     loglik, _weight_increment(loglik, params), params, spec)
     ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
     logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
         poses, state.logodds, ratio, nearest, scan, params, spec)
     return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, loglik,
-                                 params, spec)
+                                 _weight_increment(loglik, params), params, spec)
 
 
-def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, params: Params,
-                          spec: FilterSpec):
-    """Step 6: new normalised weights, and systematic resampling when the ESS is low."""
+def _weight_increment(loglik, params: Params):
+    """Eq. 4 tempered by ``params.likelihood_temperature`` (``log f / T``), ``(S,)``."""
+    return loglik / params.likelihood_temperature
+
+
+def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, increment,
+                          params: Params, spec: FilterSpec):
+    """Step 6: new normalised weights, and systematic resampling when the ESS is low.
+
+    ``loglik`` is reported in :class:`StepInfo`; ``increment`` is added to the log weights.
+    """
     s = spec.n_particles
-    log_w, log_marginal = resampling.normalise(log_weights + loglik)
+    log_w, log_marginal = resampling.normalise(log_weights + increment)
     ess = resampling.effective_sample_size(log_w)
     threshold = params.resample_threshold
     do_resample = (ess < threshold * s) | (threshold >= 1.0)
 
     def resample(args):
-        lw, p, m = args
+        lw, p, m, _ = args
         idx = resampling.systematic(key_resample, jnp.exp(lw), s)
         a = lw[idx]
-        return a - jax.lax.stop_gradient(a) - math.log(s), p[idx], m[idx]
+        n_unique = jnp.sum(jnp.zeros((s,), jnp.int32).at[idx].set(1), dtype=jnp.int32)
+        return a - jax.lax.stop_gradient(a) - math.log(s), p[idx], m[idx], n_unique
 
-    log_w, poses, logodds = jax.lax.cond(do_resample, resample, lambda args: args,
-                                         (log_w, poses, logodds))
+    log_w, poses, logodds, n_unique = jax.lax.cond(
+        do_resample, resample, lambda args: args, (log_w, poses, logodds, jnp.int32(s)))
+    mean, cov = pose_moments(jax.lax.stop_gradient(poses), jax.lax.stop_gradient(log_w))
     info = StepInfo(ess=ess, resampled=do_resample, log_marginal=log_marginal,
-                    log_likelihoods=loglik)
+                    log_likelihoods=loglik, unique_ancestors=n_unique, pose_mean=mean,
+                    pose_cov=cov)
     return FilterState(log_w, poses, logodds), info
+
+
+def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec):
+    """GMapping's improved proposal for one particle (:mod:`jaxslam.proposal`).
+
+    The target in the motion noise's coordinates ``e`` is
+    ``t(e) = loglik(move(pose, u, e)) / T + log N(e; 0, I)``, ``T`` the likelihood temperature.
+    The filter's ``loglik`` is the bilinear eq. 4 (no occlusion test) of the particle's prior
+    map on every ``spec.weight_stride``-th return (:func:`step`).
+
+    Args:
+        pose: ``(3,)`` the particle's previous pose.
+        start: ``(D,)`` where the search for the mode starts (a motion-model draw).
+        normals: ``(D,)`` standard normals for the draw from the fitted Gaussian.
+        control: the step's control.
+        loglik: ``pose (3,) -> ()``, the log-likelihood of the scan at a pose.
+        params, spec: model (``spec.refine_steps`` Newton steps, ``spec.motion_model``,
+            ``spec.proposal``: ``"gmapping"`` weights by ``eta``, ``"gmapping-is"`` draws from
+            the Gaussian with :data:`IS_INFLATE` times its variance and weights by the exact
+            importance ratio ``exp(t(e)) / q(e)``).
+
+    Returns:
+        ``(new_pose (3,), log_weight ())``: the drawn pose and the weight's log factor.
+    """
+    d = start.shape[-1]
+    log_norm = -0.5 * d * math.log(2.0 * math.pi)
+
+    def target(e):
+        moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
+        return loglik(moved) / params.likelihood_temperature - 0.5 * (e @ e) + log_norm
+
+    if spec.proposal == "gmapping-is":
+        fit = proposal.gaussian_proposal(target, start, spec.refine_steps, normals,
+                                         inflate=IS_INFLATE)
+        log_w = fit.log_ratio
+    else:
+        fit = proposal.gaussian_proposal(target, start, spec.refine_steps, normals)
+        log_w = fit.log_eta
+    new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
+    return new_pose, log_w
 
 
 class Filter(NamedTuple):
@@ -384,11 +472,77 @@ def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = Tru
 
 def pose_estimate(state: FilterState):
     """Weighted mean position and circular mean heading, ``(3,)``."""
-    w = jnp.exp(state.log_weights - jax.scipy.special.logsumexp(state.log_weights))
-    xy = jnp.sum(w[:, None] * state.poses[:, :2], axis=0)
-    c = jnp.sum(w * jnp.cos(state.poses[:, 2]))
-    sn = jnp.sum(w * jnp.sin(state.poses[:, 2]))
+    return _mean_pose(state.poses, state.log_weights)
+
+
+def _mean_pose(poses, log_weights):
+    w = jnp.exp(log_weights - jax.scipy.special.logsumexp(log_weights))
+    xy = jnp.sum(w[:, None] * poses[:, :2], axis=0)
+    c = jnp.sum(w * jnp.cos(poses[:, 2]))
+    sn = jnp.sum(w * jnp.sin(poses[:, 2]))
     return jnp.concatenate([xy, jnp.arctan2(sn, c)[None]])
+
+
+def pose_moments(poses, log_weights):
+    """Weighted mean and covariance of particle poses.
+
+    The mean is :func:`pose_estimate`'s (weighted position, circular mean heading); the
+    covariance is of ``(x, y, wrap(phi - mean_phi))`` under the normalised weights.
+
+    Args:
+        poses: ``(S, 3)``.
+        log_weights: ``(S,)`` (need not be normalised).
+
+    Returns:
+        ``(mean (3,), cov (3, 3))``.
+    """
+    w = jnp.exp(log_weights - jax.scipy.special.logsumexp(log_weights))
+    mean = _mean_pose(poses, log_weights)
+    dev = jnp.concatenate([poses[:, :2] - mean[None, :2],
+                           wrap_angle(poses[:, 2:] - mean[2])], axis=1)
+    cov = (w[:, None] * dev).T @ dev
+    return mean, cov
+
+
+_CHI2 = {(0.95, 2): 5.991464547107979, (0.95, 3): 7.814727903251178}
+
+
+def pose_in_region(mean, cov, true_pose, level: float = 0.95, dims: int = 3):
+    """Whether a true pose lies inside the particles' ``level`` region (Gaussian, Mahalanobis).
+
+    The region is ``{x : (x - mean)^T cov^-1 (x - mean) <= chi2_dims(level)}`` over
+    ``(x, y, phi)`` (``dims=3``, the heading difference wrapped) or over the position alone
+    (``dims=2``). A covariance with a zero direction (particles all alike after
+    resampling) is floored at ``1e-12`` (a.u.^2, rad^2) on its diagonal, so such a region holds
+    the mean only. Any leading batch shape (e.g. ``(T, ...)`` from :func:`run`'s infos).
+
+    Args:
+        mean: ``(..., 3)`` from :func:`pose_moments` (or :class:`StepInfo` ``pose_mean``).
+        cov: ``(..., 3, 3)``.
+        true_pose: ``(..., 3)`` in the same (map) frame.
+        level: the region's probability; 0.95 (default) with ``dims`` 2 or 3, or any level
+            when SciPy is importable.
+        dims: 3 (pose) or 2 (position).
+
+    Returns:
+        ``(...)`` bool.
+    """
+    if dims not in (2, 3):
+        raise ValueError(f"dims must be 2 (position) or 3 (pose), got {dims!r}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    q = _CHI2.get((level, dims))
+    if q is None:
+        from scipy.stats import chi2
+
+        q = float(chi2.ppf(level, dims))
+    mean = jnp.asarray(mean)
+    true_pose = jnp.asarray(true_pose)
+    dev = jnp.concatenate([true_pose[..., :2] - mean[..., :2],
+                           wrap_angle(true_pose[..., 2:] - mean[..., 2:])], axis=-1)[..., :dims]
+    c = jnp.asarray(cov)[..., :dims, :dims] + 1e-12 * jnp.eye(dims)
+    m2 = jnp.sum(dev * jnp.linalg.solve(c, dev[..., None])[..., 0], axis=-1)
+    return m2 <= q
 
 
 def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = None):

@@ -47,6 +47,7 @@ __all__ = [
     "MOTION_NOISE_DEFAULT",
     "REFINE_METHODS",
     "MOTION_MODELS",
+    "PROPOSALS",
 ]
 
 
@@ -229,6 +230,9 @@ REFINE_METHODS = ("newton", "bhhh")
 MOTION_MODELS = ("note", "odometry")
 """What a control is (:class:`FilterSpec` ``motion_model``), default first."""
 
+PROPOSALS = ("motion", "gmapping", "gmapping-is")
+"""How a step draws and weights the particles' poses (:class:`FilterSpec` ``proposal``)."""
+
 
 @_static_pytree
 @dataclasses.dataclass(frozen=True)
@@ -279,7 +283,23 @@ class FilterSpec:
             or ``"bhhh"`` (the outer product of the per-return gradients as the curvature,
             :func:`jaxslam.filter.refine_pose_bhhh`; cheaper, less accurate).
         refine_stride: the refinement climbs eq. 4 on every ``refine_stride``-th return of
-            the scan (1: all); the weights always use all of them.
+            the scan (1: all); the weights use every ``weight_stride``-th.
+        proposal: how a step draws and weights the new poses. ``"motion"`` (default): from
+            the motion model, moved ``refine_steps`` steps up eq. 4 when that is above 0
+            (``refine_method``, ``refine_stride``), and weighted by eq. 4 at the final pose
+            (the note's plain proposal with 0 steps; with more, uncorrected for the moved
+            pose). ``"gmapping"``: GMapping's improved proposal with its importance weights
+            (:mod:`jaxslam.proposal`): ``refine_steps`` Newton steps to the mode of eq. 4 times
+            the motion density, in the motion noise's coordinates, a Gaussian fitted at
+            ``2 D + 1`` points around it, the pose drawn from that Gaussian and the weight
+            multiplied by its normaliser ``eta``. Its eq. 4 is the bilinear form (smooth in the
+            pose, without the occlusion test) on every ``weight_stride``-th return, tempered
+            by ``Params.likelihood_temperature``; it is not differentiated (zero gradient).
+        weight_stride: the weights use eq. 4 on every ``weight_stride``-th return of the scan
+            (1, default: all). Skipping beams is one of the two corrections for the
+            correlation between neighbouring beams that eq. 4's product over returns ignores
+            (GMapping's ``lskip``, *Probabilistic Robotics* section 6.3.4); the other is
+            ``Params.likelihood_temperature``. The map update always uses every return.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. ``None`` (default) drops the occlusion test from eq. 4: ``d_n = P_d`` for
@@ -308,6 +328,8 @@ class FilterSpec:
     refine_stride: int = 1
     update_map: bool = True
     motion_model: str = "note"
+    proposal: str = "motion"
+    weight_stride: int = 1
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -318,13 +340,19 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
-        for name, least in (("gate_cells", 0), ("refine_stride", 1)):
+        for name, least in (("gate_cells", 0), ("refine_stride", 1), ("weight_stride", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < least:
                 raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")
+        if self.proposal not in PROPOSALS:
+            raise ValueError(f"proposal must be one of {', '.join(PROPOSALS)}, "
+                             f"got {self.proposal!r}")
+        if self.proposal == "gmapping" and self.likelihood == "rfs":
+            raise ValueError("proposal 'gmapping' fits eq. 4's bilinear form; it cannot be "
+                             "combined with likelihood='rfs'")
         if self.motion_model not in MOTION_MODELS:
             raise ValueError(f"motion_model must be one of {', '.join(MOTION_MODELS)}, "
                              f"got {self.motion_model!r}")
@@ -365,6 +393,10 @@ class Params(NamedTuple):
             this (0 <=> occupancy 0.5).                                          shape=()
         resample_threshold: resample when ESS < threshold * S (0.5 -> S/2; 1.0 or more
             resamples every step; 0 never).                                     shape=()
+        likelihood_temperature: ``T >= 1`` divides eq. 4 in the weights (and in the
+            ``"gmapping"`` proposal's target): ``log w += log f / T``. 1 is the note's
+            likelihood; above 1 it tempers the product over returns, which treats correlated
+            neighbouring beams as independent (GMapping divides by its ``ogain``, 3).  shape=()
         alpha: the Renyi divergence order (reward only; alpha >= 0).             shape=()
     """
 
@@ -377,6 +409,7 @@ class Params(NamedTuple):
     opaque_logodds: jax.Array
     resample_threshold: jax.Array
     alpha: jax.Array
+    likelihood_temperature: jax.Array
 
 
 def default_params(**overrides) -> Params:
@@ -398,6 +431,7 @@ def default_params(**overrides) -> Params:
         opaque_logodds=0.0,
         resample_threshold=0.5,
         alpha=0.5,
+        likelihood_temperature=1.0,
     )
     unknown = set(overrides) - set(values)
     if unknown:
@@ -425,6 +459,7 @@ def validate_params(params: Params) -> None:
         ("logodds_clamp", np.all(p["logodds_clamp"] > 0), "> 0"),
         ("resample_threshold", np.all(p["resample_threshold"] >= 0), ">= 0"),
         ("alpha", np.all(p["alpha"] >= 0), ">= 0"),
+        ("likelihood_temperature", np.all(p["likelihood_temperature"] > 0), "> 0"),
     ]
     for name, ok, what in checks:
         if not ok:

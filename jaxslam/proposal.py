@@ -1,0 +1,158 @@
+"""GMapping's improved proposal, in the motion model's noise coordinates.
+
+Grisetti, Stachniss and Burgard (IEEE T-RO 23(1), 2007) draw each particle's new pose from an
+approximation of the *optimal* proposal ``p(x | Z, m_i, x_i, u) ∝ p(Z | m_i, x) p(x | x_i, u)``
+and multiply its weight by that proposal's normaliser
+
+    eta_i = ∫ p(Z | m_i, x) p(x | x_i, u) dx ≈ sum_j p(Z | m_i, x_j) p(x_j | x_i, u) Δ_j,
+
+evaluated at a few points ``x_j`` around the scan-matched mode, from which a Gaussian is also
+fitted. Here the same is done in the coordinates of the motion model's standard normals
+``e`` (:func:`jaxslam.motion.move`: ``x = move(x_i, u, e)``, ``e ~ N(0, I)``). The note's
+motion model moves a pose on a two-dimensional surface of the three-dimensional pose space
+(``(d', dphi')`` determine ``x, y, phi``), so it has no density in the pose; in ``e`` the
+prior is a plain standard normal, the change of variables needs no Jacobian, and
+
+    eta_i = ∫ exp(t(e)) de,   t(e) = log p(Z | m_i, move(x_i, u, e)) + log N(e; 0, I).
+
+Per particle (:func:`gaussian_proposal`):
+
+1. the mode ``e*`` of ``t``: Newton steps from a start ``e_0`` (the filter passes a draw from
+   the motion model, so different particles search different basins when eq. 4 has several
+   modes; measured on the loop route, Newton from ``e = 0`` alone stopped in a wrong basin
+   75 nats below the best at the third step, ``docs/decisions.md``), each the
+   saddle-free direction ``V |L|^-1 V^T grad`` of the Hessian ``-H = V L V^T``, clipped to
+   :data:`MAX_STEP` per coordinate, tried with its halvings and kept only if ``t`` rises;
+2. the Laplace Gaussian ``N(e*, S)``, ``S = V diag(1 / max(|L|, 1)) V^T`` (no wider than the
+   prior in any direction);
+3. ``t`` at the ``2 D + 1`` unscented points ``e* ± sqrt(D + 1) columns of chol(S)`` and
+   ``e*`` itself (weights ``1 / (2 (D + 1))`` and ``1 / (D + 1)``); with
+   ``rho_j = exp(t(e_j)) / N(e_j; e*, S)`` the normaliser is ``eta = sum_j w_j rho_j`` and the
+   fitted Gaussian has the ``w rho``-weighted mean and covariance of the points (GMapping's
+   fit). Both are exact when ``t`` is quadratic (the optimal proposal Gaussian);
+4. the new noise ``e = mu + chol(C) n`` from fresh standard normals ``n``.
+
+The weight update ``log w_i += log eta_i`` is GMapping's: it is the correct importance
+weight when the fitted Gaussian is the optimal proposal, and an approximation otherwise (its
+error is that of the Gaussian fit, small where the posterior of one step is close to
+Gaussian). ``tests/jaxslam/test_proposal.py`` checks it against enumerated posteriors.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["MAX_STEP", "ProposalFit", "gaussian_proposal"]
+
+MAX_STEP = 3.0
+"""The largest Newton step per coordinate, in standard deviations of the motion noise."""
+
+_BACKTRACK = (1.0, 0.5, 0.25, 0.125)
+_KAPPA = 1.0  # the unscented points' spread sqrt(D + kappa); kappa > 0 keeps all weights > 0
+_JITTER = 1e-6  # added to the fitted covariance's diagonal (noise units) before the Cholesky
+
+
+class ProposalFit(NamedTuple):
+    """What :func:`gaussian_proposal` found for one particle.
+
+    Attributes:
+        noise: the drawn noise ``e``.                                   shape=(D,)
+        log_eta: ``log eta``, the proposal's log normaliser.            shape=()
+        log_ratio: ``t(e) - log q(e)`` at the drawn noise, the exact
+            importance weight of the draw under the proposal ``q``
+            it was drawn from.                                          shape=()
+        mode: ``e*``, the mode of ``t``.                                shape=(D,)
+        mean: the fitted Gaussian's mean.                               shape=(D,)
+        cov: its covariance (``q`` is ``N(mean, inflate * cov)``).      shape=(D, D)
+    """
+
+    noise: jax.Array
+    log_eta: jax.Array
+    log_ratio: jax.Array
+    mode: jax.Array
+    mean: jax.Array
+    cov: jax.Array
+
+
+def _newton_mode(log_target, start, n_steps: int):
+    """The mode of ``log_target`` by saddle-free Newton steps from ``start`` (module docstring,
+    step 1)."""
+    def grad_with_value(e):
+        val, g = jax.value_and_grad(log_target)(e)
+        return g, (val, g)
+
+    hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
+    scales = jnp.asarray(_BACKTRACK, jnp.float32)
+
+    def body(_, e):
+        h, (val, g) = hess_grad_value(e)
+        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
+        delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        cand = e[None, :] + scales[:, None] * jnp.clip(delta, -MAX_STEP, MAX_STEP)[None, :]
+        vals = jax.vmap(log_target)(cand)
+        k = jnp.argmax(vals)
+        return jnp.where(vals[k] > val, cand[k], e)
+
+    mode = jax.lax.fori_loop(0, n_steps, body, jnp.asarray(start, jnp.float32))
+    h, (val, _) = hess_grad_value(mode)
+    return mode, val, h
+
+
+def gaussian_proposal(log_target, start, n_steps: int, normals,
+                      inflate: float = 1.0) -> ProposalFit:
+    """Fit GMapping's Gaussian proposal to ``exp(log_target)`` and draw from it.
+
+    Args:
+        log_target: ``e (D,) -> t(e)``, the log of likelihood times the standard normal prior
+            density of the motion noise (module docstring); smooth, JAX-traceable.
+        start: ``(D,)`` where the Newton steps start (D: 2 for the note's motion model, 3 for
+            odometry).
+        n_steps: Newton steps towards the mode (0: the Gaussian is fitted around ``start``).
+        normals: ``(D,)`` standard normals for the draw.
+        inflate: the draw is from ``N(mean, inflate * cov)`` (1: the fitted Gaussian, as
+            GMapping; above 1 a wider proposal, whose exact importance weights
+            ``log_ratio`` have lighter tails when ``t`` is not Gaussian).
+
+    Returns:
+        A :class:`ProposalFit` (the drawn noise, ``log eta`` and the fit).
+    """
+    d = start.shape[-1]
+    mode, _, h = _newton_mode(log_target, start, n_steps)
+    lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
+    lam = jnp.where(jnp.isfinite(lam), jnp.maximum(jnp.abs(lam), 1.0), 1.0)
+    vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, jnp.eye(d, dtype=vec.dtype))
+    chol = vec * (1.0 / jnp.sqrt(lam))[None, :]  # S = chol chol^T (not triangular: any root)
+    spread = math.sqrt(d + _KAPPA)
+    offsets = jnp.concatenate([jnp.zeros((1, d), jnp.float32), spread * chol.T,
+                               -spread * chol.T], axis=0)  # (2D + 1, D)
+    points = mode[None, :] + offsets
+    t = jax.vmap(log_target)(points)
+    t = jnp.where(jnp.isfinite(t), t, -jnp.inf)
+    # log N(e_j; e*, S): the standardised offsets are 0 and +-sqrt(D + kappa) unit vectors.
+    log_det_half = -0.5 * jnp.sum(jnp.log(lam))  # log |chol|
+    sq = jnp.concatenate([jnp.zeros((1,)), jnp.full((2 * d,), d + _KAPPA)])
+    log_q = -0.5 * sq - 0.5 * d * math.log(2.0 * math.pi) - log_det_half
+    log_wq = jnp.log(jnp.concatenate([jnp.full((1,), _KAPPA / (d + _KAPPA)),
+                                      jnp.full((2 * d,), 0.5 / (d + _KAPPA))]))
+    log_r = log_wq + t - log_q
+    log_eta = jax.scipy.special.logsumexp(log_r)
+    pi = jnp.exp(log_r - log_eta)
+    mean = pi @ points
+    dev = points - mean[None, :]
+    cov = (pi[:, None] * dev).T @ dev + _JITTER * jnp.eye(d, dtype=jnp.float32)
+    root = jnp.linalg.cholesky(inflate * cov)
+    ok = jnp.all(jnp.isfinite(root)) & jnp.isfinite(log_eta)
+    root = jnp.where(ok, root, math.sqrt(inflate) * chol)
+    centre = jnp.where(ok, mean, mode)
+    noise = centre + root @ normals
+    # log q(noise) for q = N(centre, root root^T): the draw's own standardised normals.
+    log_q = (-0.5 * (normals @ normals) - 0.5 * d * math.log(2.0 * math.pi)
+             - jnp.sum(jnp.log(jnp.abs(jnp.diag(root)))))
+    log_ratio = log_target(noise) - log_q
+    return ProposalFit(noise=noise, log_eta=log_eta, log_ratio=log_ratio, mode=mode, mean=mean,
+                       cov=cov)

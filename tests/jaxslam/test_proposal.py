@@ -1,0 +1,222 @@
+"""GMapping's improved proposal (``FilterSpec(proposal="gmapping")``, :mod:`jaxslam.proposal`).
+
+The weights are checked where the exact posterior can be enumerated:
+
+* a Gaussian target, where the fitted Gaussian and the normaliser are exact;
+* one step of the filter's proposal (:func:`jaxslam.filter.gmapping_proposal`, the note's
+  motion model) from particles at four different prior poses, with a known likelihood of the
+  new pose (a position-and-heading fix, Gaussian in the pose): the exact posterior of the new
+  pose is a mixture of four components, each the motion prior in its noise coordinates times
+  the likelihood, enumerated on a fine grid in float64 NumPy. The weighted mean and variance
+  of the GMapping proposal's particles converge to it (within a few standard errors at two
+  sample sizes); the uncorrected scheme (each pose moved to the likelihood's peak and weighted
+  by the likelihood there, what ``refine_steps`` does with eq. 4) does not.
+
+Where eq. 4 itself is the likelihood its landscape in the pose is rugged at the scale of a cell
+(the bilinear occupancy between a wall cell and a free one), the posterior of one step is not
+Gaussian there, and GMapping's Gaussian fit is an approximation (``docs/decisions.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxslam import filter as F
+from jaxslam import motion, proposal
+from jaxslam.spec import FilterSpec, GridSpec, Scan, default_params
+
+Z = 4.9  # two-sided normal quantile for 1e-6
+
+
+def test_gaussian_target_is_fitted_exactly():
+    """t(e) = log c + log N(e; m, C): eta = c, and the fit is N(m, C), from any start."""
+    m = jnp.asarray([0.7, -1.2], jnp.float32)
+    a = np.array([[0.3, 0.1], [0.1, 0.05]])
+    cov = jnp.asarray(a @ a.T + 0.01 * np.eye(2), jnp.float32)
+    prec = jnp.linalg.inv(cov)
+    log_c = 12.5
+    log_det = float(np.log(np.linalg.det(np.asarray(cov, np.float64))))
+
+    def target(e):
+        d = e - m
+        return log_c - 0.5 * d @ prec @ d - math.log(2 * math.pi) - 0.5 * log_det
+
+    for start in ([0.0, 0.0], [2.0, 1.0]):
+        fit = jax.jit(lambda s, n: proposal.gaussian_proposal(target, s, 3, n))(
+            jnp.asarray(start, jnp.float32), jnp.zeros(2))
+        # The Newton steps stop where t no longer changes in float32 (t ~ 12, one ulp 1e-6:
+        # |e - m| up to sqrt(2e-6 / 0.12) ~ 4e-3 along the widest direction); the fit from
+        # the points around it is exact for a Gaussian target whatever the centre.
+        np.testing.assert_allclose(np.asarray(fit.mode), np.asarray(m), atol=4e-3)
+        np.testing.assert_allclose(float(fit.log_eta), log_c, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fit.mean), np.asarray(m), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(fit.cov), np.asarray(cov), rtol=1e-4, atol=2e-6)
+    # the draws follow the fitted Gaussian
+    normals = jax.random.normal(jax.random.key(0), (20000, 2))
+    draws = jax.vmap(lambda n: proposal.gaussian_proposal(target, jnp.zeros(2), 3, n).noise)(
+        normals)
+    draws = np.asarray(draws, np.float64)
+    se = np.sqrt(np.diag(np.asarray(cov)) / len(draws))
+    assert np.all(np.abs(draws.mean(0) - np.asarray(m)) < Z * se)
+    np.testing.assert_allclose(np.cov(draws.T), np.asarray(cov), rtol=0.05)
+
+
+# ------------------------------------------------------------------ one step, enumerated
+
+U = np.array([0.1, 0.2])
+NOISE = (0.3, 0.05, 0.3, 0.3)  # sigma_d = 0.04, sigma_dphi = 0.09 at U
+X0 = np.array([0.45, 0.6, 0.3])
+OFFSETS = np.array([[-0.03, 0.0, 0.0], [0.0, 0.02, 0.05], [0.02, -0.01, -0.05],
+                    [0.05, 0.03, 0.1]])
+FIX = np.array([0.57, 0.64, 0.42])  # the likelihood's centre (x, y, phi)
+FIX_SD = np.array([0.015, 0.015, 0.04])
+SPEC = FilterSpec(grid=GridSpec(10, 10), n_particles=1, proposal="gmapping", refine_steps=6)
+PARAMS = default_params(motion_noise=NOISE)
+
+
+def _move64(prior, e):
+    """The note's motion model in float64 NumPy (turn dphi/2, move d, turn dphi/2)."""
+    sd = NOISE[0] * abs(U[0]) + NOISE[1] * abs(U[1])
+    sp = NOISE[2] * abs(U[0]) + NOISE[3] * abs(U[1])
+    d = U[0] + sd * e[..., 0]
+    dphi = U[1] + sp * e[..., 1]
+    mid = prior[2] + 0.5 * dphi
+    return np.stack([prior[0] + d * np.cos(mid), prior[1] + d * np.sin(mid),
+                     prior[2] + dphi], axis=-1)
+
+
+def _loglik64(x):
+    z = (x - FIX) / FIX_SD
+    return -0.5 * np.sum(z * z, axis=-1)
+
+
+def _loglik(x):
+    z = (x - jnp.asarray(FIX, jnp.float32)) / jnp.asarray(FIX_SD, jnp.float32)
+    return -0.5 * jnp.sum(z * z)
+
+
+def _exact():
+    h = 0.02
+    axis = np.arange(-375, 376) * h  # the noise's prior out to 7.5 sigma
+    e = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
+    comps = []
+    for off in OFFSETS:
+        x = _move64(X0 + off, e)
+        t = _loglik64(x) - 0.5 * np.sum(e * e, 1)
+        w = np.exp(t - t.max())
+        comps.append((math.log(w.sum()) + t.max(), x, w / w.sum()))
+    lm = np.array([c[0] for c in comps])
+    mix = np.exp(lm - lm.max())
+    mix /= mix.sum()
+    mean = sum(m * (w[:, None] * x).sum(0) for m, (_, x, w) in zip(mix, comps))
+    var = sum(m * (w[:, None] * (x - mean) ** 2).sum(0) for m, (_, x, w) in zip(mix, comps))
+    return mean, var, mix
+
+
+def _weighted(poses, log_w):
+    w = np.exp(np.asarray(log_w, np.float64) - np.max(log_w))
+    w /= w.sum()
+    p = np.asarray(poses, np.float64)
+    mean = (w[:, None] * p).sum(0)
+    return mean, (w[:, None] * (p - mean) ** 2).sum(0), 1.0 / np.sum(w * w)
+
+
+def _gmapping(key, replicas, spec):
+    priors = jnp.asarray(np.repeat(X0 + OFFSETS, replicas, axis=0), jnp.float32)
+    k1, k2 = jax.random.split(key)
+    starts = jax.random.normal(k1, priors.shape[:1] + (2,))
+    draws = jax.random.normal(k2, priors.shape[:1] + (2,))
+    fn = jax.jit(jax.vmap(lambda p, s, n: F.gmapping_proposal(
+        p, s, n, jnp.asarray(U, jnp.float32), _loglik, PARAMS, spec)))
+    return fn(priors, starts, draws)
+
+
+def _uncorrected(key, replicas):
+    """Motion draws moved to the likelihood's peak by Newton steps in the pose, weighted by
+    the likelihood at the moved pose (the refined proposal without a correction)."""
+    priors = jnp.asarray(np.repeat(X0 + OFFSETS, replicas, axis=0), jnp.float32)
+    normals = jax.random.normal(key, priors.shape[:1] + (2,))
+    moved = motion.sample_from_normals(priors, jnp.asarray(U, jnp.float32),
+                                       PARAMS.motion_noise, normals)
+
+    def refine(x):
+        for _ in range(3):
+            x = x - jnp.linalg.solve(jax.hessian(_loglik)(x), jax.grad(_loglik)(x))
+        return x
+
+    refined = jax.jit(jax.vmap(refine))(moved)
+    return refined, jax.vmap(_loglik)(refined)
+
+
+@pytest.mark.parametrize("variant", ["gmapping", "gmapping-is"])
+def test_gmapping_weights_converge_to_the_enumerated_posterior(variant):
+    mean, var, mix = _exact()
+    assert mix.max() > 3 * mix.min()  # the components' masses differ: the weights matter
+    spec = dataclasses.replace(SPEC, proposal=variant)
+    for replicas, seed in ((250, 1), (2500, 2)):
+        poses, log_w = _gmapping(jax.random.key(seed), replicas, spec)
+        m, v, ess = _weighted(poses, log_w)
+        assert ess > 0.3 * len(OFFSETS) * replicas
+        z_mean = np.abs(m - mean) / np.sqrt(var / ess)
+        z_var = np.abs(v - var) / (var * np.sqrt(2.0 / ess))  # SE of a variance, Gaussian
+        print(f"\n{variant} S={len(OFFSETS) * replicas} ESS {ess:.0f} z(mean) {np.round(z_mean, 2)}"
+              f" z(var) {np.round(z_var, 2)}")
+        assert np.all(z_mean < Z) and np.all(z_var < Z), (z_mean, z_var)
+
+
+def test_uncorrected_refinement_does_not_converge():
+    mean, var, _ = _exact()
+    poses, log_w = _uncorrected(jax.random.key(3), 2500)
+    m, v, ess = _weighted(poses, log_w)
+    z_mean = np.abs(m - mean) / np.sqrt(var / ess)
+    rel_var = v / var
+    print(f"\nuncorrected: ESS {ess:.0f} z(mean) {np.round(z_mean, 1)} var/exact "
+          f"{np.round(rel_var, 4)}")
+    # every particle ends on the likelihood's peak: the mean is off by many standard errors
+    # and the spread has collapsed
+    assert np.max(z_mean) > 2 * Z
+    assert np.all(rel_var < 0.01)
+
+
+def test_filter_step_uses_the_proposal_and_its_weights():
+    """F.step with proposal="gmapping" moves each particle by gmapping_proposal (with eq. 4's
+    bilinear form as the likelihood) and adds log eta to its log weight."""
+    from worlds import box_world
+
+    from experiments.sim.world import SensorConfig, known_map_logodds
+
+    world = box_world()
+    sensor = SensorConfig(n_beams=60, r_max=1.5, max_clutter=6)
+    spec = FilterSpec(grid=world.grid_spec, sensor=sensor.sensor_spec(), n_particles=3,
+                      proposal="gmapping", refine_steps=3, update_map=False)
+    params = default_params(resample_threshold=0.0, likelihood_temperature=3.0)
+    lo = jnp.asarray(known_map_logodds(world, (0.0, 0.0, 0.0), world.grid_spec))
+    prior = np.array([[0.4, 0.5, 0.2], [0.41, 0.49, 0.25], [0.6, 0.7, -0.3]], np.float32)
+    lw0 = np.log(np.array([0.2, 0.3, 0.5], np.float32))
+    state = F.FilterState(jnp.asarray(lw0), jnp.asarray(prior),
+                          jnp.broadcast_to(lo, (3,) + lo.shape))
+    u = jnp.asarray([0.1, 0.1], jnp.float32)
+    scan = Scan(*[jnp.asarray(a) for a in world.simulate_scan(
+        np.random.default_rng(0), np.array([0.5, 0.52, 0.25]), sensor)])
+    key = jax.random.key(4)
+    new, info = F.step(key, state, u, scan, params, spec)
+    key_motion, _ = jax.random.split(key)
+    starts = jax.random.normal(key_motion, (3, 2))
+    draws = jax.random.normal(jax.random.fold_in(key_motion, 1), (3, 2))
+    for i in range(3):
+        terms = F._bilinear_terms(lo, scan, params, spec, stride=1)
+        pose, lw = F.gmapping_proposal(state.poses[i], starts[i], draws[i], u,
+                                       lambda p: jnp.sum(terms(p)), params, spec)
+        np.testing.assert_allclose(np.asarray(new.poses[i]), np.asarray(pose), atol=1e-6)
+        np.testing.assert_allclose(float(info.log_likelihoods[i]), float(lw), rtol=1e-5)
+    want = lw0 + np.asarray(info.log_likelihoods)
+    want = want - np.log(np.sum(np.exp(want - want.max()))) - want.max()
+    np.testing.assert_allclose(np.asarray(new.log_weights), want, atol=1e-5)
+    # the log eta of a particle is finite and the weights moved
+    assert np.all(np.isfinite(np.asarray(info.log_likelihoods)))
