@@ -20,7 +20,7 @@ import numpy as np
 from experiments.errors import UserError
 from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
-from jaxslam.spec import REFINE_METHODS, FilterSpec
+from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
 from planning.planners import PLANNERS
 from planning.reward import STEP_WEIGHTS, RewardSettings
 from planning.settings import PlannerSettings
@@ -154,6 +154,15 @@ class MissionConfig:
                                 "per-return gradients)", choices=REFINE_METHODS)
     refine_stride: int = option(2, "the refined proposal climbs eq. 4 on every k-th return; "
                                 "the weights use all", _int_at_least(1))
+    proposal: str = option("motion", "the filter's proposal: motion (the note's, refined when "
+                           "refine_steps > 0, weights uncorrected) or gmapping / gmapping-is "
+                           "(GMapping's improved proposal with its importance weights)",
+                           choices=PROPOSALS)
+    weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
+                                "correlated beams); the map update uses all", _int_at_least(1))
+    likelihood_temperature: float = option(1.0, "eq. 4 in the weights is divided by this "
+                                           "(>= 1, against correlated beams)",
+                                           _number(1.0))
     gate_cells: int = option(FilterSpec.gate_cells, "eq. 3 credits each return to the "
                              "(2 G + 1)^2 cells around it; 0 = only the cell it lands in",
                              _int_at_least(0))
@@ -239,7 +248,13 @@ class MissionConfig:
                           n_particles=int(self.particles), refine_steps=int(self.refine_steps),
                           refine_method=self.refine_method,
                           refine_stride=int(self.refine_stride),
-                          gate_cells=int(self.gate_cells))
+                          gate_cells=int(self.gate_cells), proposal=self.proposal,
+                          weight_stride=int(self.weight_stride))
+
+    def params(self):
+        """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""
+        return self.sensor().params(alpha=float(self.alpha),
+                                    likelihood_temperature=float(self.likelihood_temperature))
 
 
 _DEFAULTS = MissionConfig()

@@ -161,7 +161,7 @@ class Mission:
         self._remap = mx.world_remap(self.grid, self.start_pose, self.world)
         self._free = mx.reachable_free(self.world, self.start_pose)
         self.spec = config.filter_spec(self.grid)
-        self.params = self.sensor.params(alpha=float(config.alpha))
+        self.params = config.params()
         self.settings = config.planner_settings()
         self.baseline = BaselineSettings()
         init, self._step, self._summary = _filter_engine(self.spec)

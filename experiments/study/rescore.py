@@ -113,7 +113,7 @@ def rescore(decisions: Sequence[SavedDecision], alphas: Sequence[float],
                 engines[(spec, settings)] = make_reward(spec, settings)
             fn = engines[(spec, settings)]
             for alpha in alphas:
-                params = cfg.sensor().params(alpha=float(alpha))
+                params = dataclasses.replace(cfg, alpha=float(alpha)).params()
                 rewards = np.asarray(fn(jnp.asarray(d.key), d.state, d.controls, d.mask,
                                         params), dtype=np.float64)
                 choice = renyi_choice(rewards, d.valid, d.kinds, d.path_lengths,
