@@ -51,7 +51,8 @@ from experiments.mission.config import MissionConfig, resolve_world
 from experiments.mission.outputs import MissionResult, write_outputs
 from experiments.sim.robot import TrueRobot
 from experiments.sim.world import filter_grid_spec
-from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate
+from jaxslam import se2_np
+from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate, pose_in_region
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec
 from planning import policy
@@ -192,6 +193,7 @@ class Mission:
         self.reason = ""
         self.detail = ""
         self._filter_seconds = 0.0  # scans, filter steps, estimates and frontiers per step
+        self._infos = []  # (ess, unique ancestors, pose mean, pose cov) of every filter step
         self._controls: list[np.ndarray] = []
         self._collided: list[bool] = []
         self._true = [self.robot.pose.copy()]
@@ -257,8 +259,9 @@ class Mission:
         t0 = time.perf_counter()
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
         key = jax.random.fold_in(self._key_filter, self.t)
-        self.state, _ = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
-                                   self.params)
+        self.state, info = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
+                                      self.params)
+        self._infos.append((info.ess, info.unique_ancestors, info.pose_mean, info.pose_cov))
         prob, pose, ent = self._summary(self.state)
         self.prob = np.asarray(prob)
         self.pose = np.asarray(pose, dtype=np.float64)
@@ -449,6 +452,21 @@ class Mission:
         return self.result()
 
     # -- results ------------------------------------------------------------------------------
+    def _diversity(self, true_world) -> dict:
+        """Is the filter's uncertainty honest: ESS before resampling, distinct ancestors, and
+        how often the true pose lies in the particles' 95 % region (:func:`pose_in_region`)."""
+        ess, anc, mean, cov = (np.stack([np.asarray(x[i]) for x in self._infos])
+                               for i in range(4))
+        true_map = se2_np.between(np.asarray(self.start_pose)[None, :], true_world)
+        inside = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32)))
+        self.history_diversity = dict(
+            ess=ess, unique_ancestors=anc, pose_in_95=inside,
+            pose_spread=np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)))
+        return dict(ess_median=float(np.median(ess)), ess_mean=float(np.mean(ess)),
+                    unique_ancestors_median=float(np.median(anc)),
+                    pose_coverage_95=float(np.mean(inside)))
+
+
     def result(self) -> MissionResult:
         """The :class:`MissionResult` of the mission so far."""
         est_map = np.asarray(self._est, dtype=np.float64)
@@ -482,6 +500,7 @@ class Mission:
             bans_lifted=int(self.n_lifted),
             shortened_controls=int(self.n_shortened),
             clusters_left=len(self.frontiers.kept),
+            **self._diversity(true_world),
             steps_to_coverage_90=mx.steps_to_fraction(self._coverage, 0.90),
             steps_to_coverage_95=mx.steps_to_fraction(self._coverage, 0.95),
             decision_log=[d.record for d in self.decisions if d.record is not None],
@@ -515,7 +534,7 @@ class Mission:
             controls=np.asarray(self._controls, dtype=np.float64).reshape(-1, 2),
             collided=np.asarray(self._collided, dtype=bool),
             entropy=np.asarray(self._entropy), n_clusters=np.asarray(self._clusters),
-            coverage=np.asarray(self._coverage),
+            coverage=np.asarray(self._coverage), diversity=self.history_diversity,
             pos_err=pos_err, head_err_deg=head_err, decisions=self.decisions,
             figure_decisions=self.figure_decisions)
 

@@ -22,7 +22,8 @@ METRIC_KEYS = (
     "final_entropy_observable", "coverage", "map_accuracy", "mean_position_error",
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
     "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
-    "tight_plans", "clusters_left", "steps_to_coverage_90", "steps_to_coverage_95",
+    "tight_plans", "clusters_left", "ess_median", "ess_mean", "unique_ancestors_median",
+    "pose_coverage_95", "steps_to_coverage_90", "steps_to_coverage_95",
     "decision_log", "ties", "revisits_chosen", "wall_time_s", "decision_time_s",
     "filter_time_s", "seed", "alpha", "planner", "world", "start_pose", "config", "settings",
 )
@@ -52,6 +53,9 @@ class MissionResult:
         entropy: ``(T+1,)`` whole-grid entropy (bits per cell) after each step.
         n_clusters: ``(T+1,)`` frontier clusters with more than 14 cells after each step.
         coverage: ``(T+1,)`` fraction of the true reachable free space mapped free.
+        diversity: ``(T+1,)`` arrays per filter step: ``ess`` (before resampling),
+            ``unique_ancestors``, ``pose_in_95`` (the true pose in the particles' 95 % region),
+            ``pose_spread`` (a.u., the particles' position standard deviation).
         pos_err, head_err_deg: ``(T+1,)`` pose errors.
         decisions: the :class:`Decision` list.
         figure_decisions: the decisions kept for pictures.
@@ -72,6 +76,7 @@ class MissionResult:
     entropy: np.ndarray
     n_clusters: np.ndarray
     coverage: np.ndarray
+    diversity: dict
     pos_err: np.ndarray
     head_err_deg: np.ndarray
     decisions: list
@@ -138,6 +143,7 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
     np.savez_compressed(out / "map_prob.npz", prob_world=result.prob_world.astype(np.float32))
     np.savez_compressed(out / "history.npz", entropy=result.entropy,
                         n_clusters=result.n_clusters, coverage=result.coverage,
+                        **{f"diversity_{k}": v for k, v in result.diversity.items()},
                         pos_err=result.pos_err,
                         head_err_deg=result.head_err_deg, controls=result.controls,
                         collided=result.collided)
@@ -149,8 +155,11 @@ def write_outputs(result: MissionResult, out_dir) -> Path:
               header=f"true trajectory (world frame), {label}")
     if result.config.figures:
         from experiments.figures.batch import plot_final_map
+        from experiments.figures.diversity import plot_diversity
 
         plot_final_map(out / "map.png", result)
+        plot_diversity(out / "diversity.png", result.diversity, result.pos_err,
+                       title=f"{label}: is the uncertainty honest?")
     if result.figure_decisions:
         from experiments.figures.decision import plot_decision
 
