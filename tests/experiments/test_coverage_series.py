@@ -39,3 +39,17 @@ def test_the_missions_coverage_series_ends_at_its_coverage():
     assert result.coverage[0] < 0.9 * result.coverage[-1]  # one scan does not map the room
     for f, key in ((0.90, "steps_to_coverage_90"), (0.95, "steps_to_coverage_95")):
         assert m[key] == mx.steps_to_fraction(result.coverage, f)
+
+
+def test_the_missions_diversity_metrics_are_those_of_its_series():
+    cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=12, draws=2, eval_steps=2,
+                        max_steps=30, decision_figures=0, figures=False, refine_steps=0)
+    result = Mission(cfg).run()
+    m, d = result.metrics, result.diversity
+    assert len(d["ess"]) == m["steps"] + 1  # the first scan's step too
+    assert np.all((d["ess"] >= 1.0 - 1e-4) & (d["ess"] <= cfg.particles + 1e-3))
+    assert np.all((d["unique_ancestors"] >= 1) & (d["unique_ancestors"] <= cfg.particles))
+    assert m["ess_median"] == float(np.median(d["ess"]))
+    assert m["unique_ancestors_median"] == float(np.median(d["unique_ancestors"]))
+    assert m["pose_coverage_95"] == float(np.mean(d["pose_in_95"]))
+    assert np.all(d["pose_spread"] >= 0.0)
