@@ -12,12 +12,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from experiments.errors import UserError
+from experiments.options import (
+    add_field_options,
+    check_fields,
+    int_at_least,
+    number,
+    option,
+)
 from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
@@ -32,70 +39,12 @@ __all__ = [
     "MissionConfig",
     "add_mission_options",
     "config_from_args",
-    "option",
     "resolve_world",
 ]
 
 REWARD_VARIANTS = ("eq7", "joint")
 ESTIMATORS = ("mean", "eq6")
 RETURN_MODELS = ("cell_centre", "exact")
-
-Check = Callable[[object], "str | None"]
-
-
-# -- checks: each returns None for a good value, else what the value must be ------------------
-def _int_at_least(lo: int) -> Check:
-    def check(v):
-        ok = isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo
-        return None if ok else f"an integer >= {lo}"
-    return check
-
-
-def _number(lo: float, hi: float = math.inf, lo_open: bool = False,
-            hi_open: bool = False) -> Check:
-    def check(v):
-        ok = (isinstance(v, (int, float, np.floating)) and not isinstance(v, bool)
-              and math.isfinite(v) and (v > lo if lo_open else v >= lo)
-              and (v < hi if hi_open else v <= hi))
-        if ok:
-            return None
-        if hi == math.inf:
-            return f"a finite number {'>' if lo_open else '>='} {lo:g}"
-        return f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-    return check
-
-
-def _one_of(choices: Sequence[str]) -> Check:
-    def check(v):
-        return None if v in choices else f"one of {', '.join(choices)}"
-    return check
-
-
-def _boolean(v):
-    return None if isinstance(v, bool) else "True or False"
-
-
-def option(default, help: str, check: Check | None = None, choices: Sequence[str] | None = None,
-           cli: bool = True, metavar: str | None = None):
-    """A :class:`MissionConfig` field: its default, help and check, declared once.
-
-    Args:
-        default: the default value.
-        help: one line for ``--help`` (the default is appended).
-        check: returns None for a good value, else what it must be; default: by ``choices``,
-            or a boolean check for a boolean default.
-        choices: the allowed strings (checked, and offered by ``--help``).
-        cli: whether :func:`add_mission_options` adds a command-line option for it.
-        metavar: the option's placeholder in ``--help``.
-    """
-    if check is None and choices is not None:
-        check = _one_of(choices)
-    if check is None and isinstance(default, bool):
-        check = _boolean
-    return dataclasses.field(default=default, metadata=dict(
-        help=help, check=check, choices=None if choices is None else tuple(choices), cli=cli,
-        metavar=metavar))
-
 
 @dataclasses.dataclass(frozen=True)
 class MissionConfig:
@@ -114,85 +63,85 @@ class MissionConfig:
                                  check=lambda v: None if v is None or (
                                      len(v) == 3 and all(math.isfinite(x) for x in v))
                                  else "three finite numbers", cli=False)
-    seed: int = option(0, "the one random seed of the mission", _int_at_least(0))
-    alpha: float = option(0.5, "Renyi divergence order, >= 0", _number(0.0))
-    particles: int = option(40, "S, number of particles", _int_at_least(1))
+    seed: int = option(0, "the one random seed of the mission", int_at_least(0))
+    alpha: float = option(0.5, "Renyi divergence order, >= 0", number(0.0))
+    particles: int = option(40, "S, number of particles", int_at_least(1))
     planner: str = option("renyi", "how to choose among the candidates", choices=PLANNERS)
     reward_variant: str = option("eq7", "likelihood inside gamma: eq7 (the note) or joint "
                                  "(pose and map)", choices=REWARD_VARIANTS)
     estimator: str = option("mean", "reward estimator over the draws: mean or eq6 (as printed)",
                             choices=ESTIMATORS)
-    draws: int = option(10, "J, hypothetical scans per evaluated step", _int_at_least(1))
-    eval_steps: int = option(10, "most evaluated steps per path", _int_at_least(1))
-    max_steps: int = option(400, "step cap", _int_at_least(1))
-    replan_every: int = option(100, "re-plan at least every N steps", _int_at_least(1))
+    draws: int = option(10, "J, hypothetical scans per evaluated step", int_at_least(1))
+    eval_steps: int = option(10, "most evaluated steps per path", int_at_least(1))
+    max_steps: int = option(400, "step cap", int_at_least(1))
+    replan_every: int = option(100, "re-plan at least every N steps", int_at_least(1))
     robot_radius: float = option(ROBOT_RADIUS_DEFAULT, "the true robot's radius (a.u.; "
-                                 "collisions)", _number(0.0))
+                                 "collisions)", number(0.0))
     plan_margin: float = option(0.05, "extra clearance of the planner's thinning beyond the "
-                                "robot's radius (a.u.)", _number(0.0))
+                                "robot's radius (a.u.)", number(0.0))
     step_length: float = option(0.1, "longest move of one control (a.u.)",
-                                _number(0.0, lo_open=True))
+                                number(0.0, lo_open=True))
     max_turn_deg: float = option(30.0, "largest rotation of one turn-in-place control; longer "
                                  "turns are split, a scan after each part",
-                                 _number(0.0, 180.0, lo_open=True))
+                                 number(0.0, 180.0, lo_open=True))
     waypoint_tolerance: float = option(0.05, "a waypoint this close to the estimate is reached "
-                                       "(a.u.)", _number(0.0))
+                                       "(a.u.)", number(0.0))
     frontier_gone_radius: float = option(0.2, "an exploration plan ends ('frontier_gone') when "
                                          "no kept frontier cell is this close to its target "
-                                         "(a.u.)", _number(0.0))
+                                         "(a.u.)", number(0.0))
     frontier_clearance: int = option(3, "a frontier cell lies more than this many cells from "
                                      "every occupied cell (PlannerSettings.occupied_clearance)",
-                                     _int_at_least(0))
-    decision_figures: int = option(3, "decision pictures to save (Figure 1)", _int_at_least(0))
+                                     int_at_least(0))
+    decision_figures: int = option(3, "decision pictures to save (Figure 1)", int_at_least(0))
     figures: bool = option(True, "save the final map figure (Figure 3)")
     return_model: str = option("cell_centre", "simulated sensor return: cell centre (the "
                                "filter's model) or exact intersection", choices=RETURN_MODELS)
     refine_steps: int = option(3, "gradient-refined proposal steps per filter step; 0 = the "
-                               "note's plain proposal", _int_at_least(0))
+                               "note's plain proposal", int_at_least(0))
     refine_method: str = option("newton", "curvature of the refined proposal's steps: newton "
                                 "(saddle-free, exact Hessian) or bhhh (outer product of "
                                 "per-return gradients)", choices=REFINE_METHODS)
     refine_stride: int = option(2, "the refined proposal climbs eq. 4 on every k-th return; "
-                                "the weights use all", _int_at_least(1))
+                                "the weights use all", int_at_least(1))
     proposal: str = option("motion", "the filter's proposal: motion (the note's, refined when "
                            "refine_steps > 0, weights uncorrected) or gmapping / gmapping-is "
                            "(GMapping's improved proposal with its importance weights)",
                            choices=PROPOSALS)
     weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
-                                "correlated beams); the map update uses all", _int_at_least(1))
+                                "correlated beams); the map update uses all", int_at_least(1))
     likelihood_temperature: float = option(1.0, "eq. 4 in the weights is divided by this "
                                            "(>= 1, against correlated beams)",
-                                           _number(1.0))
+                                           number(1.0))
     gate_cells: int = option(FilterSpec.gate_cells, "eq. 3 credits each return to the "
                              "(2 G + 1)^2 cells around it; 0 = only the cell it lands in",
-                             _int_at_least(0))
+                             int_at_least(0))
     tight_fallback: bool = option(True, "when no cluster is reachable, plan again on space "
                                   "thinned by the robot's own radius before ending")
     bumper: bool = option(True, "after a collision, give the filter the part of the control "
                           "the robot carried out before the wall stopped it")
     backoff: float = option(0.05, "after a collision, reverse this far (a.u.) before "
-                            "re-planning; 0: off", _number(0.0))
+                            "re-planning; 0: off", number(0.0))
     path_check: float = option(0.5, "after every step, re-plan ('blocked') when the next this "
                                "many a.u. of the plan come closer than the robot's radius to a "
-                               "mapped obstacle; 0: off", _number(0.0))
+                               "mapped obstacle; 0: off", number(0.0))
     safety_check: bool = option(True, "test each control on the latest scan and shorten or "
                                 "skip ('obstacle') an unsafe move")
     safety_margin: float = option(0.025, "a move is unsafe when it brings the robot closer "
                                   "than its radius plus this to a wall's returns (a.u.)",
-                                  _number(0.0))
+                                  number(0.0))
     safety_returns: int = option(3, "how many threatening returns make a move unsafe",
-                                 _int_at_least(1))
+                                 int_at_least(1))
     step_weights: str = option("mean", "how a path's evaluated steps make its reward: one, "
                                "stride (the note's sum) or mean (information per step)",
                                choices=STEP_WEIGHTS)
     tie_tolerance: float = option(0.01, "Renyi rewards within this fraction of the best tie; "
                                   "the shortest exploration path among them wins",
-                                  _number(0.0, 1.0, hi_open=True))
+                                  number(0.0, 1.0, hi_open=True))
     candidate_batch: int = option(1, "candidates the reward evaluates together",
-                                  _int_at_least(1))
+                                  int_at_least(1))
     save_decisions: int = option(0, "save the filter state and candidates of the first N "
                                  "decisions (decisions/*.npz) for jaxslam rescore",
-                                 _int_at_least(0))
+                                 int_at_least(0))
 
     def __post_init__(self):
         if self.start is not None:
@@ -200,12 +149,7 @@ class MissionConfig:
 
     def validate(self) -> None:
         """Raise :class:`UserError` naming the first bad field."""
-        for f in dataclasses.fields(self):
-            check = f.metadata.get("check")
-            value = getattr(self, f.name)
-            what = None if check is None else check(value)
-            if what is not None:
-                raise UserError(f"--{f.name.replace('_', '-')} must be {what}, got {value!r}")
+        check_fields(self)
         if self.world is not None and self.start is None:
             raise UserError(f"{self.world}: --world needs --start x,y,heading_deg")
 
@@ -288,27 +232,7 @@ def add_mission_options(p: argparse.ArgumentParser, sweep: bool = False,
                        help="a ROS map_server YAML file as the world (needs --start)")
         p.add_argument("--start", metavar="X,Y,HEADING_DEG", type=_parse_start_option,
                        help="start pose (world frame)")
-    for f in dataclasses.fields(MissionConfig):
-        md = f.metadata
-        if not md.get("cli", True) or f.name in exclude:
-            continue
-        default = defaults.get(f.name, getattr(_DEFAULTS, f.name))
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(default, bool):
-            if default:
-                p.add_argument(f"--no-{f.name.replace('_', '-')}", dest=f.name,
-                               action="store_false", help=f"turn off: {md['help']}")
-            else:
-                p.add_argument(flag, dest=f.name, action="store_true", help=md["help"])
-            continue
-        kw = dict(default=default, help=f"{md['help']} (default {default})")
-        if md.get("choices"):
-            kw["choices"] = list(md["choices"])
-        else:
-            kw["type"] = type(default)
-        if md.get("metavar"):
-            kw["metavar"] = md["metavar"]
-        p.add_argument(flag, **kw)
+    add_field_options(p, MissionConfig, exclude=exclude, defaults=defaults)
 
 
 def config_from_args(args: argparse.Namespace, **overrides) -> MissionConfig:
