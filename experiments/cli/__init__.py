@@ -39,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad option (2, its one line already printed)
+        return int(exc.code or 0)
     from jaxslam.runtime import retain_freed_memory
 
     retain_freed_memory()  # large XLA temporaries reused, not page-faulted in every step

@@ -41,8 +41,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    if args.runs < 1:
-        raise UserError(f"--runs must be >= 1, got {args.runs}")
     scenarios = [s for s in args.scenarios.split(",") if s]
     for s in scenarios:
         if s not in SCENARIOS:

@@ -7,6 +7,8 @@ frame), ``map_prob.npz``, ``history.npz``, ``trajectory_est.tum``, ``trajectory_
 
 from __future__ import annotations
 
+import argparse
+
 from experiments.mission import (
     add_mission_options,
     config_from_args,
@@ -17,10 +19,20 @@ from experiments.mission import (
 __all__ = ["add_batch_options", "add_mission_options", "config_from_args", "register", "run"]
 
 
+def _runs(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--runs must be >= 1, got {n}")
+    return n
+
+
 def add_batch_options(p, runs: int, runs_help: str, out: str) -> None:
     """The options shared by the batch commands ``mc`` and ``sweep`` (after
     :func:`add_mission_options`): runs, workers, the output folder; no decision pictures."""
-    p.add_argument("--runs", type=int, default=runs, help=f"{runs_help} (default {runs})")
+    p.add_argument("--runs", type=_runs, default=runs, help=f"{runs_help} (default {runs})")
     p.add_argument("--workers", type=int, default=1,
                    help="processes of the local Dask cluster (default 1: in this process); "
                         "not used with --scheduler or --cluster slurm")

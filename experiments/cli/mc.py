@@ -48,8 +48,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    if args.runs < 1:
-        raise UserError(f"--runs must be >= 1, got {args.runs}")
     if args.seed < 0:
         raise UserError(f"--seed must be >= 0 for a batch, got {args.seed}")
     base = config_from_args(args)

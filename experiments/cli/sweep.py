@@ -52,8 +52,6 @@ def run(args) -> int:
             raise UserError(f"--planner: unknown planner {p!r}; known: {', '.join(PLANNERS)}")
     if len(set(args.planner)) != len(args.planner):
         raise UserError("--planner values must be distinct")
-    if args.runs < 1:
-        raise UserError(f"--runs must be >= 1, got {args.runs}")
     if args.seed < 0:
         raise UserError(f"--seed must be >= 0 for a batch, got {args.seed}")
     base = config_from_args(args, alpha=float(args.alpha[0]), planner=args.planner[0])

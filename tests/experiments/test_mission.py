@@ -195,10 +195,9 @@ def test_bad_options_are_clear_errors_with_status_2(argv, message, capsys, tmp_p
 
 
 def test_unknown_planner_is_an_argparse_error_with_status_2(capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["explore", "--planner", "greedy"])
-    assert exc.value.code == 2
-    assert "invalid choice: 'greedy'" in capsys.readouterr().err
+    assert cli.main(["explore", "--planner", "greedy"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "invalid choice: 'greedy'" in err[0]
 
 
 def test_explore_command_writes_the_mission(tmp_path, capsys):

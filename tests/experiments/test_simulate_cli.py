@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from npz_edit import rewrite_npz
 
 from experiments.cli import main
 from experiments.errors import UserError
@@ -142,16 +143,7 @@ def test_option_errors_exit_2(capsys, box_map, tmp_path):
     assert read_route(tmp_path / "wall.txt").shape == (2, 2)
 
 
-def _rewrite(src, dst, **changes):
-    with np.load(src) as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    for k, v in changes.items():
-        if v is None:
-            del arrays[k]
-        else:
-            arrays[k] = v
-    np.savez(dst, **arrays)
-    return dst
+_rewrite = rewrite_npz
 
 
 def test_load_log_rejects_broken_logs(office_log, tmp_path):

@@ -20,13 +20,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from npz_edit import rewrite_npz
 from worlds import box_world
 
 from experiments.cli import main
-from experiments.sim.simulate import simulate
 from experiments.errors import UserError
 from experiments.io.params import load_params_json, save_params_json
 from experiments.sim.simlog import save_log
+from experiments.sim.simulate import simulate
 from experiments.sim.world import SensorConfig, filter_grid_spec
 from jaxslam import calibration
 from jaxslam.spec import FilterSpec, Scan, default_params
@@ -161,16 +162,7 @@ def test_cli_writes_params_and_figure(log_file, tmp_path, capsys):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
-def _corrupt(src, dst, **changes):
-    with np.load(src, allow_pickle=False) as npz:
-        arrays = {k: npz[k] for k in npz.files}
-    for k, v in changes.items():
-        if v is None:
-            del arrays[k]
-        else:
-            arrays[k] = v
-    np.savez(dst, **arrays)
-    return dst
+_corrupt = rewrite_npz
 
 
 def test_cli_bad_logs_and_options_exit_2_with_one_line(log_file, tmp_path, capsys):
