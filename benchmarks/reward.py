@@ -14,15 +14,17 @@ swing +-50 % between runs on these machines):
 * ``eq6``: the printed eq. 6 estimator;
 * ``occlusion``: the filter spec with ``likelihood_vis_sigmas=3`` (a depth buffer per
   (step, particle), 256 bins);
-* ``joint``: the pose-and-map divergence, on a reduced case (K = 1, E = 2; the row also gives
-  the per-(step, candidate) cost and its projection to the full case);
+* ``joint``: the pose-and-map divergence (``RewardSettings(likelihood="joint")``), the same
+  full case as ``default``; the summary gives its cost as a multiple of ``default``'s
+  (``joint_over_eq7``), both medians from the same process;
+* ``joint-shared``: the same with ``joint_base="shared"``;
 * ``numpy``: a NumPy reference of a reduced case, one (candidate, step) = J x S likelihoods
   and J hypothetical scans (a Python loop over draws, vectorised over particles and returns),
   projected x K E to the full case in the ``numpy_median_ms`` column.
 
 Peak memory is the process's ``resource.getrusage(RUSAGE_SELF).ru_maxrss``.
 
-Usage: ``python benchmarks/reward.py [--repeats N] [--json]``.
+Usage: ``python benchmarks/reward.py [--repeats N] [--variants default,joint] [--json]``.
 """
 
 from __future__ import annotations
@@ -150,6 +152,8 @@ def numpy_step(rng, lo, poses, grid, sensor, params):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--variants", default="default,eq6,occlusion,joint,numpy",
+                    help="comma-separated rows to run (default: all)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
@@ -172,24 +176,34 @@ def main(argv=None):
                              rewards=[round(float(x), 4) for x in rewards])
         return ms
 
+    want = set(args.variants.split(","))
+    unknown = want - {"default", "eq6", "occlusion", "joint", "joint-shared", "numpy"}
+    if unknown:
+        raise SystemExit(f"unknown variant(s): {', '.join(sorted(unknown))}")
+    want.add("default")  # every other row is compared with it
     default_ms = bench("default", spec, base, ctrl, mask)
-    bench("eq6", spec, dataclasses.replace(base, estimator="eq6"), ctrl, mask)
-    bench("occlusion", dataclasses.replace(spec, likelihood_vis_sigmas=3.0), base, ctrl, mask,
-          "depth buffer per (step, particle), 256 bins")
-    c1, m1 = candidates(1, 2)
-    joint_ms = bench("joint", spec, dataclasses.replace(base, likelihood="joint",
-                                                        max_eval_steps=2), c1, m1,
-                     "reduced: K=1, E=2")
-    results["joint"]["projected_full_ms"] = joint_ms / 2 * K * E
-
-    times = []
-    for i in range(max(3, args.repeats // 2)):
-        t = time.perf_counter()
-        numpy_step(np.random.default_rng(i), lo, poses.astype(np.float64), grid, spec.sensor,
-                   params)
-        times.append(time.perf_counter() - t)
-    np_step_ms = 1e3 * statistics.median(times)
-    numpy_ms = np_step_ms * K * E
+    if "eq6" in want:
+        bench("eq6", spec, dataclasses.replace(base, estimator="eq6"), ctrl, mask)
+    if "occlusion" in want:
+        bench("occlusion", dataclasses.replace(spec, likelihood_vis_sigmas=3.0), base, ctrl,
+              mask, "depth buffer per (step, particle), 256 bins")
+    if "joint" in want:
+        bench("joint", spec, dataclasses.replace(base, likelihood="joint"), ctrl, mask,
+              "pose-and-map divergence")
+    if "joint-shared" in want:
+        bench("joint-shared", spec, dataclasses.replace(base, likelihood="joint",
+                                                        joint_base="shared"), ctrl, mask,
+              "joint, one particle's free-space part")
+    np_step_ms = numpy_ms = None
+    if "numpy" in want:
+        times = []
+        for i in range(max(3, args.repeats // 2)):
+            t = time.perf_counter()
+            numpy_step(np.random.default_rng(i), lo, poses.astype(np.float64), grid,
+                       spec.sensor, params)
+            times.append(time.perf_counter() - t)
+        np_step_ms = 1e3 * statistics.median(times)
+        numpy_ms = np_step_ms * K * E
     maxrss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     print(f"Renyi reward on paper-office {grid.height} x {grid.width}, S={S}, J={J}, "
@@ -197,24 +211,29 @@ def main(argv=None):
     print(f"{'variant':<11}{'K':>4}{'E':>4}{'median ms':>12}{'compile s':>11}  note")
     for name, k, e, ms, cs, note in rows:
         print(f"{name:<11}{k:>4}{e:>4}{ms:>12.1f}{cs:>11.1f}  {note}")
-    print(f"{'numpy':<11}{1:>4}{1:>4}{np_step_ms:>12.1f}{'':>11}  reduced case: one (candidate, "
-          f"step); x{K * E} = {numpy_ms:.0f} ms projected")
-    print(f"joint projected to K={K}, E={E}: {results['joint']['projected_full_ms']:.0f} ms")
+    if np_step_ms is not None:
+        print(f"{'numpy':<11}{1:>4}{1:>4}{np_step_ms:>12.1f}{'':>11}  reduced case: one "
+              f"(candidate, step); x{K * E} = {numpy_ms:.0f} ms projected")
+    for name in ("joint", "joint-shared"):
+        if name in results:
+            print(f"{name} / eq7 (default) per decision: "
+                  f"{results[name]['median_ms'] / default_ms:.2f}x")
     print(f"peak memory (maxrss): {maxrss_mb:.0f} MB")
     summary = dict(
         median_ms=default_ms,
         numpy_median_ms=numpy_ms,
         numpy_reduced_step_ms=np_step_ms,
         numpy_note="NumPy reference of one (candidate, step), projected x K*E",
-        eq6_ms=results["eq6"]["median_ms"],
-        occlusion_ms=results["occlusion"]["median_ms"],
-        joint_reduced_ms=joint_ms,
-        joint_projected_ms=results["joint"]["projected_full_ms"],
         compile_s=results["default"]["compile_s"],
         maxrss_mb=maxrss_mb,
         K=K, L=L, E=E, J=J, S=S, grid=[grid.height, grid.width],
         rewards=results["default"]["rewards"],
+        **{f"{name.replace('-', '_')}_ms": r["median_ms"] for name, r in results.items()
+           if name != "default"},
     )
+    for name in ("joint", "joint-shared"):
+        if name in results:
+            summary[f"{name.replace('-', '_')}_over_eq7"] = results[name]["median_ms"] / default_ms
     if args.json:
         print(json.dumps(summary))
     return 0

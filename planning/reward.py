@@ -43,8 +43,11 @@ Likelihood inside gamma (``likelihood=``):
   ``A_i(beta) = sum_{n visible} log(1 - r_in + r_in L_in(Z)^beta)``, ``L_in = 1 - d + d S_in``
   (the clutter factor cancels in ``D_alpha``). The same stable form is used with
   ``eps x_i = A_i(alpha) - A_i(1) - eps log gamma_1``, each cell's
-  ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as ``log1p(r L expm1(eps log L) / (1 - r + r L))``.
-  It costs a scatter of eq. 3 per (particle, draw).
+  ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as
+  ``log1p(r L expm1(eps log L) / (1 - r + r L))``, and the sum over particles formed as a
+  logsumexp where it is far from 1 (:func:`joint_divergence_per_draw`; checked against a
+  float64 enumeration of every map of a small grid in the tests). It costs about 7x the
+  default per decision (``benchmarks/reward.py``, ``docs/decisions.md``).
 
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
@@ -141,6 +144,12 @@ class RewardSettings:
         estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
             printed eq. 6 with ``gamma_1`` normalised over the draws).
         likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
+        joint_base: the joint form's scan-independent part (the visible cells without a
+            return, summed over the window within ``R_max``): ``"particle"`` (default) for each
+            particle at its own pose in its own map, as the model has it; ``"shared"`` that of
+            the highest-weight particle for all of them (one window per step instead of S:
+            faster, and exact when the particles agree; it drops the part of the pose
+            information that the cells *without* returns carry).
         vis_bins: bearing bins of the reward's depth buffers (the filter uses 1024).
         vis_ray_step: sample spacing of the reward's visibility rays, in cells.
         scan_ray_step: sample spacing of the hypothetical scans' beams, in cells.
@@ -156,6 +165,7 @@ class RewardSettings:
     tie_tolerance: float = 1e-4
     estimator: str = "mean"
     likelihood: str = "eq7"
+    joint_base: str = "particle"
     vis_bins: int = 256
     vis_ray_step: float = 1.0
     scan_ray_step: float = 1.0
@@ -178,6 +188,8 @@ class RewardSettings:
             bad("estimator", "'mean' or 'eq6'")
         if self.likelihood not in ("eq7", "joint"):
             bad("likelihood", "'eq7' or 'joint'")
+        if self.joint_base not in ("particle", "shared"):
+            bad("joint_base", "'particle' or 'shared'")
         for name in ("vis_ray_step", "scan_ray_step"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -188,7 +200,7 @@ class RewardSettings:
 # The estimator math (pure, testable on enumerated likelihood tables)
 # --------------------------------------------------------------------------------------------
 
-def divergence_from_terms(log_w, a_one, eps_y, y0, alpha):
+def divergence_from_terms(log_w, a_one, eps_y, y0, alpha, log_space: bool = False):
     """``D_alpha(Z^j)`` per draw from generic terms (the stable form of the module docstring).
 
     With ``Lambda_j = logsumexp_i(log w_i + a_one[i, j])`` (``log gamma_1``) and
@@ -203,6 +215,12 @@ def divergence_from_terms(log_w, a_one, eps_y, y0, alpha):
         eps_y: ``(S, J)`` as above.
         y0: ``(S, J)`` as above.
         alpha: scalar, ``>= 0``.
+        log_space: also form ``log sum_i pi_ij exp(eps_y[i, j])`` as a logsumexp and use it
+            wherever it is not small (``|.| >= 0.5``, no cancellation there). Without it the
+            sum is formed in linear space and clipped (``log1p`` floored at ``log 1e-7``, each
+            term capped at ``e^80``), which caps ``D`` near ``16 / |eps|`` and ``80 / eps``:
+            harmless for eq. 7, whose ``D`` is at most ``log(1 / w_min)``, but the joint form's
+            map terms reach hundreds of nats, so it passes ``True``.
 
     Returns:
         ``(D (J,), log_gamma_1 (J,))``.
@@ -220,7 +238,11 @@ def divergence_from_terms(log_w, a_one, eps_y, y0, alpha):
     t_big = jnp.exp(jnp.minimum(log_pi + eps_y, 80.0)) - pi
     t = jnp.sum(jnp.where(small, t_small, t_big), axis=0)
     eps_safe = jnp.where(tiny, 1.0, eps)
-    generic = jnp.log1p(jnp.maximum(t, -1.0 + 1e-7)) / eps_safe
+    generic = jnp.log1p(jnp.maximum(t, -1.0 + 1e-7))
+    if log_space:
+        lse = logsumexp(log_pi + eps_y, axis=0)
+        generic = jnp.where(jnp.abs(lse) < 0.5, generic, lse)
+    generic = generic / eps_safe
     # With |eps| tiny, T / eps is the pi-mean of y to first order; use the series.
     m1 = jnp.sum(pi * y0, axis=0)
     m2 = jnp.sum(pi * y0 * y0, axis=0)
@@ -499,61 +521,176 @@ def _update_slack(vspec: FilterSpec, params: Params):
     return vspec.update_vis_slack
 
 
-def _joint_terms(pose, logodds, depth, scan, params: Params, vspec: FilterSpec, eps):
-    """``A_i(1)``, ``A_i(alpha) - A_i(1)`` and its ``eps -> 0`` slope for one particle and draw,
-    without the visible cells' scan-independent part (added by :func:`_joint_base`)."""
-    grid = vspec.grid
-    hw = grid.n_cells
-    flat, value, _ = measurement.ratio_stencil(pose, scan, params, vspec)
-    flat = flat.reshape(-1)
-    value = value.reshape(-1)
-    ok = value > 0
-    ratio = measurement.scatter_ratio(flat, value, hw)  # eq. 3
-    count = measurement.scatter_ratio(flat, ok.astype(jnp.float32), hw)
-    s_n = ratio[flat]
-    cnt = jnp.maximum(count[flat], 1.0)
-    cx, cy = grid.cell_centre(*grid.unflatten(flat))
-    vis = raycast.points_visible(cx - pose[0], cy - pose[1], depth, grid, vspec.sensor,
-                                 slack=_update_slack(vspec, params))
-    r = jax.nn.sigmoid(logodds.reshape(-1)[flat])
-    d = jnp.where(vis & ok, params.p_d, 0.0)
-    a1, da, da0 = _cell_terms(r, d, s_n, eps)
-    b1, db, db0 = _cell_terms(r, d, jnp.zeros_like(s_n), eps)
-    wgt = jnp.where(ok, 1.0 / cnt, 0.0)
-    return (jnp.sum(wgt * (a1 - b1)), jnp.sum(wgt * (da - db)), jnp.sum(wgt * (da0 - db0)))
-
-
 def _cell_terms(r, d, s_n, eps):
     """Per cell: ``log P(1)``, ``log P(alpha) - log P(1)`` and ``d/d alpha`` of it at 1, with
     ``P(beta) = 1 - r + r L^beta``, ``L = 1 - d + d S``."""
-    lg = jnp.log(jnp.maximum(1.0 - d + d * s_n, 1e-30))  # log L
-    p1 = 1.0 - r + r * jnp.exp(lg)
-    logp1 = jnp.log(jnp.maximum(p1, 1e-30))
-    rl = r * jnp.exp(lg) / jnp.maximum(p1, 1e-30)  # r L / P(1)
-    x = eps * lg
-    expm = jnp.where(jnp.abs(x) < 50.0, jnp.expm1(jnp.clip(x, -50.0, 50.0)), jnp.exp(jnp.minimum(x, 80.0)))
+    big_l = jnp.maximum(1.0 - d + d * s_n, 1e-30)  # L, eq. 2's factor
+    lg = jnp.log(big_l)
+    p1 = jnp.maximum(1.0 - r + r * big_l, 1e-30)
+    logp1 = jnp.log(p1)
+    rl = r * big_l / p1  # r L / P(1)
+    # L^eps - 1; beyond |eps log L| = 50 it is -1 or huge either way (exp(80) is finite).
+    expm = jnp.expm1(jnp.clip(eps * lg, -50.0, 80.0))
     diff = jnp.log1p(jnp.maximum(rl * expm, -1.0 + 1e-7))
     return logp1, diff, rl * lg
 
 
-def _joint_base(pose, logodds, depth, params: Params, vspec: FilterSpec, eps):
-    """Scan-independent part of the joint terms, over every visible cell (``S_n = 0``)."""
-    vis = raycast.cell_visibility(pose[:2], depth, vspec.grid, vspec.sensor,
-                                  slack=_update_slack(vspec, params))
+def _joint_cell_tables(logodds, params: Params, eps):
+    """The scan-independent cell terms of the joint form, per particle, ``3 x (S, H, W)``.
+
+    For a visible cell without a return (``S_n = 0``, ``d = P_d``): ``log P(1)``,
+    ``log P(alpha) - log P(1)`` and its ``eps -> 0`` slope (:func:`_cell_terms`). Computed once
+    per reward call; the visible cells of each predicted pose are summed from them.
+    """
     r = jax.nn.sigmoid(logodds)
-    d = jnp.where(vis, params.p_d, 0.0)
-    a1, da, da0 = _cell_terms(r, d, jnp.zeros_like(r), eps)
-    return jnp.sum(a1), jnp.sum(da), jnp.sum(da0)
+    return _cell_terms(r, params.p_d, jnp.zeros_like(r), eps)
+
+
+def _window_shape(vspec: FilterSpec) -> tuple[int, int]:
+    """Rows and columns of the window that holds every cell within ``R_max`` of a pose."""
+    n = 2 * int(math.ceil(vspec.sensor.r_max / vspec.grid.resolution)) + 1
+    return min(vspec.grid.height, n), min(vspec.grid.width, n)
+
+
+def _joint_base(pose, depth, tables, params: Params, vspec: FilterSpec):
+    """The joint terms' scan-independent part for one particle and pose, ``(3,)``: the sums of
+    ``tables`` (``(3, H, W)``, :func:`_joint_cell_tables`) over the cells visible from
+    ``pose`` with the map update's slack (``FilterSpec.update_vis_slack``).
+
+    Only the window of cells within ``R_max`` is tested (:func:`_window_shape`, clamped into the
+    grid), and the visibility mask and the window are materialised before the masked sum: fused,
+    XLA recomputed the visibility per table (5x slower, ``docs/decisions.md``).
+    """
+    grid = vspec.grid
+    wh, ww = _window_shape(vspec)
+    row0, col0 = grid.cell_of(pose[0], pose[1])
+    r0 = jnp.clip(row0 - wh // 2, 0, grid.height - wh)
+    c0 = jnp.clip(col0 - ww // 2, 0, grid.width - ww)
+    win = jax.lax.dynamic_slice(tables, (0, r0, c0), (3, wh, ww))
+    rows = r0 + jnp.arange(wh, dtype=jnp.int32)[:, None]
+    cols = c0 + jnp.arange(ww, dtype=jnp.int32)[None, :]
+    dx, dy = grid.cell_offset(rows, cols, pose[0], pose[1])
+    vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor,
+                                 slack=_update_slack(vspec, params)).astype(jnp.float32)
+    win, vis = jax.lax.optimization_barrier((win, vis))
+    return jnp.sum(win * vis[None], axis=(1, 2))
+
+
+def _joint_draw_terms(poses, logodds_flat, depth, scans, tables, params: Params,
+                      vspec: FilterSpec, eps):
+    """The joint terms' scan-dependent part, ``3 x (S, J)``: over the cells with returns,
+    ``log P(1)``, ``log P(alpha) - log P(1)`` and its slope less the same at ``S_n = 0``.
+
+    Eq. 3's summands for every (particle, draw) come from one vectorised
+    :func:`jaxslam.measurement.ratio_stencil`; their sums per cell, ``S_n``, need the returns
+    grouped by cell, which the one scatter-add of eq. 3 does in a grid-sized buffer carried
+    through a loop over the ``S J`` pairs: each pair zeroes the cells it touches, adds its
+    returns' ``(g / (lambda c), 1)`` there and reads back ``(S_n, count)``, so no pair pays for
+    a fresh ``H x W`` buffer (a new zeroed grid per pair, the earlier form, cost 20x the eq. 7
+    reward; ``docs/decisions.md``). A cell with ``k`` returns adds ``1 / k`` of its term from
+    each of them.
+    """
+    grid = vspec.grid
+    hw = grid.n_cells
+    s, j = poses.shape[0], scans.ranges.shape[0]
+    stencil = jax.vmap(jax.vmap(measurement.ratio_stencil, in_axes=(None, 0, None, None)),
+                       in_axes=(0, None, None, None))
+    flat, value, _ = stencil(poses, scans, params, vspec)  # (S, J, M, G*G)
+    flat = flat.reshape(s * j, -1)
+    value = value.reshape(s * j, -1)
+    ok = value > 0
+    flat, payload = jax.lax.optimization_barrier(
+        (flat, jnp.stack([value, ok.astype(jnp.float32)], -1)))
+
+    def body(buf, xs):
+        f, v = xs
+        buf = buf.at[f].set(0.0, mode="promise_in_bounds")
+        buf = buf.at[f].add(v, mode="promise_in_bounds")
+        return buf, buf[f]
+
+    _, got = jax.lax.scan(body, jnp.zeros((hw, 2), jnp.float32), (flat, payload))
+    s_n = got[..., 0].reshape(s, j, -1)
+    cnt = jnp.maximum(got[..., 1], 1.0).reshape(s, j, -1)
+    flat = flat.reshape(s, j, -1)
+    ok = (payload[..., 1] > 0).reshape(s, j, -1)  # from the barrier: no recomputed stencil
+
+    def terms(pose, dep, f, sn, c, k, base):
+        dx, dy = grid.cell_offset(*grid.unflatten(f), pose[0], pose[1])
+        vis = raycast.points_visible(dx, dy, dep, grid, vspec.sensor,
+                                     slack=_update_slack(vspec, params))
+        r = jax.nn.sigmoid(logodds_flat[base + f])
+        seen = vis & k
+        d = jnp.where(seen, params.p_d, 0.0)
+        a1, da, da0 = _cell_terms(r, d, sn, eps)
+        b1, db, db0 = _cell_terms(r, d, jnp.zeros_like(sn), eps)  # the cell without returns
+        wgt = jnp.where(seen, 1.0 / c, 0.0)
+        # One materialised (..., 3) array and one reduction: three reductions of the fused
+        # chain made XLA compute the chain three times (3x slower).
+        parts = jax.lax.optimization_barrier(
+            wgt[..., None] * jnp.stack([a1 - b1, da - db, da0 - db0], -1))
+        return jnp.sum(parts, axis=-2)
+
+    bases = jnp.arange(s, dtype=jnp.int32) * hw
+    out = jax.vmap(terms)(poses, depth, flat, s_n, cnt, ok, bases)  # (S, J, 3)
+    return out[..., 0], out[..., 1], out[..., 2]
+
+
+def joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, params: Params,
+                              vspec: FilterSpec, base: str = "particle"):
+    """``D_alpha(Z^j)`` of the joint (pose-and-map) form for every draw, and ``log gamma_1``.
+
+    ``log gamma_beta(Z) = logsumexp_i(log w_i + A_i(beta))`` with
+    ``A_i(beta) = sum_{n visible} log(1 - r_in + r_in L_in(Z)^beta)``, ``L_in = 1 - d + d S_in``
+    (eq. 3's sums under particle ``i``; the clutter factor, common to all particles, is left out
+    of ``A`` and added to ``log gamma_1`` for eq. 6's weights), in the stable form of
+    :func:`divergence_from_terms`.
+
+    Args:
+        poses: ``(S, 3)`` predicted poses.
+        log_w: ``(S,)`` log weights.
+        logodds: ``(S, H, W)`` the particles' maps.
+        depth: ``(S, N)`` their depth buffers at ``poses`` (``N = vspec.sensor.n_vis_bins``).
+        scans: :class:`~jaxslam.spec.Scan` of ``(J, M)`` arrays.
+        tables: :func:`_joint_cell_tables` of ``logodds`` at this ``alpha``.
+        params: ``p_d``, ``clutter_rate``, ``sigma_r``, ``sigma_b``, ``alpha``.
+        vspec: the reward's filter spec (grid, sensor, ``gate_cells``, ``update_vis_slack``).
+        base: ``"particle"`` or ``"shared"`` (:class:`RewardSettings` ``joint_base``).
+
+    Returns:
+        ``(D (J,), log_gamma_1 (J,))``.
+    """
+    alpha = params.alpha
+    eps = alpha - 1.0
+    stacked = jnp.stack(tables)  # (3, S, H, W)
+    if base == "shared":
+        k = jnp.argmax(log_w)
+        base = jnp.broadcast_to(_joint_base(poses[k], depth[k], stacked[:, k], params, vspec),
+                                (poses.shape[0], 3))
+    else:
+        base = jax.vmap(_joint_base, in_axes=(0, 0, 1, None, None))(
+            poses, depth, stacked, params, vspec)  # (S, 3)
+    a1, da, da0 = _joint_draw_terms(poses, logodds.reshape(-1), depth, scans, tables, params,
+                                    vspec, eps)  # 3 x (S, J)
+    a1 = a1 + base[:, 0:1]
+    da = da + base[:, 1:2]
+    da0 = da0 + base[:, 2:3]
+    lam_ = logsumexp((log_w - logsumexp(log_w))[:, None] + a1, axis=0)
+    d, lam = divergence_from_terms(log_w, a1, da - eps * lam_[None, :], da0 - lam_[None, :],
+                                   alpha, log_space=True)
+    lc = jax.vmap(lambda sc: jnp.sum(jnp.where(
+        sc.mask, measurement.log_clutter(sc.ranges, params, vspec.sensor), 0.0)))(scans)
+    return d, lam + lc
 
 
 def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
-                 spec: FilterSpec, settings: RewardSettings):
+                 spec: FilterSpec, settings: RewardSettings, tables=None):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
 
     Args:
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
         thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
-        chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``.
+        chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``;
+        tables: for the joint form, :func:`_joint_cell_tables` of ``logodds``.
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
@@ -567,6 +704,10 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
     scans = jax.vmap(hypothetical.draw_scan_in_stack,
                      in_axes=(0, None, 0, 0, None, None, None))(
         poses[chosen], thr_flat, chosen, noise, params, spec, settings.scan_ray_step)
+    if settings.likelihood == "joint":
+        d, lam1 = joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, params,
+                                            vspec, settings.joint_base)
+        return step_reward_from_draws(d, lam1, settings.estimator)  # eq. 6
     pre = jax.vmap(_scan_terms, in_axes=(0, None, None))(scans, params, spec)
     # Eq. 4 of every draw under every particle, (S, J).
     lo_flat = logodds.reshape(-1)
@@ -581,26 +722,7 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         per_draw = jax.vmap(measurement.log_likelihood, in_axes=(None, None, None, 0, None, None))
         log_lik = jax.vmap(per_draw, in_axes=(0, 0, 0, None, None, None))(
             poses, logodds, depth_l, scans, params, vspec)
-    alpha = params.alpha
-    if settings.likelihood == "eq7":
-        return divergence(log_lik, log_w, alpha, settings.estimator)  # eq. 6-7
-    eps = alpha - 1.0
-    base = jax.vmap(_joint_base, in_axes=(0, 0, 0, None, None, None))(
-        poses, logodds, depth, params, vspec, eps)  # 3 x (S,)
-    per_draw = jax.vmap(_joint_terms, in_axes=(None, None, None, 0, None, None, None))
-    a1, da, da0 = jax.lax.map(
-        lambda args: per_draw(*args, scans, params, vspec, eps),
-        (poses, logodds, depth))  # 3 x (S, J)
-    a1 = a1 + base[0][:, None]
-    da = da + base[1][:, None]
-    da0 = da0 + base[2][:, None]
-    lam_ = logsumexp((log_w - logsumexp(log_w))[:, None] + a1, axis=0)
-    d, lam = divergence_from_terms(log_w, a1, da - eps * lam_[None, :], da0 - lam_[None, :],
-                                   alpha)
-    # For eq. 6 weights, gamma_1 needs the clutter factor that cancels inside D.
-    lc = jax.vmap(lambda sc: jnp.sum(jnp.where(
-        sc.mask, measurement.log_clutter(sc.ranges, params, spec.sensor), 0.0)))(scans)
-    return step_reward_from_draws(d, lam + lc, settings.estimator)  # eq. 6
+    return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
 
 
 def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, params: Params,
@@ -625,6 +747,8 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     steps, weights = eval_schedule(mask, settings)
     s = spec.n_particles
+    tables = (_joint_cell_tables(state.logodds, params, params.alpha - 1.0)
+              if settings.likelihood == "joint" else None)
 
     def one_candidate(xs):
         u, m, st, wt, normals, pick, noise = xs
@@ -633,10 +757,23 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
             poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
             poses_eval = poses_path[st]  # (E, S, 3)
             chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
-            per_step = jax.vmap(_step_reward, in_axes=(0, None, None, None, None, 0, 0, None,
-                                                       None, None))(
-                poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise, params,
-                spec, settings)  # (E,)
+            if settings.likelihood == "eq7":
+                per_step = jax.vmap(_step_reward, in_axes=(0, None, None, None, None, 0, 0, None,
+                                                           None, None))(
+                    poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise,
+                    params, spec, settings)  # (E,)
+            else:
+                # One evaluated step at a time (the joint form's loop carries a grid-sized
+                # buffer, which a vmap over steps would multiply), skipping unused slots.
+                def one_step(xs):
+                    pe, ch, nz, w = xs
+                    return jax.lax.cond(
+                        w > 0,
+                        lambda _: _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat,
+                                               ch, nz, params, spec, settings, tables),
+                        lambda _: jnp.zeros((), jnp.float32), None)
+
+                per_step = jax.lax.map(one_step, (poses_eval, chosen, noise, wt))  # (E,)
             return path_reward(per_step, wt)
 
         # A padding slot (no control) has no evaluated step and reward 0; with candidates
