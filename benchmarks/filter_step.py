@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from jaxslam.spec import REFINE_METHODS
+from jaxslam.spec import PROPOSALS, REFINE_METHODS
 
 
 def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins,
@@ -143,6 +143,12 @@ def main(argv=None) -> int:
                     help="FilterSpec.refine_method (jaxslam.spec.REFINE_METHODS)")
     ap.add_argument("--refine-stride", type=int, default=1,
                     help="FilterSpec.refine_stride: refine on every k-th return")
+    ap.add_argument("--proposal", default="motion", choices=PROPOSALS,
+                    help="FilterSpec.proposal ('gmapping': corrected weights)")
+    ap.add_argument("--weight-stride", type=int, default=1,
+                    help="FilterSpec.weight_stride: weights on every k-th return")
+    ap.add_argument("--likelihood-temperature", type=float, default=1.0,
+                    help="Params.likelihood_temperature")
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
                          "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")
@@ -161,8 +167,10 @@ def main(argv=None) -> int:
     log, spec = _setup(args.particles)
     spec = dataclasses.replace(spec, refine_steps=args.refine_steps,
                                refine_method=args.refine_method,
-                               refine_stride=args.refine_stride)
-    params = log.sensor.params()
+                               refine_stride=args.refine_stride, proposal=args.proposal,
+                               weight_stride=args.weight_stride)
+    params = log.sensor.params()._replace(
+        likelihood_temperature=jnp.float32(args.likelihood_temperature))
     init, step = F.make_filter(spec)
     state = init()
     key = jax.random.PRNGKey(0)
@@ -222,6 +230,8 @@ def main(argv=None) -> int:
 
     label = f"refine={args.refine_steps}" + (
         f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
+    if args.proposal != "motion":
+        label = f"{args.proposal}, {args.refine_steps} steps, weight stride {args.weight_stride}"
     rows = [(f"jaxslam step (jit, {label})", jax_ms, args.repeats),
             ("NumPy float64 reference", np_ms, args.numpy_repeats)]
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "

@@ -16,6 +16,7 @@ import numpy as np
 from experiments import metrics
 from experiments.sim.world import filter_grid_spec
 from jaxslam import filter as F
+from jaxslam import se2_np
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec, Params, Scan
 
@@ -37,6 +38,9 @@ class MappingResult:
         ess: ``(T+1,)`` effective sample sizes.
         resampled: ``(T+1,)`` bool.
         log_marginal: ``(T+1,)`` log marginal likelihood increments.
+        unique_ancestors: ``(T+1,)`` distinct particles surviving each step's resampling.
+        pose_covered: ``(T+1,)`` bool, the true pose inside the particles' 95 % region
+            (:func:`jaxslam.filter.pose_in_region`, pose ``(x, y, phi)``, chi-square(3)).
         wall_time_s: filter time, compilation included.
     """
 
@@ -49,6 +53,8 @@ class MappingResult:
     resampled: np.ndarray
     log_marginal: np.ndarray
     wall_time_s: float
+    unique_ancestors: np.ndarray | None = None
+    pose_covered: np.ndarray | None = None
 
 
 def simulate_log(path, scenario: str = "paper-office", seed: int = 0, steps: int | None = None,
@@ -144,13 +150,16 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
     prob = np.asarray(F.map_estimate(state, spec))
     wall = time.perf_counter() - t0
     world = log.world()
+    true_map = se2_np.between(np.asarray(log.start_pose, np.float64),
+                              np.asarray(log.true_poses[: n + 1], np.float64))
+    covered = np.asarray(F.pose_in_region(info.pose_mean, info.pose_cov, true_map))
     return MappingResult(
         spec=spec, prob=prob,
         prob_world=metrics.map_to_world(prob, spec.grid, log.start_pose, world),
         est_world=metrics.trajectory_to_world(est, log.start_pose),
         true_world=np.asarray(log.true_poses[: n + 1], np.float64),
         ess=info.ess, resampled=info.resampled, log_marginal=info.log_marginal,
-        wall_time_s=wall)
+        wall_time_s=wall, unique_ancestors=info.unique_ancestors, pose_covered=covered)
 
 
 def score(result: MappingResult, log) -> dict:
@@ -169,6 +178,9 @@ def score(result: MappingResult, log) -> dict:
         "coverage": metrics.coverage(result.prob_world, world, log.start_pose),
         "resample_fraction": float(np.mean(result.resampled)),
         "mean_ess": float(np.mean(result.ess)),
+        "ess_median": float(np.median(result.ess)),
+        "unique_ancestors_median": float(np.median(result.unique_ancestors)),
+        "pose_coverage_95": float(np.mean(result.pose_covered)),
         "log_marginal_likelihood": float(np.sum(result.log_marginal)),
         "wall_time_s": float(result.wall_time_s),
     }

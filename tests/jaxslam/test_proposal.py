@@ -209,10 +209,14 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     key_motion, _ = jax.random.split(key)
     starts = jax.random.normal(key_motion, (3, 2))
     draws = jax.random.normal(jax.random.fold_in(key_motion, 1), (3, 2))
+    terms = F._bilinear_terms(lo, scan, params, spec, stride=1)
+
+    def loglik(p):
+        return jnp.sum(terms(p))
+
     for i in range(3):
-        terms = F._bilinear_terms(lo, scan, params, spec, stride=1)
-        pose, lw = F.gmapping_proposal(state.poses[i], starts[i], draws[i], u,
-                                       lambda p: jnp.sum(terms(p)), params, spec)
+        pose, lw = F.gmapping_proposal(state.poses[i], starts[i], draws[i], u, loglik, params,
+                                       spec)
         np.testing.assert_allclose(np.asarray(new.poses[i]), np.asarray(pose), atol=1e-6)
         np.testing.assert_allclose(float(info.log_likelihoods[i]), float(lw), rtol=1e-5)
     want = lw0 + np.asarray(info.log_likelihoods)

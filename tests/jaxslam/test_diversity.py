@@ -1,0 +1,102 @@
+"""The filter's diversity and calibration diagnostics: StepInfo's unique ancestors, the pose
+moments and the chi-square region test, against hand-computed cases and float64 NumPy."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from jaxslam import filter as F
+from jaxslam.spec import FilterSpec, GridSpec, Scan, SensorSpec, default_params
+
+
+def test_pose_in_region_hand_computed():
+    mean = jnp.asarray([0.0, 0.0, math.pi - 0.01])
+    cov = jnp.diag(jnp.asarray([1.0, 4.0, 0.01]))
+    # chi-square(3) 95 %: 7.8147; chi-square(2): 5.9915
+    cases = [([2.0, 0.0, math.pi - 0.01], 3, True),    # m2 = 4
+             ([3.0, 0.0, math.pi - 0.01], 3, False),   # 9
+             ([0.0, 5.5, math.pi - 0.01], 3, True),    # 7.5625
+             ([0.0, 5.7, math.pi - 0.01], 3, False),   # 8.1225
+             ([0.0, 0.0, -math.pi + 0.01], 3, True),   # heading 0.02 off across the wrap: 0.04
+             ([0.0, 0.0, -math.pi + 0.27], 3, False),  # 0.28 off: 7.84
+             ([2.3, 0.0, 0.0], 2, True),               # position only: 5.29
+             ([2.5, 0.0, 0.0], 2, False)]              # 6.25
+    for true, dims, want in cases:
+        got = bool(F.pose_in_region(mean, cov, jnp.asarray(true), dims=dims))
+        assert got == want, (true, dims)
+    # a collapsed cloud holds its mean only
+    assert bool(F.pose_in_region(mean, jnp.zeros((3, 3)), mean))
+    assert not bool(F.pose_in_region(mean, jnp.zeros((3, 3)), mean + jnp.asarray([1e-4, 0, 0])))
+    with pytest.raises(ValueError, match="dims"):
+        F.pose_in_region(mean, cov, mean, dims=1)
+    with pytest.raises(ValueError, match="level"):
+        F.pose_in_region(mean, cov, mean, level=1.0)
+
+
+def test_pose_in_region_covers_95_percent_of_gaussian_draws():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 3)) * np.array([0.02, 0.01, 0.003])[:, None]
+    cov = a @ a.T + np.diag([1e-5, 1e-5, 1e-6])
+    mean = np.array([1.0, -2.0, 0.4])
+    n = 20000
+    draws = rng.multivariate_normal(mean, cov, n)
+    inside = np.asarray(F.pose_in_region(jnp.asarray(mean, jnp.float32),
+                                         jnp.asarray(cov, jnp.float32),
+                                         jnp.asarray(draws, jnp.float32)))
+    # binomial(20000, 0.95): standard deviation 0.0015; 5 of them
+    assert abs(inside.mean() - 0.95) < 5 * math.sqrt(0.95 * 0.05 / n)
+    # and at another level through SciPy's quantile
+    inside80 = np.asarray(F.pose_in_region(jnp.asarray(mean, jnp.float32),
+                                           jnp.asarray(cov, jnp.float32),
+                                           jnp.asarray(draws, jnp.float32), level=0.8))
+    assert abs(inside80.mean() - 0.8) < 5 * math.sqrt(0.8 * 0.2 / n)
+    assert stats.chi2.ppf(0.95, 3) == pytest.approx(7.814727903251178)
+
+
+def test_pose_moments_against_float64():
+    rng = np.random.default_rng(1)
+    poses = np.column_stack([rng.normal(0.5, 0.1, 7), rng.normal(-1, 0.2, 7),
+                             math.pi + rng.normal(0, 0.05, 7)])
+    poses[:, 2] = (poses[:, 2] + math.pi) % (2 * math.pi) - math.pi  # straddles the wrap
+    lw = rng.normal(0, 1, 7)
+    mean, cov = F.pose_moments(jnp.asarray(poses, jnp.float32), jnp.asarray(lw, jnp.float32))
+    w = np.exp(lw - lw.max())
+    w /= w.sum()
+    phi = math.atan2(np.sum(w * np.sin(poses[:, 2])), np.sum(w * np.cos(poses[:, 2])))
+    want_mean = np.array([w @ poses[:, 0], w @ poses[:, 1], phi])
+    dev = np.column_stack([poses[:, 0] - want_mean[0], poses[:, 1] - want_mean[1],
+                           (poses[:, 2] - phi + math.pi) % (2 * math.pi) - math.pi])
+    want_cov = (w[:, None] * dev).T @ dev
+    np.testing.assert_allclose(np.asarray(mean), want_mean, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(cov), want_cov, rtol=1e-3, atol=1e-8)
+
+
+def test_unique_ancestors_counts_the_survivors():
+    grid = GridSpec(height=20, width=20, resolution=0.05, origin_x=-0.5, origin_y=-0.5)
+    sensor = SensorSpec(n_beams=8, max_clutter=2)
+    spec = FilterSpec(grid=grid, sensor=sensor, n_particles=12, update_map=False)
+    m = sensor.max_returns
+    scan = Scan(jnp.full((m,), 0.1), jnp.zeros((m,)), jnp.zeros((m,), bool))
+    state = F.init_state(spec)
+    # uneven prior weights: particle 0 holds 0.9 of the mass
+    lw = np.full(12, math.log(0.1 / 11))
+    lw[0] = math.log(0.9)
+    state = state._replace(log_weights=jnp.asarray(lw, jnp.float32))
+    u = jnp.asarray([0.1, 0.2], jnp.float32)
+    keep = default_params(resample_threshold=0.0)
+    _, info = F.step(jax.random.key(0), state, u, scan, keep, spec)
+    assert not bool(info.resampled) and int(info.unique_ancestors) == 12
+    new, info = F.step(jax.random.key(0), state, u, scan, default_params(), spec)
+    assert bool(info.resampled)
+    # the moved poses are distinct, so the distinct poses after resampling are the ancestors
+    n_unique = len(np.unique(np.round(np.asarray(new.poses), 7), axis=0))
+    assert int(info.unique_ancestors) == n_unique
+    # systematic resampling gives particle 0 floor or ceil of 0.9 * 12 copies
+    assert n_unique in (12 - 10 + 1, 12 - 11 + 1)
+    assert float(info.ess) == pytest.approx(1.0 / (0.81 + 11 * (0.1 / 11) ** 2), rel=1e-5)
