@@ -343,9 +343,13 @@ def test_no_recompile_for_new_params_or_new_log():
                             as_scan(*box_scan(rng, np.zeros(3))), p)
     assert step._cache_size() == 1
 
+    # jax.jit's cache belongs to the function (F.run), shared with other tests' jit wrappers
+    # of it: count what this test's second log adds, not the cache's absolute size
     run = jax.jit(F.run, static_argnums=(5,))
+    sizes = []
     for seed in (0, 1):
         scans = [box_scan(np.random.default_rng(seed + k), np.zeros(3)) for k in range(3)]
         scan = Scan(*[jnp.asarray(np.stack(a)) for a in zip(*scans)])
         run(jax.random.PRNGKey(seed), init(), jnp.zeros((3, 2)), scan, default_params(), spec)
-    assert run._cache_size() == 1
+        sizes.append(run._cache_size())
+    assert sizes[1] == sizes[0]
