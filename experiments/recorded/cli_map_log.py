@@ -97,7 +97,17 @@ def add_arguments(parser, log_option: bool = True) -> None:
     f.add_argument("--gate-cells", type=int, default=d.gate_cells)
     f.add_argument("--alphas", default=",".join(f"{a:g}" for a in d.alphas), metavar="A1,A2,A3,A4",
                    help="odometry noise (Probabilistic Robotics table 5.6; default %(default)s)")
+    f.add_argument("--search", default=",".join(f"{v:g}" for v in d.search),
+                   metavar="H_HALF,H_STEP,XY_HALF,XY_STEP",
+                   help="the scan-matching search before the refinement: heading half-width "
+                        "and step (rad), position half-width and step (m); 'none' to skip "
+                        "(default %(default)s)")
+    f.add_argument("--visibility", choices=["beams", "filter"], default=d.visibility,
+                   help="cells a scan updates: those the beams cross (default) or the "
+                        "filter's own depth buffer")
     for name, help_ in (("p_d", "detection probability"), ("clutter_rate", "clutter per scan"),
+                        ("prior_occupancy", "occupancy of a cell never seen"),
+                        ("search_sigma", "the search score's kernel width (m)"),
                         ("sigma_r", "range noise (m)"), ("sigma_b", "bearing noise (rad)"),
                         ("logodds_clamp", "log-odds bound"),
                         ("resample_threshold", "resample when ESS < this * S"),
@@ -154,7 +164,10 @@ def options_from_args(args):
         sigma_b=args.sigma_b, logodds_clamp=args.logodds_clamp,
         resample_threshold=args.resample_threshold, temperature=args.temperature,
         tile=args.tile, window_margin=args.window_margin, trajectory=args.trajectory,
-        seed=args.seed, max_scans=args.max_scans)
+        seed=args.seed, max_scans=args.max_scans, prior_occupancy=args.prior_occupancy,
+        search_sigma=args.search_sigma, visibility=args.visibility,
+        search=None if args.search.strip().lower() == "none" else _floats(args.search, 4,
+                                                                            "--search"))
     opts.check()
     return opts
 

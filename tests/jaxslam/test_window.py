@@ -59,14 +59,16 @@ def _route(n, start=(0.0, 0.0, 0.0), box=BOX):
     return poses, scans, [jnp.asarray(i, jnp.float32) for i in incs]
 
 
-def _specs(rows, cols, win, origin, refine=0, visibility="beams", search=None):
+def _specs(rows, cols, win, origin, refine=0, visibility="beams", search=None, n=S,
+           method="newton"):
     sensor = SensorSpec(n_beams=N_BEAMS, r_max=R_MAX, fov=math.pi, max_clutter=0)
     fwin = FilterSpec(grid=GridSpec(win * TILE, win * TILE, RES, 0.0, 0.0), sensor=sensor,
-                      n_particles=S, refine_steps=refine)
+                      n_particles=n, refine_steps=refine, refine_method=method)
     tiled = W.TiledSpec(filter=fwin, tile=TILE, rows=rows, cols=cols, origin_x=origin[0],
                         origin_y=origin[1], mount=MOUNT, fov=FOV, visibility=visibility,
                         search=search, search_sigma=RES)
-    ffull = FilterSpec(grid=tiled.map_grid, sensor=sensor, n_particles=S, refine_steps=refine)
+    ffull = FilterSpec(grid=tiled.map_grid, sensor=sensor, n_particles=n, refine_steps=refine,
+                       refine_method=method)
     return tiled, W.StepSpec(ffull, mount=MOUNT, fov=FOV, visibility=visibility,
                              search=search, search_sigma=RES)
 
@@ -82,8 +84,9 @@ def _run_both(tiled, full, n, params, start=(0.0, 0.0, 0.0), box=BOX):
     """The windowed step and the full-grid step side by side with the same keys."""
     _, scans, incs = _route(n, start, box)
     st = W.init_tiled(tiled, robot_pose=start, prior_logodds=PRIOR)
+    particles = tiled.filter.n_particles
     fs = F.FilterState(jnp.array(st.log_weights), jnp.array(st.poses),
-                       jnp.full((S,) + full.filter.grid.shape, PRIOR, jnp.float32))
+                       jnp.full((particles,) + full.filter.grid.shape, PRIOR, jnp.float32))
     step = W.make_windowed_step(tiled, donate=False)
     full_step = jax.jit(W.full_step, static_argnums=(6,))
     key = jax.random.PRNGKey(7)
@@ -155,7 +158,7 @@ def test_refined_proposal_and_search_in_the_window():
     rows = cols = 2 * k
     origin = (-rows * TILE * RES / 2, -cols * TILE * RES / 2)
     search = (math.radians(3), math.radians(1), 0.05, 0.025)
-    tiled, full = _specs(rows, cols, k, origin, refine=2, search=search)
+    tiled, full = _specs(rows, cols, k, origin, refine=1, search=search, n=3, method="bhhh")
     params = PARAMS._replace(resample_threshold=jnp.zeros((), jnp.float32))
     st, fs, _, _ = _run_both(tiled, full, 4, params)
     np.testing.assert_allclose(st.poses, fs.poses, atol=2e-5)
@@ -255,15 +258,15 @@ def test_search_recovers_an_offset_pose():
     # Map the room from the true pose, then search from a pose 3 deg and 5 cm off.
     k = W.window_tiles(R_MAX, 0.5, TILE * RES)
     search = (math.radians(6), math.radians(1), 0.1, 0.025)
-    _, full = _specs(k, k, k, (0.0, 0.0), search=search)
+    _, full = _specs(k, k, k, (0.0, 0.0), search=search, n=1)
     half = k * TILE * RES / 2
     box = (half - 1.96, half - 1.43, half + 2.54, half + 1.79)
     truth = (half, half, 0.2)
     _, scans, _ = _route(1, truth, box)
     params = PARAMS._replace(motion_noise=jnp.zeros(4, jnp.float32))
     laser = np.asarray(se2.compose(jnp.asarray(truth, jnp.float32), jnp.asarray(MOUNT)))
-    fs = F.FilterState(jnp.zeros(S) - math.log(S), jnp.broadcast_to(jnp.asarray(laser), (S, 3)),
-                       jnp.full((S,) + full.filter.grid.shape, PRIOR, jnp.float32))
+    fs = F.FilterState(jnp.zeros(1), jnp.broadcast_to(jnp.asarray(laser), (1, 3)),
+                       jnp.full((1,) + full.filter.grid.shape, PRIOR, jnp.float32))
     fs, _, _, _ = W.full_step(jax.random.PRNGKey(0), fs, jnp.zeros(3), *scans[0], params, full)
     off = laser + np.array([0.04, -0.03, math.radians(3)])
     sc = scans[0][0]
