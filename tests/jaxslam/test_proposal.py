@@ -224,3 +224,35 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     np.testing.assert_allclose(np.asarray(new.log_weights), want, atol=1e-5)
     # the log eta of a particle is finite and the weights moved
     assert np.all(np.isfinite(np.asarray(info.log_likelihoods)))
+
+
+def test_gmapping_with_the_odometry_model_uses_three_noise_coordinates():
+    """With ``motion_model="odometry"`` the proposal works in the three normals of the
+    rotation-translation-rotation model; on a Gaussian fix it still recovers the exact
+    normaliser of a (near-)Gaussian target."""
+    spec = FilterSpec(grid=GridSpec(10, 10), n_particles=1, proposal="gmapping",
+                      refine_steps=6, motion_model="odometry")
+    params = default_params(motion_noise=(0.05, 0.02, 0.1, 0.01))
+    inc = jnp.asarray([0.1, 0.01, 0.2], jnp.float32)
+    prior = jnp.asarray([0.45, 0.6, 0.3], jnp.float32)
+
+    def loglik(x):
+        z = (x - jnp.asarray([0.545, 0.635, 0.49])) / jnp.asarray([0.02, 0.02, 0.05])
+        return -0.5 * jnp.sum(z * z)
+
+    pose, log_eta = jax.jit(lambda s, n: F.gmapping_proposal(prior, s, n, inc, loglik, params,
+                                                             spec))(jnp.zeros(3), jnp.zeros(3))
+    assert np.all(np.isfinite(np.asarray(pose))) and np.isfinite(float(log_eta))
+    # the normaliser by brute force over the three noise coordinates (float64 grid)
+    from jaxslam import odometry
+
+    ax = np.linspace(-6, 6, 121)
+    e = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    x = np.asarray(odometry.sample_from_normals(jnp.broadcast_to(prior, (len(e), 3)), inc,
+                                                params.motion_noise, jnp.asarray(e, jnp.float32)),
+                   np.float64)
+    z = (x - np.array([0.545, 0.635, 0.49])) / np.array([0.02, 0.02, 0.05])
+    t = -0.5 * np.sum(z * z, 1) - 0.5 * np.sum(e * e, 1) - 1.5 * math.log(2 * math.pi)
+    h = ax[1] - ax[0]
+    exact = np.log(np.sum(np.exp(t - t.max())) * h ** 3) + t.max()
+    assert abs(float(log_eta) - exact) < 0.05, (float(log_eta), exact)
