@@ -134,23 +134,34 @@ def ratio_stencil(pose, scan: Scan, params: Params, spec: FilterSpec):
     return flat, value, nearest
 
 
-def scatter_ratio(flat, value, n_cells: int):
+def scatter_ratio(flat, value, n_cells: int, buffer=None):
     """Eq. 3's sum: scatter-add ``value`` into a flat buffer of ``n_cells`` cells.
 
     The one scatter of eq. 3 (the filter's over all particles at once, :func:`ratio_sum`'s
-    for one particle, the joint reward's per draw). Indices must lie in ``[0, n_cells)``
-    (:func:`ratio_stencil` clips them and gives a 0 value where it did).
+    for one particle, the joint reward's per (particle, draw)). Indices must lie in
+    ``[0, n_cells)`` (:func:`ratio_stencil` clips them and gives a 0 value where it did).
 
     Args:
         flat: int32 flat cell indices, any shape.
-        value: the contributions ``g_n(z) / (lambda c(z))``, ``flat``'s shape.
+        value: the contributions ``g_n(z) / (lambda c(z))``, ``flat``'s shape, or with
+            trailing components matching ``buffer``'s (the joint reward adds ``(value, 1)``
+            to count the returns too).
         n_cells: size of the buffer (``H * W``, or ``S * H * W`` for a stack of grids).
+        buffer: ``None`` (a fresh zeroed buffer) or a ``(n_cells, ...)`` buffer to reuse: the
+            cells in ``flat`` are zeroed first, the others keep whatever they held, so a loop
+            that carries it pays for the touched cells only (``docs/jax-cpu-notes.md``).
 
     Returns:
-        ``(n_cells,)`` the sums ``S_n``, in ``value``'s dtype.
+        The buffer holding the sums ``S_n`` at the cells in ``flat``: ``(n_cells,)`` in
+        ``value``'s dtype, or ``buffer``'s shape.
     """
-    out = jnp.zeros((n_cells,), value.dtype)
-    return out.at[flat.reshape(-1)].add(value.reshape(-1), mode="promise_in_bounds")
+    idx = flat.reshape(-1)
+    if buffer is None:
+        out = jnp.zeros((n_cells,), value.dtype)
+        return out.at[idx].add(value.reshape(-1), mode="promise_in_bounds")
+    vals = value.reshape((idx.shape[0],) + buffer.shape[1:])
+    buffer = buffer.at[idx].set(0.0, mode="promise_in_bounds")
+    return buffer.at[idx].add(vals, mode="promise_in_bounds")
 
 
 def ratio_sum(pose, scan: Scan, params: Params, spec: FilterSpec):

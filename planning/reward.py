@@ -604,8 +604,7 @@ def _joint_draw_terms(poses, logodds_flat, depth, scans, tables, params: Params,
 
     def body(buf, xs):
         f, v = xs
-        buf = buf.at[f].set(0.0, mode="promise_in_bounds")
-        buf = buf.at[f].add(v, mode="promise_in_bounds")
+        buf = measurement.scatter_ratio(f, v, hw, buffer=buf)  # eq. 3, in place
         return buf, buf[f]
 
     _, got = jax.lax.scan(body, jnp.zeros((hw, 2), jnp.float32), (flat, payload))
