@@ -18,12 +18,14 @@ the log weights are ``lw[a] - stop_gradient(lw[a]) - log S``, equal to ``-log S`
 whose gradient carries the score of the ancestor weights. The forward pass is unchanged.
 
 ``make_filter(spec)`` returns a :class:`Filter` ``(init, step)`` in the manner of optax and
-blackjax; ``run`` replays a whole log as one ``lax.scan``.
+blackjax; ``run`` replays a whole log as one ``lax.scan``. The proposals live beside it: the
+refinement up eq. 4 in :mod:`jaxslam.refine` (:func:`refine_pose`, :func:`refine_pose_bhhh`),
+GMapping's proposal in :mod:`jaxslam.proposal` (:func:`gmapping_proposal`); both are
+re-exported here.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from typing import NamedTuple
@@ -32,26 +34,28 @@ import jax
 import jax.numpy as jnp
 
 from jaxslam import grid as grid_ops
-from jaxslam import measurement, motion, proposal, raycast, resampling, runtime
-from jaxslam.se2 import wrap_angle
+from jaxslam import measurement, moments, motion, raycast, refine, resampling, runtime
+from jaxslam.moments import pose_in_region, pose_moments
+from jaxslam.proposal import gmapping_proposal
+from jaxslam.refine import refine_pose, refine_pose_bhhh
 from jaxslam.spec import FilterSpec, Params, Scan
 
 __all__ = [
     "Filter",
     "FilterState",
     "StepInfo",
-    "make_filter",
-    "init_state",
-    "step",
-    "run",
-    "map_estimate",
-    "pose_estimate",
-    "pose_moments",
-    "pose_in_region",
     "gmapping_proposal",
+    "init_state",
+    "make_filter",
+    "map_estimate",
     "particle_step",
+    "pose_estimate",
+    "pose_in_region",
+    "pose_moments",
     "refine_pose",
     "refine_pose_bhhh",
+    "run",
+    "step",
 ]
 
 
@@ -144,134 +148,6 @@ def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     return measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
 
 
-IS_INFLATE = 2.0
-"""``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
-
-_REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
-_REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step tried
-
-
-def _bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec,
-                    stride: int | None = None):
-    """Eq. 4's per-return terms, bilinear and without the occlusion test, as ``pose -> (M',)``.
-
-    The smooth objective both refinements climb (:func:`refine_pose`, :func:`refine_pose_bhhh`)
-    and the GMapping proposal's likelihood, on every ``stride``-th return (default
-    ``spec.refine_stride``; ``M' = ceil(M / stride)``).
-    """
-    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
-    depth = jnp.zeros((spec.sensor.n_vis_bins,), jnp.float32)
-    k = spec.refine_stride if stride is None else stride
-    if k > 1:
-        scan = Scan(scan.ranges[::k], scan.bearings[::k], scan.mask[::k])
-    return lambda p: measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
-
-
-def _best_step(f, p, val, delta, scales, cap, clip_first: bool):
-    """The best of ``p + scale * delta`` over ``scales``, if it beats ``val = f(p)``; else ``p``.
-
-    A non-finite ``delta`` is no step. ``cap`` bounds each coordinate of the step: of ``delta``
-    before scaling (``clip_first``, the scales are fractions) or of each scaled step.
-    """
-    delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-    if clip_first:
-        cand = p[None, :] + scales[:, None] * jnp.clip(delta, -cap, cap)[None, :]
-    else:
-        cand = p[None, :] + jnp.clip(scales[:, None] * delta[None, :], -cap, cap)
-    vals = jax.vmap(f)(cand)
-    k = jnp.argmax(vals)
-    return jnp.where(vals[k] > val, cand[k], p)
-
-
-def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
-    """Newton ascent of the bilinear eq. 4 in the pose (``spec.refine_steps`` steps).
-
-    Each step takes the saddle-free Newton direction ``V (|L| + mu)^-1 V^T grad`` from the
-    eigen-decomposition ``-H = V L V^T`` of the 3 x 3 Hessian (``mu`` = 0.1 of the largest
-    ``|L|`` plus 1e-3), clips it to :data:`_REFINE_MAX_STEP`, tries it and its halvings
-    (:data:`_REFINE_BACKTRACK`) and keeps the best of them only if the likelihood rises.
-    Saddle-free, because eq. 4 is not concave a few milliradians off its peak, where a plain
-    damped Newton step is rejected (``docs/decisions.md``).
-
-    Args:
-        pose: ``(3,)`` the sampled pose to start from.
-        logodds: ``(H, W)`` the particle's prior map.
-        scan: padded scan ``(M,)``.
-        params, spec: model (``spec.refine_steps``, ``spec.refine_stride``).
-
-    Returns:
-        The refined ``(3,)`` pose.
-    """
-    terms = _bilinear_terms(logodds, scan, params, spec)
-
-    def f(p):
-        return jnp.sum(terms(p))
-
-    def grad_with_value(p):
-        val, g = jax.value_and_grad(f)(p)
-        return g, (val, g)
-
-    # Forward-over-reverse: one pass gives the Hessian, the gradient and the value.
-    hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
-    cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
-
-    scales = jnp.asarray(_REFINE_BACKTRACK, jnp.float32)
-
-    def body(_, p):
-        h, (val, g) = hess_grad_value(p)
-        # Saddle-free Newton: the curvature's magnitude in each eigendirection of -H, so the
-        # step climbs also where eq. 4 is not concave (away from the peak's basin).
-        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
-        lam = jnp.abs(lam) + 1e-3 + 0.1 * jnp.max(jnp.abs(lam))
-        delta = vec @ ((vec.T @ g) / lam)
-        # Backtracking: the best of the full step and its halvings, kept only if it climbs.
-        return _best_step(f, p, val, delta, scales, cap, clip_first=True)
-
-    return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
-
-
-# The outer product over-estimates the curvature away from the peak (every return's gradient
-# counts fully), so the step is also tried at two and four times its length (measured on the
-# box world of tests/jaxslam/test_refine.py: docs/decisions.md).
-_BHHH_SCALES = (4.0, 2.0, 1.0)
-_BHHH_DAMP = 0.01
-
-
-def refine_pose_bhhh(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
-    """Ascent of the bilinear eq. 4 with the outer-product (BHHH) curvature.
-
-    Eq. 4 is a sum of per-return terms ``l_z(theta)``; the step solves
-    ``(G + mu diag G + eps I) delta = sum_z grad l_z`` with ``G = sum_z grad l_z grad l_z^T``
-    (the Berndt-Hall-Hall-Hausman approximation of the negative Hessian, positive
-    semi-definite by construction, so no eigen-decomposition is needed), ``mu`` =
-    :data:`_BHHH_DAMP`. The per-return gradients come from one forward-mode pass with three
-    tangents. The step is tried at the multiples :data:`_BHHH_SCALES` of its length, each
-    clipped to :data:`_REFINE_MAX_STEP`, and the best is kept only if eq. 4 rises.
-    Arguments as :func:`refine_pose`; returns the refined ``(3,)`` pose.
-    """
-    terms = _bilinear_terms(logodds, scan, params, spec)
-
-    def terms_with_value(p):
-        t = terms(p)
-        return t, t
-
-    jac_terms = jax.jacfwd(terms_with_value, has_aux=True)
-    cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
-    scales = jnp.asarray(_BHHH_SCALES, jnp.float32)
-
-    def body(_, p):
-        jac, t = jac_terms(p)  # (M, 3), (M,)
-        val = jnp.sum(t)
-        g = jnp.sum(jac, axis=0)
-        gram = jac.T @ jac
-        damped = gram + _BHHH_DAMP * jnp.diag(jnp.diag(gram)) + 1e-3 * jnp.eye(3, dtype=gram.dtype)
-        delta = jnp.linalg.solve(damped, g)
-        return _best_step(lambda q: jnp.sum(terms(q)), p, val, delta, scales, cap,
-                          clip_first=False)
-
-    return jax.lax.fori_loop(0, spec.refine_steps, body, pose)
-
-
 def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
                   spec: FilterSpec):
     """One particle's move, weight and map update (the single-item form; tests use it).
@@ -319,7 +195,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         draw = jax.random.normal(jax.random.fold_in(key_motion, 1), normals.shape, jnp.float32)
 
         def one(pose, logodds, start, n):
-            terms = _bilinear_terms(logodds, scan, params, spec, stride=spec.weight_stride)
+            terms = refine.bilinear_terms(logodds, scan, params, spec, stride=spec.weight_stride)
             return gmapping_proposal(pose, start, n, control, lambda p: jnp.sum(terms(p)),
                                      params, spec)
 
@@ -335,8 +211,8 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
     poses = jax.vmap(motion.move, in_axes=(0, None, None, 0, None))(
         state.poses, control, params.motion_noise, normals, spec.motion_model)
     if spec.refine_steps > 0:
-        refine = refine_pose_bhhh if spec.refine_method == "bhhh" else refine_pose
-        refined = jax.vmap(refine, in_axes=(0, 0, None, None, None))(
+        climb = refine_pose_bhhh if spec.refine_method == "bhhh" else refine_pose
+        refined = jax.vmap(climb, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)
         # Straight-through: the forward pass takes the refined poses, the gradient sees the
         # refinement as a fixed shift of the sampled ones (differentiating the Newton steps
@@ -388,46 +264,6 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, inc
     return FilterState(log_w, poses, logodds), info
 
 
-def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec):
-    """GMapping's improved proposal for one particle (:mod:`jaxslam.proposal`).
-
-    The target in the motion noise's coordinates ``e`` is
-    ``t(e) = loglik(move(pose, u, e)) / T + log N(e; 0, I)``, ``T`` the likelihood temperature.
-    The filter's ``loglik`` is the bilinear eq. 4 (no occlusion test) of the particle's prior
-    map on every ``spec.weight_stride``-th return (:func:`step`).
-
-    Args:
-        pose: ``(3,)`` the particle's previous pose.
-        start: ``(D,)`` where the search for the mode starts (a motion-model draw).
-        normals: ``(D,)`` standard normals for the draw from the fitted Gaussian.
-        control: the step's control.
-        loglik: ``pose (3,) -> ()``, the log-likelihood of the scan at a pose.
-        params, spec: model (``spec.refine_steps`` Newton steps, ``spec.motion_model``,
-            ``spec.proposal``: ``"gmapping"`` weights by ``eta``, ``"gmapping-is"`` draws from
-            the Gaussian with :data:`IS_INFLATE` times its variance and weights by the exact
-            importance ratio ``exp(t(e)) / q(e)``).
-
-    Returns:
-        ``(new_pose (3,), log_weight ())``: the drawn pose and the weight's log factor.
-    """
-    d = start.shape[-1]
-    log_norm = -0.5 * d * math.log(2.0 * math.pi)
-
-    def target(e):
-        moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
-        return loglik(moved) / params.likelihood_temperature - 0.5 * (e @ e) + log_norm
-
-    if spec.proposal == "gmapping-is":
-        fit = proposal.gaussian_proposal(target, start, spec.refine_steps, normals,
-                                         inflate=IS_INFLATE)
-        log_w = fit.log_ratio
-    else:
-        fit = proposal.gaussian_proposal(target, start, spec.refine_steps, normals)
-        log_w = fit.log_eta
-    new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
-    return new_pose, log_w
-
-
 class Filter(NamedTuple):
     """A filter for one spec, as :func:`make_filter` builds it (optax's ``init``/``update`` pair).
 
@@ -472,77 +308,7 @@ def make_filter(spec: FilterSpec, donate: bool = True, retain_memory: bool = Tru
 
 def pose_estimate(state: FilterState):
     """Weighted mean position and circular mean heading, ``(3,)``."""
-    return _mean_pose(state.poses, state.log_weights)
-
-
-def _mean_pose(poses, log_weights):
-    w = jnp.exp(log_weights - jax.scipy.special.logsumexp(log_weights))
-    xy = jnp.sum(w[:, None] * poses[:, :2], axis=0)
-    c = jnp.sum(w * jnp.cos(poses[:, 2]))
-    sn = jnp.sum(w * jnp.sin(poses[:, 2]))
-    return jnp.concatenate([xy, jnp.arctan2(sn, c)[None]])
-
-
-def pose_moments(poses, log_weights):
-    """Weighted mean and covariance of particle poses.
-
-    The mean is :func:`pose_estimate`'s (weighted position, circular mean heading); the
-    covariance is of ``(x, y, wrap(phi - mean_phi))`` under the normalised weights.
-
-    Args:
-        poses: ``(S, 3)``.
-        log_weights: ``(S,)`` (need not be normalised).
-
-    Returns:
-        ``(mean (3,), cov (3, 3))``.
-    """
-    w = jnp.exp(log_weights - jax.scipy.special.logsumexp(log_weights))
-    mean = _mean_pose(poses, log_weights)
-    dev = jnp.concatenate([poses[:, :2] - mean[None, :2],
-                           wrap_angle(poses[:, 2:] - mean[2])], axis=1)
-    cov = (w[:, None] * dev).T @ dev
-    return mean, cov
-
-
-_CHI2 = {(0.95, 2): 5.991464547107979, (0.95, 3): 7.814727903251178}
-
-
-def pose_in_region(mean, cov, true_pose, level: float = 0.95, dims: int = 3):
-    """Whether a true pose lies inside the particles' ``level`` region (Gaussian, Mahalanobis).
-
-    The region is ``{x : (x - mean)^T cov^-1 (x - mean) <= chi2_dims(level)}`` over
-    ``(x, y, phi)`` (``dims=3``, the heading difference wrapped) or over the position alone
-    (``dims=2``). A covariance with a zero direction (particles all alike after
-    resampling) is floored at ``1e-12`` (a.u.^2, rad^2) on its diagonal, so such a region holds
-    the mean only. Any leading batch shape (e.g. ``(T, ...)`` from :func:`run`'s infos).
-
-    Args:
-        mean: ``(..., 3)`` from :func:`pose_moments` (or :class:`StepInfo` ``pose_mean``).
-        cov: ``(..., 3, 3)``.
-        true_pose: ``(..., 3)`` in the same (map) frame.
-        level: the region's probability; 0.95 (default) with ``dims`` 2 or 3, or any level
-            when SciPy is importable.
-        dims: 3 (pose) or 2 (position).
-
-    Returns:
-        ``(...)`` bool.
-    """
-    if dims not in (2, 3):
-        raise ValueError(f"dims must be 2 (position) or 3 (pose), got {dims!r}")
-    if not 0.0 < level < 1.0:
-        raise ValueError(f"level must be in (0, 1), got {level!r}")
-    q = _CHI2.get((level, dims))
-    if q is None:
-        from scipy.stats import chi2
-
-        q = float(chi2.ppf(level, dims))
-    mean = jnp.asarray(mean)
-    true_pose = jnp.asarray(true_pose)
-    dev = jnp.concatenate([true_pose[..., :2] - mean[..., :2],
-                           wrap_angle(true_pose[..., 2:] - mean[..., 2:])], axis=-1)[..., :dims]
-    c = jnp.asarray(cov)[..., :dims, :dims] + 1e-12 * jnp.eye(dims)
-    m2 = jnp.sum(dev * jnp.linalg.solve(c, dev[..., None])[..., 0], axis=-1)
-    return m2 <= q
+    return moments.mean_pose(state.poses, state.log_weights)
 
 
 def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = None):

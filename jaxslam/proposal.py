@@ -46,7 +46,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["MAX_STEP", "ProposalFit", "gaussian_proposal"]
+from jaxslam import motion
+from jaxslam.spec import FilterSpec, Params
+
+__all__ = ["IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal", "gmapping_proposal"]
 
 MAX_STEP = 3.0
 """The largest Newton step per coordinate, in standard deviations of the motion noise."""
@@ -156,3 +159,46 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
     log_ratio = log_target(noise) - log_q
     return ProposalFit(noise=noise, log_eta=log_eta, log_ratio=log_ratio, mode=mode, mean=mean,
                        cov=cov)
+
+
+IS_INFLATE = 2.0
+"""``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
+
+def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec):
+    """GMapping's improved proposal for one particle (:func:`gaussian_proposal`).
+
+    The target in the motion noise's coordinates ``e`` is
+    ``t(e) = loglik(move(pose, u, e)) / T + log N(e; 0, I)``, ``T`` the likelihood temperature.
+    The filter's ``loglik`` is the bilinear eq. 4 (no occlusion test) of the particle's prior
+    map on every ``spec.weight_stride``-th return (:func:`step`).
+
+    Args:
+        pose: ``(3,)`` the particle's previous pose.
+        start: ``(D,)`` where the search for the mode starts (a motion-model draw).
+        normals: ``(D,)`` standard normals for the draw from the fitted Gaussian.
+        control: the step's control.
+        loglik: ``pose (3,) -> ()``, the log-likelihood of the scan at a pose.
+        params, spec: model (``spec.refine_steps`` Newton steps, ``spec.motion_model``,
+            ``spec.proposal``: ``"gmapping"`` weights by ``eta``, ``"gmapping-is"`` draws from
+            the Gaussian with :data:`IS_INFLATE` times its variance and weights by the exact
+            importance ratio ``exp(t(e)) / q(e)``).
+
+    Returns:
+        ``(new_pose (3,), log_weight ())``: the drawn pose and the weight's log factor.
+    """
+    d = start.shape[-1]
+    log_norm = -0.5 * d * math.log(2.0 * math.pi)
+
+    def target(e):
+        moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
+        return loglik(moved) / params.likelihood_temperature - 0.5 * (e @ e) + log_norm
+
+    if spec.proposal == "gmapping-is":
+        fit = gaussian_proposal(target, start, spec.refine_steps, normals,
+                                         inflate=IS_INFLATE)
+        log_w = fit.log_ratio
+    else:
+        fit = gaussian_proposal(target, start, spec.refine_steps, normals)
+        log_w = fit.log_eta
+    new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
+    return new_pose, log_w

@@ -1,4 +1,8 @@
-"""Static specifications, traced parameters and the shape glossary.
+"""Static specifications, traced parameters and the shape glossary, in one file because they
+are the vocabulary every other module imports together: the glossary and conventions below
+define the shapes and frames that :class:`GridSpec`, :class:`SensorSpec`, :class:`FilterSpec`
+and :class:`Params` are written in, and most of the file's length is their field-by-field
+documentation, not code.
 
 Shape glossary (used in every docstring of the library):
 
@@ -279,9 +283,9 @@ class FilterSpec:
             0 (default) is the note's plain proposal. The weights are *not* corrected for the
             changed proposal, so this is an approximation.
         refine_method: how the refined proposal climbs eq. 4: ``"newton"`` (default: the
-            saddle-free Newton steps on the exact Hessian, :func:`jaxslam.filter.refine_pose`)
+            saddle-free Newton steps on the exact Hessian, :func:`jaxslam.refine.refine_pose`)
             or ``"bhhh"`` (the outer product of the per-return gradients as the curvature,
-            :func:`jaxslam.filter.refine_pose_bhhh`; cheaper, less accurate).
+            :func:`jaxslam.refine.refine_pose_bhhh`; cheaper, less accurate).
         refine_stride: the refinement climbs eq. 4 on every ``refine_stride``-th return of
             the scan (1: all); the weights use every ``weight_stride``-th.
         proposal: how a step draws and weights the new poses. ``"motion"`` (default): from

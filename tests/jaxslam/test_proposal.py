@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from jaxslam import filter as F
-from jaxslam import motion, proposal
+from jaxslam import motion, proposal, refine
 from jaxslam.spec import FilterSpec, GridSpec, Scan, default_params
 
 Z = 4.9  # two-sided normal quantile for 1e-6
@@ -209,7 +209,7 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     key_motion, _ = jax.random.split(key)
     starts = jax.random.normal(key_motion, (3, 2))
     draws = jax.random.normal(jax.random.fold_in(key_motion, 1), (3, 2))
-    terms = F._bilinear_terms(lo, scan, params, spec, stride=1)
+    terms = refine.bilinear_terms(lo, scan, params, spec, stride=1)
 
     def loglik(p):
         return jnp.sum(terms(p))
