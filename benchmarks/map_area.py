@@ -27,6 +27,8 @@ import numpy as np
 
 from jaxslam import filter as F
 from jaxslam import window as W
+from jaxslam.beams import beams_of
+from jaxslam.laser_step import StepSpec
 from jaxslam.runtime import retain_freed_memory
 from jaxslam.spec import FilterSpec, GridSpec, Scan, SensorSpec, default_params
 
@@ -45,7 +47,7 @@ def _scan(rng):
     returned = rng.uniform(size=N_BEAMS) > 0.03
     scan = Scan(jnp.asarray(np.where(returned, ranges, 0.0), jnp.float32),
                 jnp.asarray(bearings, jnp.float32), jnp.asarray(returned))
-    return scan, W.beams_of(ranges, returned, R_MAX)
+    return scan, beams_of(ranges, returned, R_MAX)
 
 
 def _median_ms(fn, state, repeats):
@@ -84,8 +86,8 @@ def main(argv=None) -> int:
     rows = []
     for side in [float(v) for v in args.sides.split(",")]:
         n = max(math.ceil(side / ts), k)
-        tiled = W.TiledSpec(filter=wspec, tile=TILE, rows=n, cols=n, origin_x=-n * ts / 2,
-                            origin_y=-n * ts / 2, search=(0.06, 0.01, 0.06, 0.03))
+        tiled = W.TiledSpec(step=StepSpec(wspec, search=(0.06, 0.01, 0.06, 0.03)), tile=TILE,
+                            rows=n, cols=n, origin_x=-n * ts / 2, origin_y=-n * ts / 2)
         state = W.init_tiled(tiled, robot_pose=(0.3, -0.2, 0.4), prior_logodds=-2.2)
         # A random map in the window's neighbourhood, shared between particles (slot 1).
         occ = np.where(rng.uniform(size=(TILE, TILE)) < 0.05, 3.0, -2.0).astype(np.float32)

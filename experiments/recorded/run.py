@@ -11,10 +11,10 @@
   travelled ``linear_update`` metres or turned ``angular_update`` radians (accumulated over
   the odometry between consecutive scans, as GMapping's ``linearUpdate``/``angularUpdate``),
   or ``temporal_update`` seconds have passed.
-* **The filter**: :mod:`jaxslam.window` on tiled maps sized from the odometry's extent plus the
-  sensor's range (grown when the robot leaves them); the control of a step is the odometry
-  increment since the last integrated scan; the sensor's beams, field of view and range come
-  from the log (``r_max`` caps the range the filter uses: returns beyond it count as no
+* **The filter**: :mod:`jaxslam.window` (the step of :mod:`jaxslam.laser_step`) on tiled maps
+  sized from the odometry's extent plus the sensor's range (grown when the robot leaves
+  them); the control of a step is the odometry increment since the last integrated scan; the
+  sensor's beams, field of view and range come from the log (``r_max`` caps the range the filter uses: returns beyond it count as no
   returns there, as GMapping's ``maxUrange``).
 * **Every scan gets a pose**: the trajectory of the best particle at the end (its ancestors'
   poses at the integrated scans, as GMapping reports), or the weighted mean after each step
@@ -39,6 +39,8 @@ import numpy as np
 from experiments.errors import UserError
 from experiments.recorded.log import RecordedLog, laser_to_robot, relative_odometry
 from jaxslam import window as W
+from jaxslam.beams import Beams
+from jaxslam.laser_step import VISIBILITIES, StepSpec
 from jaxslam.spec import REFINE_METHODS, FilterSpec, GridSpec, Scan, SensorSpec, default_params
 
 __all__ = [
@@ -74,10 +76,10 @@ class MapOptions:
         prior_occupancy: the occupancy of a cell never seen (:func:`jaxslam.window.init_tiled`).
         temperature: weights ``f(Z)^(1 / temperature)``.
         tile: cells per tile side of the tiled maps.
-        visibility: which cells a scan updates (:class:`~jaxslam.window.StepSpec`).
+        visibility: which cells a scan updates (:class:`~jaxslam.laser_step.StepSpec`).
         search: the scan-matching search before the refinement, ``(heading_half,
             heading_step, xy_half, xy_step)`` in rad and m, or ``None``
-            (:func:`jaxslam.window.search_pose`).
+            (:func:`jaxslam.scan_match.search_pose`).
         search_sigma: its kernel width (m).
         window_margin: the window covers ``r_max`` plus this round its centre (m).
         map_margin: the map covers the odometry's extent plus ``r_max`` plus this (m).
@@ -149,8 +151,8 @@ class MapOptions:
                             f"{self.likelihood!r}")
         if self.refine_method not in REFINE_METHODS:
             raise UserError(f"refine_method must be one of {', '.join(REFINE_METHODS)}")
-        if self.visibility not in W.VISIBILITIES:
-            raise UserError(f"visibility must be one of {', '.join(W.VISIBILITIES)}, got "
+        if self.visibility not in VISIBILITIES:
+            raise UserError(f"visibility must be one of {', '.join(VISIBILITIES)}, got "
                             f"{self.visibility!r}")
         if self.trajectory not in ("best", "mean"):
             raise UserError(f"trajectory must be 'best' or 'mean', got {self.trajectory!r}")
@@ -283,7 +285,7 @@ def scan_arrays(log: RecordedLog, indices: np.ndarray, r_max: float, beam_stride
 
     Returns:
         ``(ranges, bearings, mask, reach, blockable)``: the scans and their
-        :class:`~jaxslam.window.Beams` fields.
+        :class:`~jaxslam.beams.Beams` fields.
     """
     cols = np.arange(0, log.n_beams, beam_stride)
     r = log.ranges[indices][:, cols].astype(np.float32)
@@ -324,12 +326,12 @@ def _specs(log: RecordedLog, opts: MapOptions, r_max: float):
     r0 = math.floor(y0 / ts)
     cols_n = max(math.ceil(x1 / ts) - c0, k)
     rows_n = max(math.ceil(y1 / ts) - r0, k)
-    return W.TiledSpec(filter=fspec, tile=opts.tile, rows=rows_n, cols=cols_n,
-                       origin_x=c0 * ts, origin_y=r0 * ts,
-                       mount=tuple(float(v) for v in log.laser_pose), fov=fov,
-                       temperature=float(opts.temperature), visibility=opts.visibility,
-                       search=None if opts.search is None else tuple(float(v) for v in opts.search),
-                       search_sigma=float(opts.search_sigma))
+    step = StepSpec(fspec, mount=tuple(float(v) for v in log.laser_pose), fov=fov,
+                    temperature=float(opts.temperature), visibility=opts.visibility,
+                    search=None if opts.search is None else tuple(float(v) for v in opts.search),
+                    search_sigma=float(opts.search_sigma))
+    return W.TiledSpec(step=step, tile=opts.tile, rows=rows_n, cols=cols_n,
+                       origin_x=c0 * ts, origin_y=r0 * ts)
 
 
 def _growth(info_window, spec: W.TiledSpec):
@@ -388,12 +390,12 @@ def map_log(log: RecordedLog, options: MapOptions = MapOptions(), progress=None,
     done = 0
     for i in range(k):
         scan = Scan(jnp.asarray(ranges[i]), jnp.asarray(bearings[i]), jnp.asarray(mask[i]))
-        beams = W.Beams(jnp.asarray(reach[i]), jnp.asarray(blockable[i]))
+        beams = Beams(jnp.asarray(reach[i]), jnp.asarray(blockable[i]))
         state, info = step(keys[i], state, jnp.asarray(incs[i]), scan, beams, params)
         before[i] = np.asarray(info.poses)
         ancestors[i] = np.asarray(info.ancestors)
-        ess[i] = float(info.ess)
-        resampled[i] = bool(info.resampled)
+        ess[i] = float(info.step.ess)
+        resampled[i] = bool(info.step.resampled)
         lw = np.asarray(state.log_weights, np.float64)
         mean_laser[i] = _weighted_mean(np.asarray(state.poses, np.float64), lw)
         if i == 0:

@@ -9,7 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxslam import beams as B
 from jaxslam import filter as F
+from jaxslam import laser_step as L
+from jaxslam import scan_match as SM
 from jaxslam import se2
 from jaxslam import window as W
 from jaxslam.spec import FilterSpec, GridSpec, Scan, SensorSpec, default_params
@@ -54,7 +57,7 @@ def _route(n, start=(0.0, 0.0, 0.0), box=BOX):
         ok = r < R_MAX
         scans.append((Scan(jnp.asarray(np.where(ok, r, 0.0), jnp.float32),
                            jnp.asarray(BEARINGS, jnp.float32), jnp.asarray(ok)),
-                      W.beams_of(r, np.isfinite(r), R_MAX)))
+                      B.beams_of(r, np.isfinite(r), R_MAX)))
     incs = [np.zeros(3)] + [np.array([0.3, 0.0, 0.15])] * (n - 1)
     return poses, scans, [jnp.asarray(i, jnp.float32) for i in incs]
 
@@ -64,12 +67,13 @@ def _specs(rows, cols, win, origin, refine=0, visibility="beams", search=None, n
     sensor = SensorSpec(n_beams=N_BEAMS, r_max=R_MAX, fov=math.pi, max_clutter=0)
     fwin = FilterSpec(grid=GridSpec(win * TILE, win * TILE, RES, 0.0, 0.0), sensor=sensor,
                       n_particles=n, refine_steps=refine, refine_method=method)
-    tiled = W.TiledSpec(filter=fwin, tile=TILE, rows=rows, cols=cols, origin_x=origin[0],
-                        origin_y=origin[1], mount=MOUNT, fov=FOV, visibility=visibility,
-                        search=search, search_sigma=RES)
+    wstep = L.StepSpec(fwin, mount=MOUNT, fov=FOV, visibility=visibility, search=search,
+                       search_sigma=RES)
+    tiled = W.TiledSpec(step=wstep, tile=TILE, rows=rows, cols=cols, origin_x=origin[0],
+                        origin_y=origin[1])
     ffull = FilterSpec(grid=tiled.map_grid, sensor=sensor, n_particles=n, refine_steps=refine,
                        refine_method=method)
-    return tiled, W.StepSpec(ffull, mount=MOUNT, fov=FOV, visibility=visibility,
+    return tiled, L.StepSpec(ffull, mount=MOUNT, fov=FOV, visibility=visibility,
                              search=search, search_sigma=RES)
 
 
@@ -88,7 +92,7 @@ def _run_both(tiled, full, n, params, start=(0.0, 0.0, 0.0), box=BOX):
     fs = F.FilterState(jnp.array(st.log_weights), jnp.array(st.poses),
                        jnp.full((particles,) + full.filter.grid.shape, PRIOR, jnp.float32))
     step = W.make_windowed_step(tiled, donate=False)
-    full_step = jax.jit(W.full_step, static_argnums=(6,))
+    full_step = jax.jit(L.full_step, static_argnums=(6,))
     key = jax.random.PRNGKey(7)
     infos = []
     for i in range(n):
@@ -115,10 +119,12 @@ def test_window_covering_the_grid_equals_the_full_grid_step_exactly():
     for p in range(S):
         np.testing.assert_array_equal(W.assemble(st, tiled, particle=p), fs.logodds[p])
     for info, finfo, idx, before in infos:
-        assert bool(info.resampled) and bool(finfo.resampled)
+        assert bool(info.step.resampled) and bool(finfo.resampled)
         np.testing.assert_array_equal(info.ancestors, idx)
         np.testing.assert_array_equal(info.poses, before)
-        np.testing.assert_array_equal(info.log_likelihoods, finfo.log_likelihoods)
+        for a, b in zip(info.step, finfo):  # the window's origin is the map's: no shift
+            np.testing.assert_array_equal(a, b)
+        assert int(info.step.unique_ancestors) == len(set(np.asarray(idx).tolist()))
     assert len({tuple(np.asarray(i[2])) for i in infos}) > 1  # not the identity every time
     # The maps are not trivial: walls and free space were written.
     assert np.sum(np.asarray(fs.logodds[0]) > 1.0) > 20
@@ -146,7 +152,9 @@ def test_window_inside_a_larger_map_equals_the_full_grid_step():
     np.testing.assert_allclose(st.poses, fs.poses, atol=2e-6)
     np.testing.assert_allclose(st.log_weights, fs.log_weights, atol=1e-5)
     for info, finfo, _, _ in infos:
-        np.testing.assert_allclose(info.log_likelihoods, finfo.log_likelihoods, rtol=1e-5)
+        np.testing.assert_allclose(info.step.log_likelihoods, finfo.log_likelihoods, rtol=1e-5)
+        # The pose mean comes back to the map frame (the window's is shifted).
+        np.testing.assert_allclose(info.step.pose_mean, finfo.pose_mean, atol=2e-6)
     for p in range(S):  # float32: a few ulps of the positions shifted by metres
         np.testing.assert_allclose(W.assemble(st, tiled, particle=p), fs.logodds[p],
                                    rtol=1e-5, atol=1e-5)
@@ -174,7 +182,7 @@ def test_fov_mask_against_atan2():
     poses = jnp.array([[0.03, 0.01, 0.3], [1.01, -0.97, -2.9], [-1.52, 1.23, 1.7]])
     xs, ys = grid.cell_centres()
     for fov in [(-math.pi / 2, math.pi / 2), (-0.4, 1.1), (-2.3, 2.3)]:
-        got = np.asarray(W.fov_mask(poses, grid, fov))
+        got = np.asarray(B.fov_mask(poses, grid, fov))
         for s, p in enumerate(np.asarray(poses, np.float64)):
             b = np.arctan2(ys[:, None] - p[1], xs[None, :] - p[0]) - p[2]
             b = (b - fov[0]) % (2 * np.pi)  # bearing measured from lo, in [0, 2 pi)
@@ -225,8 +233,8 @@ def test_beam_visibility_hand_computed():
     def seen(rng, returned):
         scan = Scan(jnp.array([rng if returned and rng < 1.5 else 0.0], jnp.float32),
                     jnp.zeros(1), jnp.array([returned and rng < 1.5]))
-        beams = W.beams_of(jnp.array([rng]), jnp.array([returned]), 1.5)
-        v = np.asarray(W.beam_visibility(pose, prior, scan, beams, params, spec))
+        beams = B.beams_of(jnp.array([rng]), jnp.array([returned]), 1.5)
+        v = np.asarray(B.beam_visibility(pose, prior, scan, beams, params, spec))
         v = v.reshape(grid.shape)
         assert not np.any(v[np.arange(8) != 4])  # one row only
         return np.nonzero(v[4])[0].tolist()
@@ -247,11 +255,11 @@ def test_field_score_hand_computed():
     scan = Scan(jnp.array([0.93, 0.96, 0.5], jnp.float32), jnp.zeros(3),
                 jnp.array([True, True, False]))
     # End points at x = 0.95 (cell 9's centre: 1) and 0.98 (0.03 m off: exp(-0.5 * 0.09)).
-    got = float(W.field_score(pose, occupied, scan, grid, 0.1))
+    got = float(SM.field_score(pose, occupied, scan, grid, 0.1))
     assert got == pytest.approx(1.0 + math.exp(-0.5 * 0.09), rel=1e-5)
     # No occupied cell within the 3 x 3 neighbourhood: nothing.
     far = Scan(jnp.array([0.33], jnp.float32), jnp.zeros(1), jnp.array([True]))
-    assert float(W.field_score(pose, occupied, far, grid, 0.1)) == 0.0
+    assert float(SM.field_score(pose, occupied, far, grid, 0.1)) == 0.0
 
 
 def test_search_recovers_an_offset_pose():
@@ -267,17 +275,17 @@ def test_search_recovers_an_offset_pose():
     laser = np.asarray(se2.compose(jnp.asarray(truth, jnp.float32), jnp.asarray(MOUNT)))
     fs = F.FilterState(jnp.zeros(1), jnp.broadcast_to(jnp.asarray(laser), (1, 3)),
                        jnp.full((1,) + full.filter.grid.shape, PRIOR, jnp.float32))
-    fs, _, _, _ = W.full_step(jax.random.PRNGKey(0), fs, jnp.zeros(3), *scans[0], params, full)
+    fs, _, _, _ = L.full_step(jax.random.PRNGKey(0), fs, jnp.zeros(3), *scans[0], params, full)
     off = laser + np.array([0.04, -0.03, math.radians(3)])
     sc = scans[0][0]
-    found = np.asarray(W.search_pose(jnp.asarray(off, jnp.float32), fs.logodds[0], sc, full))
+    found = np.asarray(SM.search_pose(jnp.asarray(off, jnp.float32), fs.logodds[0], sc, full))
     # 3 deg -> within the fine stage's half degree; the position, on 12.5 cm cells seen by
     # 45 beams, closer than it started (5 cm off).
     assert abs(found[2] - laser[2]) <= math.radians(0.51)
     assert np.hypot(*(found[:2] - laser[:2])) < 0.7 * np.hypot(0.04, 0.03)
 
     def score(p):
-        return float(W.field_score(jnp.asarray(p, jnp.float32), fs.logodds[0], sc,
+        return float(SM.field_score(jnp.asarray(p, jnp.float32), fs.logodds[0], sc,
                                    full.filter.grid, full.search_sigma))
 
     assert score(found) > score(off)
@@ -307,11 +315,11 @@ def test_specs_are_checked():
     sensor = SensorSpec(n_beams=N_BEAMS, r_max=R_MAX, fov=math.pi, max_clutter=0)
     bad = FilterSpec(grid=GridSpec(10, 12, RES), sensor=sensor, n_particles=2)
     with pytest.raises(ValueError, match="whole tiles"):
-        W.TiledSpec(filter=bad, tile=4, rows=5, cols=5)
+        W.TiledSpec(step=L.StepSpec(bad), tile=4, rows=5, cols=5)
     ok = FilterSpec(grid=GridSpec(8, 8, RES), sensor=sensor, n_particles=2)
     with pytest.raises(ValueError, match="smaller than the window"):
-        W.TiledSpec(filter=ok, tile=4, rows=1, cols=5)
+        W.TiledSpec(step=L.StepSpec(ok), tile=4, rows=1, cols=5)
     with pytest.raises(ValueError, match="fov"):
-        W.StepSpec(ok, fov=(1.0, 0.5))
+        L.StepSpec(ok, fov=(1.0, 0.5))
     with pytest.raises(ValueError, match="visibility"):
-        W.StepSpec(ok, visibility="xray")
+        L.StepSpec(ok, visibility="xray")

@@ -1,0 +1,192 @@
+"""What a real laser's beams see: the cells a scan updates, and the sparse map update.
+
+The filter's own update (:func:`jaxslam.filter.step`) tests every cell of the grid against a
+polar depth buffer over a full circle, the simulated 360° sensor's. A real laser sees a sector,
+and the depth buffer hides the far cells of a wall seen at a grazing angle (docs/decisions.md,
+"Recorded logs"); here the cells a scan updates are those its beams cross (:func:`seen_cells`),
+and eq. 2 is evaluated at those cells only (:func:`seen_values`), a :class:`MapUpdate` of flat
+cell indices and values that :func:`apply_update` writes into the grids. :func:`fov_mask` is
+the field of view as a cell mask, for the filter's own update on a sector-shaped sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxslam import grid as grid_ops
+from jaxslam import measurement
+from jaxslam.spec import FilterSpec, GridSpec, Params, Scan
+
+__all__ = [
+    "Beams",
+    "MapUpdate",
+    "apply_update",
+    "beam_visibility",
+    "beams_of",
+    "fov_mask",
+    "seen_cells",
+    "seen_values",
+]
+
+
+class Beams(NamedTuple):
+    """What each beam of a scan says about free space (beam visibility, :func:`beam_visibility`).
+
+    Attributes:
+        reach: how far the beam is known to have travelled (m): its return's range for a
+            return within ``R_max``, ``R_max`` for a return beyond it or no return.  shape=(M,)
+        blockable: the beam had no return at all: it stops at the first occupied cell of the
+            prior map (a missed detection of that cell), else it reaches ``reach``.  shape=(M,)
+    """
+
+    reach: jax.Array
+    blockable: jax.Array
+
+
+class MapUpdate(NamedTuple):
+    """A sparse map update: new log-odds at some cells of each particle's grid.
+
+    Attributes:
+        seen: flat cell indices (``H * W``: none; repeats carry equal values). shape=(S, N)
+        values: the cells' new log-odds.                                     shape=(S, N)
+    """
+
+    seen: jax.Array
+    values: jax.Array
+
+
+def beams_of(ranges, returned, r_max: float) -> Beams:
+    """The :class:`Beams` of a scan (NumPy or JAX, any leading shape).
+
+    Args:
+        ranges: ``(..., M)`` the readings (m).
+        returned: ``(..., M)`` bool, the readings that are returns (not no-returns).
+        r_max: the filter's range.
+    """
+    ranges = jnp.asarray(ranges, jnp.float32)
+    returned = jnp.asarray(returned, bool)
+    reach = jnp.where(returned & (ranges < r_max), ranges, jnp.float32(r_max))
+    return Beams(reach=reach, blockable=~returned)
+
+
+def fov_mask(poses, grid: GridSpec, fov):
+    """Cells inside each pose's field of view, ``(S, H, W)`` bool.
+
+    A cell is inside when its centre's bearing from the pose (relative to the heading) lies
+    in ``[lo, hi]``, tested by two half-planes (one or two cross products per cell; a field of
+    view wider than pi is the complement of the wedge behind). The cell holding the pose is
+    inside.
+
+    Args:
+        poses: ``(S, 3)`` sensor poses in the grid's frame.
+        grid: the grid.
+        fov: ``(lo, hi)`` with ``lo < hi``, ``hi - lo < 2 pi``.
+    """
+    lo, hi = float(fov[0]), float(fov[1])
+    xs, ys = grid.cell_centres()
+    dx = jnp.asarray(xs, jnp.float32)[None, None, :] - poses[:, 0, None, None]
+    dy = jnp.asarray(ys, jnp.float32)[None, :, None] - poses[:, 1, None, None]
+    a_lo = poses[:, 2, None, None] + lo
+    a_hi = poses[:, 2, None, None] + hi
+
+    def left_of(a):  # the cell is counter-clockwise of the ray at angle a
+        return jnp.cos(a) * dy - jnp.sin(a) * dx >= 0
+
+    def right_of(a):
+        return jnp.cos(a) * dy - jnp.sin(a) * dx <= 0
+
+    if hi - lo <= math.pi:
+        inside = left_of(a_lo) & right_of(a_hi)
+    else:  # the complement of the wedge behind, from hi to lo + 2 pi (narrower than pi)
+        inside = ~(left_of(a_hi) & right_of(a_lo + 2.0 * math.pi))
+    half = 0.5 * grid.resolution
+    here = (jnp.abs(dx) <= half) & (jnp.abs(dy) <= half)
+    return inside | here
+
+
+def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: FilterSpec):
+    """The flat indices of the cells one scan's beams see, for one particle.
+
+    Each beam is sampled every ``sensor.ray_step`` cells from the pose (the first sample half
+    a step out): a sample is seen when it lies before ``reach`` (``reach - res / 2`` for a
+    return within ``R_max``, so that a wall met at a grazing angle is not cleared in front of
+    its own return), and for a ``blockable`` beam when no earlier sample met an occupied prior
+    cell (the first one is seen: its missed detection). The cell of each return
+    (``scan.mask``) is seen.
+
+    Args:
+        pose: ``(3,)`` the laser pose.
+        logodds: ``(H, W)`` the prior map.
+        scan: the padded scan ``(M,)``.
+        beams: per-beam reach and blockability.
+        params: provides ``opaque_logodds``.
+        spec: grid and sensor.
+
+    Returns:
+        ``(M K + M,)`` int32 flat cell indices (``K`` samples per beam), ``H * W`` where a
+        sample is not seen; a cell may appear more than once.
+    """
+    grid = spec.grid
+    res = grid.resolution
+    step = spec.sensor.ray_step * res
+    k = math.ceil(spec.sensor.r_max / step)
+    dist = (jnp.arange(k, dtype=jnp.float32) + 0.5) * step  # (K,)
+    a = pose[2] + scan.bearings
+    px = pose[0] + jnp.cos(a)[:, None] * dist[None, :]
+    py = pose[1] + jnp.sin(a)[:, None] * dist[None, :]
+    row, col = grid.cell_of(px, py)
+    inside = grid.contains(row, col)
+    flat = jnp.where(inside, grid.flat_index(row, col), 0)
+    opaque = inside & (logodds.reshape(-1)[flat] > params.opaque_logodds)
+    blocked = (jnp.cumsum(opaque.astype(jnp.int32), axis=1) - opaque.astype(jnp.int32)) > 0
+    free_end = jnp.where(scan.mask, beams.reach - 0.5 * res, beams.reach)
+    seen = inside & (dist[None, :] < free_end[:, None]) & ~(beams.blockable[:, None] & blocked)
+    n = grid.n_cells
+    idx = jnp.where(seen, flat, n).reshape(-1)
+    end = measurement.endpoints(pose, scan)
+    row0, col0 = grid.cell_of(end[:, 0], end[:, 1])
+    in0 = grid.contains(row0, col0)
+    idx0 = jnp.where(scan.mask & in0, grid.flat_index(row0, col0), n)
+    return jnp.concatenate([idx, idx0]).astype(jnp.int32)
+
+
+def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
+                    spec: FilterSpec):
+    """The cells one scan's beams see (:func:`seen_cells`) as a mask, ``(H*W,)`` bool."""
+    n = spec.grid.n_cells
+    idx = seen_cells(pose, logodds, scan, beams, params, spec)
+    return jnp.zeros((n + 1,), bool).at[idx].set(True)[:n]
+
+
+def seen_values(logodds, seen, ratio, params: Params):
+    """Eq. 2 (:func:`jaxslam.grid.update_logodds`) at the seen cells, one particle, ``(N,)``.
+
+    Writing them at ``seen`` (:func:`apply_update`) gives the same map as
+    ``update_logodds(logodds, visible, ratio, params)`` with ``visible`` the mask of ``seen``
+    (every other cell keeps its log-odds, which lie within the clamp), for the cost of the
+    seen cells rather than of the grid; a repeated cell gets the same value each time.
+
+    Args:
+        logodds: ``(H*W,)`` prior log-odds.
+        seen: ``(N,)`` flat indices (``H * W``: none), repeats allowed.
+        ratio: ``(H*W,)`` eq. 3's sums.
+        params: model parameters.
+    """
+    safe = jnp.minimum(seen, logodds.shape[0] - 1)
+    return grid_ops.update_logodds(logodds[safe], jnp.ones(seen.shape, bool), ratio[safe],
+                                   params)
+
+
+def apply_update(logodds, update):
+    """Maps ``(S, H, W)`` after an update: dense maps as they are, a :class:`MapUpdate` written
+    into ``logodds``."""
+    if not isinstance(update, MapUpdate):
+        return update
+    s = logodds.shape[0]
+    flat = jax.vmap(lambda m, i, v: m.at[i].set(v, mode="drop"))(
+        logodds.reshape(s, -1), update.seen, update.values)
+    return flat.reshape(logodds.shape)
