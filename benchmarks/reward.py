@@ -43,7 +43,8 @@ import numpy as np
 
 from jaxslam.filter import FilterState
 from jaxslam.spec import FilterSpec, default_params
-from planning.reward import RewardSettings, make_reward
+from planning.reward import make_reward
+from planning.reward_settings import RewardSettings
 
 K, L, J, S, E = 10, 10, 10, 40, 10
 

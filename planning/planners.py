@@ -46,7 +46,8 @@ from jaxslam import raycast
 from jaxslam.filter import FilterState
 from jaxslam.spec import FilterSpec, GridSpec, Params, SensorSpec
 from planning.candidates import Candidates
-from planning.reward import RewardSettings, make_reward, select
+from planning.reward import make_reward, select
+from planning.reward_settings import RewardSettings
 
 __all__ = [
     "PLANNERS",

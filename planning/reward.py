@@ -1,53 +1,25 @@
-"""The Renyi-divergence reward of candidate paths (note eq. 5-7; ``docs/model.md``, "Reward").
+"""The Renyi-divergence reward of candidate paths (note eq. 5-7; ``docs/model.md``, "Reward"):
+one jitted, batched function (:func:`make_reward`) that the planner feeds every candidate's
+controls.
 
 For one step with control ``u``, every particle ``i`` is moved through the motion model to
 ``theta_i``; ``J`` hypothetical scans ``Z^j`` are drawn from the predictive density (a particle
 picked by weight, its map ray-cast, :mod:`planning.hypothetical`); eq. 4 gives
-``l_ij = log f(Z^j | theta_i, r_i)`` for every particle and draw, and
-
-    log gamma_beta(Z^j) = logsumexp_i(log w_i + beta l_ij)                         (eq. 7)
-    D_alpha(Z^j) = (log gamma_alpha(Z^j) - alpha log gamma_1(Z^j)) / (alpha - 1).
-
-The step's reward (eq. 6, :func:`step_reward_from_draws`) is the plain mean
-``(1/J) sum_j D_alpha(Z^j)`` (default, ``estimator="mean"``: the draws come from the predictive
-density, so this is the consistent estimate), or eq. 6 as printed, ``sum_j v_j D_alpha(Z^j)``
-with ``v_j = gamma_1(Z^j) / sum_j' gamma_1(Z^j')`` (``estimator="eq6"``: it counts the
-predictive density twice and is biased, see the tests); from a likelihood table both are
-:func:`divergence`. A path's reward approximates eq. 5 for the whole path by a weighted sum
-of its single-step rewards (the note, end of section 3.2; :func:`path_reward`).
+``l_ij = log f(Z^j | theta_i, r_i)`` for every particle and draw, and the divergence between
+the weights before and after (eq. 6-7) is :mod:`planning.divergence`'s.
 
 Where each equation is: eq. 4 (the likelihood of a draw under a particle) is
 :func:`jaxslam.measurement.log_likelihood` (a private fast form of the nearest-cell case,
 :func:`_log_likelihood_fast`, built from the same pieces, serves the inner loop); eq. 7 and
-``D_alpha`` per draw, :func:`divergence_per_draw`; eq. 6, :func:`step_reward_from_draws` and
-:func:`divergence`; eq. 5 over a path, :func:`path_reward`; eq. 3 inside the joint form,
-:func:`jaxslam.measurement.ratio_stencil` and :func:`jaxslam.measurement.scatter_ratio`.
+``D_alpha`` per draw, :func:`planning.divergence.divergence_per_draw`; eq. 6,
+:func:`planning.divergence.step_reward_from_draws` and :func:`planning.divergence.divergence`;
+eq. 5 over a path, :func:`planning.divergence.path_reward`; the joint (pose-and-map) form,
+with eq. 3 inside it, :mod:`planning.joint_reward`. The settings and the schedule of evaluated
+steps are :mod:`planning.reward_settings`.
 
-Stable form of ``D_alpha``. With ``pi_i = w_i f_i / gamma_1`` (the posterior weights) and
-``x_i = l_i - log gamma_1``, ``gamma_alpha / gamma_1^alpha = sum_i pi_i exp((alpha - 1) x_i)``, so
-
-    D_alpha = log1p(sum_i pi_i expm1(eps x_i)) / eps,     eps = alpha - 1,
-
-which has no cancellation near ``alpha = 1`` and tends to the Kullback-Leibler divergence
-``sum_i pi_i x_i = KL(pi || w)`` (the expected information gain) there; for ``|eps| < 1e-5`` the
-two-term series ``m1 + eps (m2 - m1^2) / 2`` (moments of ``x`` under ``pi``) is used. Terms whose
-``|eps x_i|`` is large are summed as ``exp(log pi_i + eps x_i) - pi_i`` instead, which cannot
-overflow. ``D_alpha >= 0`` for every ``alpha >= 0``; ``D_0 = 0``.
-
-Likelihood inside gamma (``likelihood=``):
-
-* ``"eq7"`` (default): as printed; if all particles agree the reward is 0.
-* ``"joint"``: the exact divergence over pose *and* map, in which each visible cell's
-  Bernoulli is marginalised after raising to ``beta``:
-  ``log gamma_beta(Z) = logsumexp_i(log w_i + A_i(beta))``,
-  ``A_i(beta) = sum_{n visible} log(1 - r_in + r_in L_in(Z)^beta)``, ``L_in = 1 - d + d S_in``
-  (the clutter factor cancels in ``D_alpha``). The same stable form is used with
-  ``eps x_i = A_i(alpha) - A_i(1) - eps log gamma_1``, each cell's
-  ``log(1 - r + r L^alpha) - log(1 - r + r L)`` written as
-  ``log1p(r L expm1(eps log L) / (1 - r + r L))``, and the sum over particles formed as a
-  logsumexp where it is far from 1 (:func:`joint_divergence_per_draw`; checked against a
-  float64 enumeration of every map of a small grid in the tests). It costs about 7x the
-  default per decision (``benchmarks/reward.py``, ``docs/decisions.md``).
+Likelihood inside gamma (:class:`~planning.reward_settings.RewardSettings` ``likelihood=``):
+``"eq7"`` (default), as printed, so that if all particles agree the reward is 0; ``"joint"``,
+the exact divergence over pose and map (:mod:`planning.joint_reward`).
 
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
@@ -58,16 +30,6 @@ buffer of each particle's *prior* map at its predicted pose (opaque: log-odds ab
 and shared by all draws, with its own, coarser resolution (:class:`RewardSettings`
 ``vis_bins``, ``vis_ray_step``). The scan-dependent opacity of the filter
 (``FilterSpec.opaque_from_scan``) is not applied to hypothetical scans.
-
-Which steps are evaluated (``eval_every``, ``max_eval_steps``): a path of ``n`` real controls is
-evaluated at steps ``n-1, n-1-s, n-1-2s, ...`` (0-based, counted back from the last real step,
-which is always evaluated) while they are ``>= 0``, with stride
-``s = max(eval_every, ceil(n / max_eval_steps))``, so at most ``E = max_eval_steps`` steps.
-With ``step_weights="stride"`` (default) each evaluated step stands for the ``s`` steps before
-it (the earliest for the rest), so the path reward estimates the sum over *all* its steps and
-paths evaluated with different strides stay comparable; ``"one"`` sums the evaluated steps;
-``"mean"`` averages them (the information per step, so a short path is not out-scored by a
-long one merely for having more steps to evaluate).
 
 Randomness (common random numbers): the motion normals ``(L, S, 2)``, the particle picked for
 each draw, and the scans' noise ``(E, J)`` (indexed by evaluated-step slot) are drawn once per
@@ -84,8 +46,6 @@ a sweep over ``alpha`` is one ``vmap`` of the returned function.
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -99,267 +59,19 @@ from jaxslam.filter import FilterState
 from jaxslam.se2 import atan2
 from jaxslam.spec import FilterSpec, Params, validate_params
 from planning import hypothetical
+from planning.divergence import divergence, path_reward, step_reward_from_draws
+from planning.joint_reward import joint_cell_tables, joint_divergence_per_draw
+from planning.reward_settings import RewardSettings, eval_schedule, footprint_bins, reward_spec
 
 __all__ = [
-    "STEP_WEIGHTS",
     "Randomness",
     "Reward",
-    "RewardSettings",
     "canonical_order",
-    "divergence",
-    "divergence_from_terms",
-    "divergence_per_draw",
     "draw_randomness",
-    "eval_schedule",
-    "footprint_bins",
     "make_reward",
-    "path_reward",
     "reward_from_randomness",
-    "reward_spec",
     "select",
-    "step_reward_from_draws",
 ]
-
-_TINY_EPS = 1e-5
-_BIG_EXPONENT = 1.0
-
-
-STEP_WEIGHTS = ("stride", "one", "mean")
-"""How a path's evaluated steps make its reward (:class:`RewardSettings` ``step_weights``)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RewardSettings:
-    """Static settings of the reward (shapes and structural options).
-
-    Attributes:
-        n_draws: J, hypothetical scans per evaluated step.
-        max_eval_steps: E, the most evaluated steps of one path.
-        eval_every: the smallest stride between evaluated steps (1 = every step).
-        step_weights: ``"stride"`` (each evaluated step counts for the steps it stands for,
-            default), ``"one"`` (each evaluated step once) or ``"mean"`` (their average).
-        tie_tolerance: the Renyi planner (:func:`planning.planners.make_planner`) counts
-            candidates within this fraction of the best reward (of at least 1) as tied and
-            takes the shortest exploration path among them.
-        estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
-            printed eq. 6 with ``gamma_1`` normalised over the draws).
-        likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
-        joint_base: the joint form's scan-independent part (the visible cells without a
-            return, summed over the window within ``R_max``): ``"particle"`` (default) for each
-            particle at its own pose in its own map, as the model has it; ``"shared"`` that of
-            the highest-weight particle for all of them (one window per step instead of S:
-            faster, and exact when the particles agree; it drops the part of the pose
-            information that the cells *without* returns carry).
-        vis_bins: bearing bins of the reward's depth buffers (the filter uses 1024).
-        vis_ray_step: sample spacing of the reward's visibility rays, in cells.
-        scan_ray_step: sample spacing of the hypothetical scans' beams, in cells.
-        common_random_numbers: the same draws for every candidate (default True).
-        candidate_batch: candidates evaluated together inside the ``lax.map`` over candidates
-            (more is faster until memory runs out).
-    """
-
-    n_draws: int = 10
-    max_eval_steps: int = 10
-    eval_every: int = 1
-    step_weights: str = "stride"  # one of STEP_WEIGHTS
-    tie_tolerance: float = 1e-4
-    estimator: str = "mean"
-    likelihood: str = "eq7"
-    joint_base: str = "particle"
-    vis_bins: int = 256
-    vis_ray_step: float = 1.0
-    scan_ray_step: float = 1.0
-    common_random_numbers: bool = True
-    candidate_batch: int = 1
-
-    def __post_init__(self):
-        def bad(name, what):
-            raise ValueError(f"RewardSettings.{name} must be {what}, got {getattr(self, name)!r}")
-
-        for name in ("n_draws", "max_eval_steps", "eval_every", "vis_bins", "candidate_batch"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                bad(name, "an integer >= 1")
-        if self.step_weights not in STEP_WEIGHTS:
-            bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
-        if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
-            bad("tie_tolerance", "in [0, 1)")
-        if self.estimator not in ("mean", "eq6"):
-            bad("estimator", "'mean' or 'eq6'")
-        if self.likelihood not in ("eq7", "joint"):
-            bad("likelihood", "'eq7' or 'joint'")
-        if self.joint_base not in ("particle", "shared"):
-            bad("joint_base", "'particle' or 'shared'")
-        for name in ("vis_ray_step", "scan_ray_step"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                bad(name, "a finite number > 0")
-
-
-# --------------------------------------------------------------------------------------------
-# The estimator math (pure, testable on enumerated likelihood tables)
-# --------------------------------------------------------------------------------------------
-
-def divergence_from_terms(log_w, a_one, eps_y, y0, alpha, log_space: bool = False):
-    """``D_alpha(Z^j)`` per draw from generic terms (the stable form of the module docstring).
-
-    With ``Lambda_j = logsumexp_i(log w_i + a_one[i, j])`` (``log gamma_1``) and
-    ``pi_ij = exp(log w_i + a_one[i, j] - Lambda_j)``:
-    ``D_j = log(sum_i pi_ij exp(eps_y[i, j])) / eps`` with ``eps = alpha - 1``, where
-    ``eps_y[i, j] = log f_ij^alpha-part - log f_ij - eps Lambda_j`` (eq. 7: ``eps (l_ij - Lambda_j)``),
-    and ``y0 = lim eps_y / eps`` at ``alpha = 1`` (used when ``|alpha - 1| < 1e-5``).
-
-    Args:
-        log_w: ``(S,)`` log weights (normalised here).
-        a_one: ``(S, J)`` ``log f_ij`` (the exponent of ``gamma_1``).
-        eps_y: ``(S, J)`` as above.
-        y0: ``(S, J)`` as above.
-        alpha: scalar, ``>= 0``.
-        log_space: also form ``log sum_i pi_ij exp(eps_y[i, j])`` as a logsumexp and use it
-            wherever it is not small (``|.| >= 0.5``, no cancellation there). Without it the
-            sum is formed in linear space and clipped (``log1p`` floored at ``log 1e-7``, each
-            term capped at ``e^80``), which caps ``D`` near ``16 / |eps|`` and ``80 / eps``:
-            harmless for eq. 7, whose ``D`` is at most ``log(1 / w_min)``, but the joint form's
-            map terms reach hundreds of nats, so it passes ``True``.
-
-    Returns:
-        ``(D (J,), log_gamma_1 (J,))``.
-    """
-    log_w = log_w - logsumexp(log_w)
-    lw = log_w[:, None] + a_one
-    lam = logsumexp(lw, axis=0)  # (J,)
-    log_pi = lw - lam[None, :]
-    pi = jnp.exp(log_pi)
-    eps = jnp.asarray(alpha, a_one.dtype) - 1.0
-    tiny = jnp.abs(eps) < _TINY_EPS
-    # sum_i pi_i expm1(eps y_i) without overflow: where |eps y| is large use exp(log pi + eps y) - pi.
-    small = jnp.abs(eps_y) < _BIG_EXPONENT
-    t_small = pi * jnp.expm1(jnp.clip(eps_y, -_BIG_EXPONENT, _BIG_EXPONENT))
-    t_big = jnp.exp(jnp.minimum(log_pi + eps_y, 80.0)) - pi
-    t = jnp.sum(jnp.where(small, t_small, t_big), axis=0)
-    eps_safe = jnp.where(tiny, 1.0, eps)
-    generic = jnp.log1p(jnp.maximum(t, -1.0 + 1e-7))
-    if log_space:
-        lse = logsumexp(log_pi + eps_y, axis=0)
-        generic = jnp.where(jnp.abs(lse) < 0.5, generic, lse)
-    generic = generic / eps_safe
-    # With |eps| tiny, T / eps is the pi-mean of y to first order; use the series.
-    m1 = jnp.sum(pi * y0, axis=0)
-    m2 = jnp.sum(pi * y0 * y0, axis=0)
-    series = m1 + 0.5 * eps * (m2 - m1 * m1)
-    return jnp.where(tiny, series, generic), lam
-
-
-def divergence_per_draw(log_lik, log_w, alpha):
-    """Eq. 7 ``D_alpha(Z^j)`` for every draw from a likelihood table.
-
-    Args:
-        log_lik: ``(S, J)`` ``log f(Z^j | theta_i, r_i)`` (eq. 4).
-        log_w: ``(S,)`` log weights (need not be normalised).
-        alpha: scalar Renyi order, ``>= 0`` (``alpha = 1`` gives the KL divergence).
-
-    Returns:
-        ``(D (J,), log_gamma_1 (J,))``.
-    """
-    log_lik = jnp.asarray(log_lik)
-    log_w = jnp.asarray(log_w, log_lik.dtype)
-    # D is unchanged by a per-draw shift of log_lik; shifting by the max keeps x_i small.
-    shift = jnp.max(log_lik, axis=0, keepdims=True)
-    rel = log_lik - shift
-    lam_rel = logsumexp((log_w - logsumexp(log_w))[:, None] + rel, axis=0)
-    y = rel - lam_rel[None, :]
-    eps = jnp.asarray(alpha, log_lik.dtype) - 1.0
-    d, lam = divergence_from_terms(log_w, rel, eps * y, y, alpha)
-    return d, lam + shift[0]
-
-
-def step_reward_from_draws(d, log_gamma1, estimator: str = "mean"):
-    """Eq. 6: a step's reward from the divergences of its draws.
-
-    Args:
-        d: ``(J,)`` ``D_alpha(Z^j)`` (:func:`divergence_per_draw`).
-        log_gamma1: ``(J,)`` ``log gamma_1(Z^j)``, the predictive density of each draw (up to
-            a common factor).
-        estimator: ``"mean"`` (``(1/J) sum_j D_alpha(Z^j)``, consistent for draws from the
-            predictive density) or ``"eq6"`` (eq. 6 as printed, weights ``gamma_1``
-            normalised over the draws).
-
-    Returns:
-        scalar.
-    """
-    if estimator not in ("mean", "eq6"):
-        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
-    if estimator == "mean":
-        return jnp.mean(d)
-    v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
-    return jnp.sum(v * d)
-
-
-def path_reward(step_rewards, weights):
-    """A path's reward: the weighted sum of its evaluated steps' rewards (the note's
-    approximation of eq. 5 over the path by single-step rewards, end of its section 3.2).
-
-    Args:
-        step_rewards: ``(E,)`` eq. 6 rewards of the evaluated steps.
-        weights: ``(E,)`` how many steps each stands for (:func:`eval_schedule`; 0 in unused
-            slots).
-
-    Returns:
-        scalar.
-    """
-    return jnp.sum(weights * step_rewards)
-
-
-def divergence(log_lik, log_w, alpha, estimator: str = "mean"):
-    """The single-step reward from a likelihood table (note eq. 6-7; ``docs/model.md``).
-
-    Args:
-        log_lik: ``(S, J)`` eq. 4 log-likelihood of draw ``j`` under particle ``i``.
-        log_w: ``(S,)`` log weights.
-        alpha: scalar Renyi order ``>= 0``.
-        estimator: ``"mean"`` (``(1/J) sum_j D_alpha(Z^j)``) or ``"eq6"`` (weights ``gamma_1``
-            normalised over the draws).
-
-    Returns:
-        scalar.
-    """
-    if estimator not in ("mean", "eq6"):
-        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
-    d, lam = divergence_per_draw(log_lik, log_w, alpha)
-    return step_reward_from_draws(d, lam, estimator)
-
-
-# --------------------------------------------------------------------------------------------
-# Schedules and randomness
-# --------------------------------------------------------------------------------------------
-
-def eval_schedule(mask, settings: RewardSettings):
-    """The evaluated steps of every candidate and their weights (module docstring).
-
-    Args:
-        mask: ``(K, L)`` bool, real controls first.
-        settings: ``max_eval_steps``, ``eval_every``, ``step_weights``.
-
-    Returns:
-        ``(steps (K, E) int32, weights (K, E) float32)``; unused slots have step 0, weight 0.
-    """
-    e_max = settings.max_eval_steps
-    n = jnp.sum(mask.astype(jnp.int32), axis=-1)  # (K,)
-    stride = jnp.maximum(settings.eval_every, (n + e_max - 1) // e_max)
-    e = jnp.arange(e_max, dtype=jnp.int32)
-    steps = n[:, None] - 1 - stride[:, None] * e[None, :]
-    valid = steps >= 0
-    if settings.step_weights == "one":
-        weights = valid.astype(jnp.float32)
-    elif settings.step_weights == "mean":
-        n_eval = jnp.sum(valid.astype(jnp.float32), axis=-1, keepdims=True)
-        weights = valid.astype(jnp.float32) / jnp.maximum(n_eval, 1.0)
-    else:
-        n_eval = jnp.sum(valid.astype(jnp.int32), axis=-1)
-        last = n - stride * (n_eval - 1)  # steps the earliest evaluated one stands for
-        w = jnp.where(e[None, :] == (n_eval - 1)[:, None], last[:, None], stride[:, None])
-        weights = jnp.where(valid, w, 0).astype(jnp.float32)
-    return jnp.where(valid, steps, 0).astype(jnp.int32), weights
 
 
 class Randomness(NamedTuple):
@@ -408,31 +120,6 @@ def canonical_order(state: FilterState):
     keys = (fp, state.poses[:, 2], state.poses[:, 1], state.poses[:, 0], state.log_weights)
     return jnp.lexsort(keys)
 
-
-def footprint_bins(spec: FilterSpec, settings: RewardSettings) -> int:
-    """The filter's depth-buffer widening (``FilterSpec.beam_footprint_bins``, in bins of the
-    filter's ``n_vis_bins``) at the reward's ``vis_bins``: one beam spacing when unset, else
-    the same angle rescaled."""
-    bins = getattr(spec, "beam_footprint_bins", None)
-    if bins is None:
-        vspec = reward_spec(spec, settings)
-        if hasattr(vspec, "footprint_bins"):
-            return int(vspec.footprint_bins)
-        spacing = vspec.sensor.fov / vspec.sensor.n_beams
-        return int(math.ceil(spacing / (2.0 * math.pi / settings.vis_bins) - 1e-9))
-    return int(round(bins * settings.vis_bins / spec.sensor.n_vis_bins))
-
-
-def reward_spec(spec: FilterSpec, settings: RewardSettings) -> FilterSpec:
-    """The filter spec with the reward's own visibility resolution."""
-    sensor = dataclasses.replace(spec.sensor, n_vis_bins=settings.vis_bins,
-                                 ray_step=settings.vis_ray_step)
-    return dataclasses.replace(spec, sensor=sensor)
-
-
-# --------------------------------------------------------------------------------------------
-# The batched reward
-# --------------------------------------------------------------------------------------------
 
 def _depth_buffer_fast(position, opaque_flat, base, vspec: FilterSpec):
     """Depth buffer of one particle's map in a flattened ``(S*H*W,)`` stack (map at ``base``).
@@ -516,171 +203,6 @@ def _predict_path(poses0, controls, mask, normals, motion_noise):
     return out
 
 
-def _update_slack(vspec: FilterSpec, params: Params):
-    """The map update's visibility slack behind the depth (``FilterSpec.update_vis_slack``)."""
-    return vspec.update_vis_slack
-
-
-def _cell_terms(r, d, s_n, eps):
-    """Per cell: ``log P(1)``, ``log P(alpha) - log P(1)`` and ``d/d alpha`` of it at 1, with
-    ``P(beta) = 1 - r + r L^beta``, ``L = 1 - d + d S``."""
-    big_l = jnp.maximum(1.0 - d + d * s_n, 1e-30)  # L, eq. 2's factor
-    lg = jnp.log(big_l)
-    p1 = jnp.maximum(1.0 - r + r * big_l, 1e-30)
-    logp1 = jnp.log(p1)
-    rl = r * big_l / p1  # r L / P(1)
-    # L^eps - 1; beyond |eps log L| = 50 it is -1 or huge either way (exp(80) is finite).
-    expm = jnp.expm1(jnp.clip(eps * lg, -50.0, 80.0))
-    diff = jnp.log1p(jnp.maximum(rl * expm, -1.0 + 1e-7))
-    return logp1, diff, rl * lg
-
-
-def _joint_cell_tables(logodds, params: Params, eps):
-    """The scan-independent cell terms of the joint form, per particle, ``3 x (S, H, W)``.
-
-    For a visible cell without a return (``S_n = 0``, ``d = P_d``): ``log P(1)``,
-    ``log P(alpha) - log P(1)`` and its ``eps -> 0`` slope (:func:`_cell_terms`). Computed once
-    per reward call; the visible cells of each predicted pose are summed from them.
-    """
-    r = jax.nn.sigmoid(logodds)
-    return _cell_terms(r, params.p_d, jnp.zeros_like(r), eps)
-
-
-def _window_shape(vspec: FilterSpec) -> tuple[int, int]:
-    """Rows and columns of the window that holds every cell within ``R_max`` of a pose."""
-    n = 2 * int(math.ceil(vspec.sensor.r_max / vspec.grid.resolution)) + 1
-    return min(vspec.grid.height, n), min(vspec.grid.width, n)
-
-
-def _joint_base(pose, depth, tables, params: Params, vspec: FilterSpec):
-    """The joint terms' scan-independent part for one particle and pose, ``(3,)``: the sums of
-    ``tables`` (``(3, H, W)``, :func:`_joint_cell_tables`) over the cells visible from
-    ``pose`` with the map update's slack (``FilterSpec.update_vis_slack``).
-
-    Only the window of cells within ``R_max`` is tested (:func:`_window_shape`, clamped into the
-    grid), and the visibility mask and the window are materialised before the masked sum: fused,
-    XLA recomputed the visibility per table (5x slower, ``docs/decisions.md``).
-    """
-    grid = vspec.grid
-    wh, ww = _window_shape(vspec)
-    row0, col0 = grid.cell_of(pose[0], pose[1])
-    r0 = jnp.clip(row0 - wh // 2, 0, grid.height - wh)
-    c0 = jnp.clip(col0 - ww // 2, 0, grid.width - ww)
-    win = jax.lax.dynamic_slice(tables, (0, r0, c0), (3, wh, ww))
-    rows = r0 + jnp.arange(wh, dtype=jnp.int32)[:, None]
-    cols = c0 + jnp.arange(ww, dtype=jnp.int32)[None, :]
-    dx, dy = grid.cell_offset(rows, cols, pose[0], pose[1])
-    vis = raycast.points_visible(dx, dy, depth, grid, vspec.sensor,
-                                 slack=_update_slack(vspec, params)).astype(jnp.float32)
-    win, vis = jax.lax.optimization_barrier((win, vis))
-    return jnp.sum(win * vis[None], axis=(1, 2))
-
-
-def _joint_draw_terms(poses, logodds_flat, depth, scans, tables, params: Params,
-                      vspec: FilterSpec, eps):
-    """The joint terms' scan-dependent part, ``3 x (S, J)``: over the cells with returns,
-    ``log P(1)``, ``log P(alpha) - log P(1)`` and its slope less the same at ``S_n = 0``.
-
-    Eq. 3's summands for every (particle, draw) come from one vectorised
-    :func:`jaxslam.measurement.ratio_stencil`; their sums per cell, ``S_n``, need the returns
-    grouped by cell, which the one scatter-add of eq. 3 does in a grid-sized buffer carried
-    through a loop over the ``S J`` pairs: each pair zeroes the cells it touches, adds its
-    returns' ``(g / (lambda c), 1)`` there and reads back ``(S_n, count)``, so no pair pays for
-    a fresh ``H x W`` buffer (a new zeroed grid per pair, the earlier form, cost 20x the eq. 7
-    reward; ``docs/decisions.md``). A cell with ``k`` returns adds ``1 / k`` of its term from
-    each of them.
-    """
-    grid = vspec.grid
-    hw = grid.n_cells
-    s, j = poses.shape[0], scans.ranges.shape[0]
-    stencil = jax.vmap(jax.vmap(measurement.ratio_stencil, in_axes=(None, 0, None, None)),
-                       in_axes=(0, None, None, None))
-    flat, value, _ = stencil(poses, scans, params, vspec)  # (S, J, M, G*G)
-    flat = flat.reshape(s * j, -1)
-    value = value.reshape(s * j, -1)
-    ok = value > 0
-    flat, payload = jax.lax.optimization_barrier(
-        (flat, jnp.stack([value, ok.astype(jnp.float32)], -1)))
-
-    def body(buf, xs):
-        f, v = xs
-        buf = measurement.scatter_ratio(f, v, hw, buffer=buf)  # eq. 3, in place
-        return buf, buf[f]
-
-    _, got = jax.lax.scan(body, jnp.zeros((hw, 2), jnp.float32), (flat, payload))
-    s_n = got[..., 0].reshape(s, j, -1)
-    cnt = jnp.maximum(got[..., 1], 1.0).reshape(s, j, -1)
-    flat = flat.reshape(s, j, -1)
-    ok = (payload[..., 1] > 0).reshape(s, j, -1)  # from the barrier: no recomputed stencil
-
-    def terms(pose, dep, f, sn, c, k, base):
-        dx, dy = grid.cell_offset(*grid.unflatten(f), pose[0], pose[1])
-        vis = raycast.points_visible(dx, dy, dep, grid, vspec.sensor,
-                                     slack=_update_slack(vspec, params))
-        r = jax.nn.sigmoid(logodds_flat[base + f])
-        seen = vis & k
-        d = jnp.where(seen, params.p_d, 0.0)
-        a1, da, da0 = _cell_terms(r, d, sn, eps)
-        b1, db, db0 = _cell_terms(r, d, jnp.zeros_like(sn), eps)  # the cell without returns
-        wgt = jnp.where(seen, 1.0 / c, 0.0)
-        # One materialised (..., 3) array and one reduction: three reductions of the fused
-        # chain made XLA compute the chain three times (3x slower).
-        parts = jax.lax.optimization_barrier(
-            wgt[..., None] * jnp.stack([a1 - b1, da - db, da0 - db0], -1))
-        return jnp.sum(parts, axis=-2)
-
-    bases = jnp.arange(s, dtype=jnp.int32) * hw
-    out = jax.vmap(terms)(poses, depth, flat, s_n, cnt, ok, bases)  # (S, J, 3)
-    return out[..., 0], out[..., 1], out[..., 2]
-
-
-def joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, params: Params,
-                              vspec: FilterSpec, base: str = "particle"):
-    """``D_alpha(Z^j)`` of the joint (pose-and-map) form for every draw, and ``log gamma_1``.
-
-    ``log gamma_beta(Z) = logsumexp_i(log w_i + A_i(beta))`` with
-    ``A_i(beta) = sum_{n visible} log(1 - r_in + r_in L_in(Z)^beta)``, ``L_in = 1 - d + d S_in``
-    (eq. 3's sums under particle ``i``; the clutter factor, common to all particles, is left out
-    of ``A`` and added to ``log gamma_1`` for eq. 6's weights), in the stable form of
-    :func:`divergence_from_terms`.
-
-    Args:
-        poses: ``(S, 3)`` predicted poses.
-        log_w: ``(S,)`` log weights.
-        logodds: ``(S, H, W)`` the particles' maps.
-        depth: ``(S, N)`` their depth buffers at ``poses`` (``N = vspec.sensor.n_vis_bins``).
-        scans: :class:`~jaxslam.spec.Scan` of ``(J, M)`` arrays.
-        tables: :func:`_joint_cell_tables` of ``logodds`` at this ``alpha``.
-        params: ``p_d``, ``clutter_rate``, ``sigma_r``, ``sigma_b``, ``alpha``.
-        vspec: the reward's filter spec (grid, sensor, ``gate_cells``, ``update_vis_slack``).
-        base: ``"particle"`` or ``"shared"`` (:class:`RewardSettings` ``joint_base``).
-
-    Returns:
-        ``(D (J,), log_gamma_1 (J,))``.
-    """
-    alpha = params.alpha
-    eps = alpha - 1.0
-    stacked = jnp.stack(tables)  # (3, S, H, W)
-    if base == "shared":
-        k = jnp.argmax(log_w)
-        base = jnp.broadcast_to(_joint_base(poses[k], depth[k], stacked[:, k], params, vspec),
-                                (poses.shape[0], 3))
-    else:
-        base = jax.vmap(_joint_base, in_axes=(0, 0, 1, None, None))(
-            poses, depth, stacked, params, vspec)  # (S, 3)
-    a1, da, da0 = _joint_draw_terms(poses, logodds.reshape(-1), depth, scans, tables, params,
-                                    vspec, eps)  # 3 x (S, J)
-    a1 = a1 + base[:, 0:1]
-    da = da + base[:, 1:2]
-    da0 = da0 + base[:, 2:3]
-    lam_ = logsumexp((log_w - logsumexp(log_w))[:, None] + a1, axis=0)
-    d, lam = divergence_from_terms(log_w, a1, da - eps * lam_[None, :], da0 - lam_[None, :],
-                                   alpha, log_space=True)
-    lc = jax.vmap(lambda sc: jnp.sum(jnp.where(
-        sc.mask, measurement.log_clutter(sc.ranges, params, vspec.sensor), 0.0)))(scans)
-    return d, lam + lc
-
-
 def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
                  spec: FilterSpec, settings: RewardSettings, tables=None):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
@@ -689,7 +211,7 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
         thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
         chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``;
-        tables: for the joint form, :func:`_joint_cell_tables` of ``logodds``.
+        tables: for the joint form, :func:`joint_cell_tables` of ``logodds``.
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
@@ -746,7 +268,7 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     steps, weights = eval_schedule(mask, settings)
     s = spec.n_particles
-    tables = (_joint_cell_tables(state.logodds, params, params.alpha - 1.0)
+    tables = (joint_cell_tables(state.logodds, params, params.alpha - 1.0)
               if settings.likelihood == "joint" else None)
 
     def one_candidate(xs):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.special import logsumexp as np_lse
 
 
 def wrap(a):
@@ -219,3 +220,17 @@ def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, 
     vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"],
                      slack=update_slack)
     return new_pose, map_update(logodds, vis, S, p), ll
+
+
+def divergence_per_draw(log_lik, log_w, alpha):
+    """``D_alpha(Z^j)`` per draw straight from the definition (eq. 7 and ``docs/model.md``):
+    ``(log gamma_alpha - alpha log gamma_1) / (alpha - 1)``, the KL divergence at ``alpha = 1``."""
+    ll = np.asarray(log_lik, np.float64)
+    lw = np.asarray(log_w, np.float64)
+    lw = lw - np_lse(lw)
+    g1 = np_lse(lw[:, None] + ll, axis=0)
+    if alpha == 1.0:
+        pi = np.exp(lw[:, None] + ll - g1)
+        return np.sum(pi * (ll - g1), axis=0)  # KL(pi || w)
+    ga = np_lse(lw[:, None] + alpha * ll, axis=0)
+    return (ga - alpha * g1) / (alpha - 1.0)

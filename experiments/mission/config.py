@@ -29,7 +29,7 @@ from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
 from planning.planners import PLANNERS
-from planning.reward import STEP_WEIGHTS, RewardSettings
+from planning.reward_settings import STEP_WEIGHTS, RewardSettings
 from planning.settings import PlannerSettings
 
 __all__ = [

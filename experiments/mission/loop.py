@@ -60,7 +60,8 @@ from planning.candidates import Blacklist, Candidates, plan_with_fallback
 from planning.frontiers import find_frontiers
 from planning.paths import controls_toward
 from planning.planners import BaselineSettings, make_planner, tied_slots
-from planning.reward import RewardSettings, make_reward
+from planning.reward import make_reward
+from planning.reward_settings import RewardSettings
 
 __all__ = ["Decision", "Mission", "run_mission"]
 

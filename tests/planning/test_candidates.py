@@ -258,7 +258,7 @@ def test_renyi_ties_go_to_the_shortest_exploration_path():
 
     from jaxslam.spec import FilterSpec, SensorSpec
     from planning.planners import make_planner
-    from planning.reward import RewardSettings
+    from planning.reward_settings import RewardSettings
 
     base = plan_candidates(cluster_map(), UNIT, np.array([12.5, 12.5, 0.0]), None, HAND)
     c = dataclasses.replace(base, kinds=["explore", "explore", "revisit", "explore"],
