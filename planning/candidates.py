@@ -1,5 +1,8 @@
 """Candidate actions at a decision (the note's section 3.1), as one padded batch.
 
+One file, over 400 lines, because the exploration and re-visiting actions share one padded
+batch, one path search and one set of size and safety rules; a third of it is documentation.
+
 From a map estimate and the estimated pose this module builds
 
 * **exploration actions**: a shortest path on the thinned free space to the destination of

@@ -1,5 +1,9 @@
 """Shortest paths on the thinned free space, path simplification and controls.
 
+One file, over 400 lines, because search, thinning, simplification and controls are one pipeline
+(free cells in, controls out) that the tests check end to end; two fifths of it is the
+documentation of its measured choices.
+
 Search. All destinations of a decision are served by **one** single-source Dijkstra search
 from the robot's cell on the 8-connected grid graph of the traversable cells, with exact
 Euclidean step costs (1 cell for a side step, sqrt(2) for a diagonal one), using

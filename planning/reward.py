@@ -2,6 +2,10 @@
 one jitted, batched function (:func:`make_reward`) that the planner feeds every candidate's
 controls.
 
+One file, over 400 lines, because it is the one jitted reward function and the pieces it traces;
+the equations' mathematics is in :mod:`planning.divergence` and :mod:`planning.joint_reward`,
+and a third of this file is documentation.
+
 For one step with control ``u``, every particle ``i`` is moved through the motion model to
 ``theta_i``; ``J`` hypothetical scans ``Z^j`` are drawn from the predictive density (a particle
 picked by weight, its map ray-cast, :mod:`planning.hypothetical`); eq. 4 gives

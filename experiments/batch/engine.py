@@ -1,5 +1,9 @@
 """The batch engine: a picklable function over named tasks on a Dask ``distributed`` cluster.
 
+One file, over 400 lines, because submitting, collecting, writing atomically, resuming and the
+fault handling all act on the one client and the one batch folder; a fifth of it is
+documentation.
+
 :func:`run_tasks` submits ``fn(*task.args)`` for every :class:`Task` to a
 ``distributed.Client`` and hands each result to ``on_result`` **in this process**, as it
 arrives (the batch of missions writes its run folders there: no file system is shared with

@@ -1,5 +1,9 @@
 """The relations metric of Kümmerle et al. (2009) and relative pose error over pose pairs.
 
+One file, over 400 lines, because the relations metric and RPE share the pose arithmetic, the
+time matching and the error statistics; a third of it is documentation of the metric's
+conventions.
+
 *On measuring the accuracy of SLAM algorithms* (Autonomous Robots 27(4), 2009) scores a
 trajectory by relative poses between pairs of times: for each relation ``(t1, t2, D*)`` (the
 true pose at ``t2`` seen from the pose at ``t1``) and the estimated robot poses ``X(t1)``,

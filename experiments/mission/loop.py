@@ -1,5 +1,10 @@
 """One autonomous exploration mission: world -> scan -> filter -> map -> frontiers -> plan -> move.
 
+One file, over 400 lines, because it is one class: the :class:`Mission` loop's steps share its
+state (filter, planner, robot, history), and cutting them apart would pass that state around;
+its policy rules are already pure functions in :mod:`planning.policy` and its outputs in
+:mod:`experiments.mission.outputs`.
+
 The loop (:class:`Mission`), one time step per control:
 
 1. At the start the robot takes a scan and the filter processes it with a zero control.

@@ -1,5 +1,9 @@
 """The simulated world: the ground-truth map and the ranging sensor (the robot: ``robot.py``).
 
+One file, over 400 lines, because the ground-truth raster, the sensor that casts into it and the
+start-pose checks share the raster's conventions; a third of it is documentation of the sensor
+model.
+
 Everything here is host-side float64 NumPy, driven by a ``numpy.random.Generator``
 (``np.random.default_rng(seed)``); nothing is jitted. docs/model.md, "Simulated world and sensor",
 is followed exactly:
