@@ -10,8 +10,11 @@ Two sources, one command:
   of :mod:`experiments.recorded.cli_map_log` (no ground truth; ``--relations`` scores it).
 
 The filter options the two share (``--particles``, ``--refine-steps``, ...) have a default per
-source: :data:`SIM_DEFAULTS` here, :class:`experiments.recorded.run.MapOptions` for recorded
-logs (a real laser and odometry need other settings than the note's simulated sensor).
+source: :data:`SIM_DEFAULTS` (the filter's own, :class:`jaxslam.spec.FilterSpec`'s) for
+simulated sources, the declarations of :mod:`experiments.recorded.options` for recorded logs (a
+real laser and odometry need other settings than the note's simulated sensor). Each default is
+written once: the parser keeps the recorded one it was declared with, and an option left unset
+takes its source's.
 """
 
 from __future__ import annotations
@@ -24,12 +27,15 @@ import jax
 import numpy as np
 
 from experiments.errors import UserError
+from jaxslam.spec import FilterSpec
 
 __all__ = ["register", "run", "write_outputs"]
 
 
-SIM_DEFAULTS = dict(particles=40, likelihood="nearest", refine_steps=0, refine_method="newton",
-                    refine_stride=1, seed=0, params=None, out="runs/map")
+SIM_DEFAULTS = {"particles": FilterSpec.n_particles, "likelihood": FilterSpec.likelihood,
+                "gate_cells": FilterSpec.gate_cells, "refine_steps": FilterSpec.refine_steps,
+                "refine_method": FilterSpec.refine_method,
+                "refine_stride": FilterSpec.refine_stride, "out": "runs/map"}
 """The shared options' defaults for a simulated source (the filter's own; the note's S)."""
 
 
@@ -51,8 +57,10 @@ def register(subparsers) -> None:
     p.add_argument("--log", metavar="FILE", help="a log.npz of 'jaxslam simulate', or a recorded "
                    "log (CARMEN, ROS bag)")
     cli_map_log.add_arguments(p, log_option=False)
-    for action in p._actions:  # shared options: the default depends on the source (run)
+    recorded = {}  # shared options: the default depends on the source (_fill_defaults)
+    for action in p._actions:
         if action.dest in SIM_DEFAULTS:
+            recorded[action.dest] = action.default
             action.default = None
     s = p.add_argument_group("simulated sources")
     s.add_argument("--scenario", choices=list(SCENARIOS), default=None)
@@ -64,19 +72,12 @@ def register(subparsers) -> None:
     s.add_argument("--known-poses", action="store_true",
                    help="map with the true poses (one particle, no motion noise)")
     s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, recorded_defaults=recorded)
 
 
 def _fill_defaults(args) -> None:
     """Give the shared options left unset the default of the log's source."""
-    if _is_recorded(args.log):
-        from experiments.recorded.run import MapOptions
-
-        d = MapOptions()
-        defaults = {k: getattr(d, k, None) for k in SIM_DEFAULTS}
-        defaults["out"] = "runs/map-log"
-    else:
-        defaults = SIM_DEFAULTS
+    defaults = args.recorded_defaults if _is_recorded(args.log) else SIM_DEFAULTS
     for k, v in defaults.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
@@ -124,15 +125,10 @@ def _run_simulated(args) -> int:
     from tqdm import tqdm
 
     from experiments.mapping import filter_spec_for_log, map_log, score
+    from experiments.recorded.options import MapOptions
 
-    if args.particles < 1:
-        raise UserError(f"--particles must be >= 1, got {args.particles}")
-    if args.gate_cells < 0:
-        raise UserError(f"--gate-cells must be >= 0, got {args.gate_cells}")
-    if args.refine_steps < 0:
-        raise UserError(f"--refine-steps must be >= 0, got {args.refine_steps}")
-    if args.refine_stride < 1:
-        raise UserError(f"--refine-stride must be >= 1, got {args.refine_stride}")
+    # The shared options' checks are their declarations' (the values, not the defaults).
+    MapOptions(**{k: getattr(args, k) for k in SIM_DEFAULTS if k != "out"}).check()
     if args.steps is not None and args.steps < 0:
         raise UserError(f"--steps must be >= 0, got {args.steps}")
     log = _load_or_simulate(args)

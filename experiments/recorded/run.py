@@ -1,7 +1,7 @@
 """Map a recorded log end to end: choose scans, run the windowed filter, pose every scan.
 
 :func:`map_log` takes a :class:`~experiments.recorded.log.RecordedLog` and
-:class:`MapOptions` and returns a :class:`LogMapResult`; :func:`write_outputs` writes
+:class:`~experiments.recorded.options.MapOptions` and returns a :class:`LogMapResult`; :func:`write_outputs` writes
 ``map.pgm``/``map.yaml`` (ROS ``map_server``, the odometry frame of the first scan),
 ``trajectory_est.tum`` (one robot pose per scan, TUM time stamps = the scans' times),
 ``corrected.log`` (CARMEN, the scans with the corrected poses), ``map.png`` and
@@ -36,128 +36,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.errors import UserError
 from experiments.recorded.log import RecordedLog, laser_to_robot, relative_odometry
+from experiments.recorded.options import MapOptions
 from jaxslam import window as W
 from jaxslam.beams import Beams
-from jaxslam.laser_step import VISIBILITIES, StepSpec
-from jaxslam.spec import REFINE_METHODS, FilterSpec, GridSpec, Scan, SensorSpec, default_params
+from jaxslam.laser_step import StepSpec
+from jaxslam.spec import FilterSpec, GridSpec, Scan, SensorSpec, default_params
 
 __all__ = [
     "LogMapResult",
-    "MapOptions",
     "carry_forward",
     "map_log",
     "scan_arrays",
     "select_scans",
     "write_outputs",
 ]
-
-
-@dataclasses.dataclass(frozen=True)
-class MapOptions:
-    """Options of :func:`map_log` (defaults: the Intel settings of docs/decisions.md).
-
-    Attributes:
-        particles: S.
-        resolution: cell side (m).
-        r_max: the range the filter uses (m); capped at the log's maximum range.
-        linear_update: integrate a scan after this much travel (m).
-        angular_update: ... or this much turning (rad).
-        temporal_update: ... or this much time (s); ``None``: never by time alone.
-        beam_stride: use every k-th beam.
-        likelihood: eq. 4 on the ``"nearest"`` cell or ``"bilinear"``.
-        refine_steps, refine_method, refine_stride: the refined proposal
-            (:class:`~jaxslam.spec.FilterSpec`).
-        gate_cells: eq. 3's stencil half-width.
-        alphas: the odometry model's ``(a1, a2, a3, a4)``.
-        p_d, clutter_rate, sigma_r, sigma_b, logodds_clamp, resample_threshold: the model's
-            :class:`~jaxslam.spec.Params`.
-        prior_occupancy: the occupancy of a cell never seen (:func:`jaxslam.window.init_tiled`).
-        temperature: weights ``f(Z)^(1 / temperature)``.
-        tile: cells per tile side of the tiled maps.
-        visibility: which cells a scan updates (:class:`~jaxslam.laser_step.StepSpec`).
-        search: the scan-matching search before the refinement, ``(heading_half,
-            heading_step, xy_half, xy_step)`` in rad and m, or ``None``
-            (:func:`jaxslam.scan_match.search_pose`).
-        search_sigma: its kernel width (m).
-        window_margin: the window covers ``r_max`` plus this round its centre (m).
-        map_margin: the map covers the odometry's extent plus ``r_max`` plus this (m).
-        trajectory: ``"best"`` (the best particle's path) or ``"mean"`` (filtered means).
-        seed: PRNG seed.
-        max_scans: use only the first N scans of the log.
-    """
-
-    particles: int = 30
-    resolution: float = 0.05
-    r_max: float = 8.0
-    linear_update: float = 0.5
-    angular_update: float = 0.25
-    temporal_update: float | None = None
-    beam_stride: int = 1
-    likelihood: str = "nearest"
-    refine_steps: int = 0
-    refine_method: str = "bhhh"
-    refine_stride: int = 1
-    gate_cells: int = 0
-    alphas: tuple[float, float, float, float] = (0.01, 0.005, 0.01, 0.001)
-    p_d: float = 0.8
-    prior_occupancy: float = 0.1
-    clutter_rate: float = 1.0
-    sigma_r: float = 0.05
-    sigma_b: float = 0.01
-    logodds_clamp: float = 7.0
-    resample_threshold: float = 0.5
-    temperature: float = 50.0
-    tile: int = 32
-    visibility: str = "beams"
-    search: tuple[float, float, float, float] | None = (0.1, 0.01, 0.06, 0.03)
-    search_sigma: float = 0.05
-    window_margin: float = 1.0
-    map_margin: float = 5.0
-    trajectory: str = "best"
-    seed: int = 0
-    max_scans: int | None = None
-
-    def check(self) -> None:
-        """Raise :class:`UserError` naming the first bad option."""
-        ints = {"particles": 1, "beam_stride": 1, "refine_steps": 0, "refine_stride": 1,
-                "gate_cells": 0, "tile": 1}
-        for name, least in ints.items():
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
-                raise UserError(f"{name} must be an integer >= {least}, got {v!r}")
-        positive = ("resolution", "r_max", "sigma_r", "sigma_b", "clutter_rate",
-                    "logodds_clamp", "temperature")
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise UserError(f"{name} must be a positive number, got {v!r}")
-        for name in ("linear_update", "angular_update", "window_margin", "map_margin",
-                     "resample_threshold"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise UserError(f"{name} must be a number >= 0, got {v!r}")
-        if self.temporal_update is not None and not self.temporal_update > 0:
-            raise UserError(f"temporal_update must be > 0, got {self.temporal_update}")
-        if not 0 < self.prior_occupancy < 1:
-            raise UserError(f"prior_occupancy must lie in (0, 1), got {self.prior_occupancy}")
-        if not 0 < self.p_d < 1:
-            raise UserError(f"p_d must lie in (0, 1), got {self.p_d}")
-        if len(self.alphas) != 4 or not all(math.isfinite(a) and a >= 0 for a in self.alphas):
-            raise UserError(f"alphas must be four numbers >= 0, got {self.alphas}")
-        if self.likelihood not in ("nearest", "bilinear"):
-            raise UserError(f"likelihood must be 'nearest' or 'bilinear', got "
-                            f"{self.likelihood!r}")
-        if self.refine_method not in REFINE_METHODS:
-            raise UserError(f"refine_method must be one of {', '.join(REFINE_METHODS)}")
-        if self.visibility not in VISIBILITIES:
-            raise UserError(f"visibility must be one of {', '.join(VISIBILITIES)}, got "
-                            f"{self.visibility!r}")
-        if self.trajectory not in ("best", "mean"):
-            raise UserError(f"trajectory must be 'best' or 'mean', got {self.trajectory!r}")
-        if self.max_scans is not None and self.max_scans < 1:
-            raise UserError(f"max_scans must be >= 1, got {self.max_scans}")
 
 
 @dataclasses.dataclass
@@ -343,13 +236,14 @@ def _growth(info_window, spec: W.TiledSpec):
             add_c if c <= 0 else 0, add_c if c >= spec.cols - spec.win_cols else 0)
 
 
-def map_log(log: RecordedLog, options: MapOptions = MapOptions(), progress=None,
+def map_log(log: RecordedLog, options: MapOptions | None = None, progress=None,
             params=None) -> LogMapResult:
     """Map a recorded log with the windowed filter (module docstring).
 
     Args:
         log: the recorded log.
-        options: see :class:`MapOptions`.
+        options: see :class:`~experiments.recorded.options.MapOptions` (default: its
+            defaults).
         progress: optional ``progress(n)`` called with the number of scans just done.
         params: a :class:`~jaxslam.spec.Params` overriding the model numbers of ``options``
             (e.g. from ``jaxslam calibrate``); its ``motion_noise`` must be the odometry alphas.
@@ -357,6 +251,7 @@ def map_log(log: RecordedLog, options: MapOptions = MapOptions(), progress=None,
     Returns:
         A :class:`LogMapResult`.
     """
+    options = MapOptions() if options is None else options
     options.check()
     if options.max_scans is not None and options.max_scans < log.n_scans:
         log = _truncate(log, options.max_scans)

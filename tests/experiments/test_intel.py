@@ -96,7 +96,8 @@ def test_whole_log():
     """The whole log at the command's defaults (about two minutes on two cores)."""
     from experiments.evaluation.relations import evaluate, read_relations
     from experiments.recorded import read_log
-    from experiments.recorded.run import MapOptions, map_log
+    from experiments.recorded.options import MapOptions
+    from experiments.recorded.run import map_log
 
     log = read_log(LOG)
     res = map_log(log, MapOptions())

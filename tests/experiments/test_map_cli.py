@@ -59,3 +59,41 @@ def test_map_bad_input_exits_2(tmp_path, capsys):
     assert main(["map", "--log", str(bad), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("jaxslam map: error:") for line in err)
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--particles", "0"), ("--alphas", "1,2"), ("--search", "foo"), ("--search", "0,1,1,1"),
+    ("--prior-occupancy", "1.5"), ("--likelihood", "bogus"), ("--max-scans", "0"),
+    ("--laser-pose", "1,2"), ("--temporal-update", "-1"), ("--format", "xyz"),
+    ("--r-max", "nan"), ("--seed", "-1"), ("--refine-method", "adam")])
+def test_map_bad_recorded_option_is_one_line(tmp_path, capsys, option, value):
+    # The options are checked before the log is read: the one line names the option, not
+    # the (missing) log.
+    rc = main(["map", "--log", str(tmp_path / "missing.log"), option, value,
+               "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert err[0].startswith("jaxslam map: error:") and option in err[0]
+
+
+def test_map_shared_options_default_per_source():
+    # A shared option left unset takes its source's default: the filter's own for a simulated
+    # source, the recorded-log declaration's for a recorded one.
+    from experiments.cli import build_parser
+    from experiments.cli.map import _fill_defaults
+    from experiments.recorded.options import MapOptions
+    from jaxslam.spec import FilterSpec
+
+    parser = build_parser()
+    sim = parser.parse_args(["map", "--scenario", "loop"])
+    rec = parser.parse_args(["map", "--log", "intel.log"])
+    given = parser.parse_args(["map", "--log", "intel.log", "--particles", "7"])
+    for args in (sim, rec, given):
+        _fill_defaults(args)
+    assert (sim.particles, sim.refine_method, sim.out) == (
+        FilterSpec.n_particles, FilterSpec.refine_method, "runs/map")
+    d = MapOptions()
+    assert (rec.particles, rec.refine_method, rec.out) == (d.particles, d.refine_method,
+                                                           "runs/map-log")
+    assert given.particles == 7 and d.particles != 7
+    assert sim.particles != rec.particles  # the test is not vacuous
