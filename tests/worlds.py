@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from experiments.sim.world import World
+
+SMALL_ROOM = str(Path(__file__).parent / "data" / "small_room.yaml")
+"""A ROS map of a small room (tests/data), for missions that must be quick."""
 
 
 def box_world() -> World:

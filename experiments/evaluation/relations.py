@@ -32,12 +32,12 @@ rotation-angle errors for planar poses.
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
 
 from experiments.errors import UserError
+from experiments.io.text import finite_numbers, read_text
 
 __all__ = [
     "JSON_KEYS",
@@ -98,22 +98,14 @@ def read_relations(path) -> Relations:
             relations.
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: relations file not found")
+    text = read_text(path, "relations file")
     rows, where = [], []
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read the relations ({exc})") from None
     for lineno, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
-        try:
-            v = [float(x) for x in s.split()]
-        except ValueError:
-            v = []
-        if len(v) != 8 or not all(math.isfinite(x) for x in v):
+        v = finite_numbers(s.split(), 8)
+        if v is None:
             raise UserError(f"{path}: line {lineno}: expected 8 numbers "
                             f"'t1 t2 x y z roll pitch yaw', got {s[:80]!r}")
         if max(abs(v[4]), abs(v[5]), abs(v[6])) > 1e-9:
@@ -163,11 +155,8 @@ def read_trajectory(path):
         return read_tum(path)
     rows = []
     for lineno, tok in body:
-        try:
-            v = [float(x) for x in tok]
-        except ValueError:
-            v = []
-        if len(v) != 4 or not all(math.isfinite(x) for x in v):
+        v = finite_numbers(tok, 4)
+        if v is None:
             raise UserError(f"{path}: line {lineno}: expected 4 numbers 't x y theta'")
         rows.append(v)
     a = np.asarray(rows, np.float64)

@@ -40,6 +40,7 @@ import numpy as np
 import yaml
 
 from experiments.errors import UserError
+from experiments.io.text import read_text
 
 __all__ = ["REQUIRED_FIELDS", "OccupancyMap", "load_map", "save_map"]
 
@@ -135,12 +136,7 @@ def load_map(yaml_path) -> OccupancyMap:
             nonzero yaw, unknown mode) or an image that does not load.
     """
     path = Path(yaml_path)
-    if not path.is_file():
-        raise UserError(f"{path}: map file not found")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read map file ({exc})") from None
+    text = read_text(path, "map file")
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

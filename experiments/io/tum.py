@@ -8,12 +8,12 @@ lines starting with ``#`` are comments. Tools such as ``evo`` read these files.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 
 from experiments.errors import UserError
+from experiments.io.text import finite_numbers, read_text
 
 __all__ = ["read_tum", "write_tum"]
 
@@ -49,18 +49,13 @@ def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
         UserError: a missing file, a line without 8 numbers, a quaternion far from unit norm.
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: trajectory file not found")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, "trajectory file").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        try:
-            values = [float(v) for v in line.replace(",", " ").split()]
-        except ValueError:
-            values = []
-        if len(values) != 8 or not all(math.isfinite(v) for v in values):
+        values = finite_numbers(line.replace(",", " ").split(), 8)
+        if values is None:
             raise UserError(f"{path}: line {lineno}: expected 8 numbers "
                             f"'timestamp tx ty tz qx qy qz qw', got {line!r}")
         rows.append(values)

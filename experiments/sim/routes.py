@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.errors import UserError
+from experiments.io.text import finite_numbers, read_text
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, World
 from jaxslam.se2_np import wrap_angle as wrap_angle_np
 
@@ -48,23 +49,14 @@ def read_route(path) -> np.ndarray:
             waypoint at all.
     """
     path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: route file not found")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: cannot read route file ({exc})") from None
+    text = read_text(path, "route file")
     points = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
-        parts = line.replace(",", " ").split()
-        try:
-            values = [float(p) for p in parts]
-        except ValueError:
-            values = []
-        if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        values = finite_numbers(line.replace(",", " ").split(), 2)
+        if values is None:
             raise UserError(f"{path}: line {lineno}: expected a waypoint 'x y', got {line!r}")
         points.append(values)
     if not points:

@@ -24,19 +24,15 @@ import pytest
 from experiments import cli
 from experiments.batch import engine, montecarlo
 from experiments.batch.engine import Task, run_tasks
-from experiments.batch.montecarlo import (
-    BatchFailed,
-    finished_metrics,
-    mc_runs,
-    run_batch,
-    write_run_folder,
-)
+from experiments.batch.montecarlo import BatchFailed, finished_metrics, mc_runs, run_batch
+from experiments.batch.montecarlo import write_run_folder
 from experiments.errors import UserError
 from experiments.mission import METRIC_KEYS, TIMING_KEYS, MissionConfig
+import procs
+from worlds import SMALL_ROOM
 
-DATA = Path(__file__).parents[1] / "data"
-ROOM = str(DATA / "small_room.yaml")
-LINUX = Path("/proc/self/stat").exists()
+ROOM = SMALL_ROOM
+LINUX = procs.HAS_PROC
 
 
 @pytest.fixture(autouse=True)
@@ -168,6 +164,8 @@ def test_a_run_that_keeps_killing_its_worker_is_a_failure(tmp_path):
 _INTERRUPTED = """
 import os, sys, time
 from experiments.batch.engine import Task, run_tasks
+import procs
+from worlds import SMALL_ROOM
 
 def busy(i, d):
     open(os.path.join(d, f"busy_{os.getpid()}_{i}"), "w").close()
@@ -186,12 +184,6 @@ if __name__ == "__main__":
 """
 
 
-def _alive(pid):
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 @pytest.mark.skipif(not LINUX, reason="needs Linux /proc")
@@ -212,9 +204,9 @@ def test_ctrl_c_stops_the_batch_and_its_workers(tmp_path, workers):
         assert proc.wait(timeout=30) == 130
         assert time.time() - t0 < 15  # not the 120 s the tasks would take
         t_end = time.time() + 10
-        while time.time() < t_end and any(_alive(p) for p in busy):
+        while time.time() < t_end and any(procs.alive(p) for p in busy):
             time.sleep(0.1)
-        assert not any(_alive(p) for p in busy)
+        assert not any(procs.alive(p) for p in busy)
         # the running tasks were stopped, the queued ones never started
         assert len(list(tmp_path.glob("busy_*"))) == workers
     finally:

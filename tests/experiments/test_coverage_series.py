@@ -1,15 +1,15 @@
 """Coverage over a mission's steps, and the steps it takes to reach a fraction of it."""
 
-from pathlib import Path
 
 import numpy as np
+from worlds import SMALL_ROOM
 
 from experiments import metrics as mx
-from experiments.mission import MissionConfig, Mission
+from experiments.mission import Mission, MissionConfig
 from experiments.sim.scenarios import load_scenario
 from experiments.sim.world import filter_grid_spec
 
-ROOM = str(Path(__file__).parents[1] / "data" / "small_room.yaml")
+ROOM = SMALL_ROOM
 
 
 def test_steps_to_fraction_hand_cases():

@@ -9,20 +9,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import procs
+from worlds import SMALL_ROOM
 
 from experiments import cli
-from experiments.batch.montecarlo import (
-    derive_seed,
-    finished_metrics,
-    mc_runs,
-    run_batch,
-    statistics,
-)
+from experiments.batch.montecarlo import derive_seed, finished_metrics, mc_runs, run_batch
+from experiments.batch.montecarlo import statistics
 from experiments.mission import TIMING_KEYS, Mission, MissionConfig
 from experiments.mission.loop import _reward_engine
 
-DATA = Path(__file__).parents[1] / "data"
-ROOM = str(DATA / "small_room.yaml")
+ROOM = SMALL_ROOM
 BASE = ["--world", ROOM, "--start", "0.6,0.6,0", "--particles", "16", "--planner", "nearest",
         "--no-figures"]
 
@@ -142,29 +138,11 @@ def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
     assert os.path.getsize(out / "sweep_runs.csv") > 0
 
 
-def _children(pid):
-    """PIDs whose parent is ``pid`` (Linux /proc)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(d.name))
-    return out
 
 
-def _alive(pid):
-    try:
-        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.skipif(not procs.HAS_PROC, reason="needs Linux /proc")
 def test_workers_die_with_a_killed_mc(tmp_path):
     """SIGKILL the command mid-batch: the local cluster's worker processes must not run on.
 
@@ -185,7 +163,7 @@ def test_workers_die_with_a_killed_mc(tmp_path):
         deadline = time.time() + 60
         while time.time() < deadline and proc.poll() is None:
             # the local cluster's two worker processes (the resource tracker is a child too)
-            workers = [p for p in _children(proc.pid)
+            workers = [p for p in procs.children(proc.pid)
                        if "spawn_main" in (Path("/proc") / str(p) / "cmdline").read_bytes()
                        .decode(errors="replace")]
             if len(workers) == 2:
@@ -193,13 +171,13 @@ def test_workers_die_with_a_killed_mc(tmp_path):
             time.sleep(0.2)
         assert len(workers) == 2, "the batch did not start two workers"
         time.sleep(6.0)  # well into their first missions
-        assert all(_alive(p) for p in workers)
+        assert all(procs.alive(p) for p in workers)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         deadline = time.time() + 15
-        while time.time() < deadline and any(_alive(p) for p in workers):
+        while time.time() < deadline and any(procs.alive(p) for p in workers):
             time.sleep(0.2)
-        assert not any(_alive(p) for p in workers)
+        assert not any(procs.alive(p) for p in workers)
     finally:
         if proc.poll() is None:
             proc.kill()

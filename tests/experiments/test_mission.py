@@ -8,20 +8,19 @@ particles and a tiny reward (J = 2, two evaluated steps) keep each mission at a 
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from worlds import SMALL_ROOM
 
 from experiments import cli
 from experiments.io.mapio import load_map
-from experiments.mission import METRIC_KEYS, TIMING_KEYS, Mission, MissionConfig, run_mission
 from experiments.io.tum import read_tum
+from experiments.mission import METRIC_KEYS, TIMING_KEYS, Mission, MissionConfig, run_mission
 from jaxslam.spec import GridSpec, SensorSpec
 from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
 
-DATA = Path(__file__).parents[1] / "data"
-ROOM = str(DATA / "small_room.yaml")
+ROOM = SMALL_ROOM
 SMALL = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2,
                       max_steps=120, decision_figures=2)
 

@@ -4,16 +4,16 @@ bad input."""
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from worlds import SMALL_ROOM
 
 from experiments import cli
 from experiments.mission import MissionConfig, run_mission
 from experiments.study.rescore import load_decisions, rescore, summarise
 
-ROOM = str(Path(__file__).parents[1] / "data" / "small_room.yaml")
+ROOM = SMALL_ROOM
 CFG = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2,
                     max_steps=60, decision_figures=0, figures=False, save_decisions=3, seed=2)
 

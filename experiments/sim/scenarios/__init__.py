@@ -111,23 +111,27 @@ def _outer(w, h, t=0.1):
     return ((0.0, 0.0, w, t), (0.0, h - t, w, h), (0.0, 0.0, t, h), (w - t, 0.0, w, h))
 
 
+def _wall_with_doors(lo, hi, start, end, doors, vertical: bool):
+    """Wall rectangles from ``start`` to ``end`` along the wall, ``lo`` to ``hi`` across it,
+    with door gaps ``[(a, b), ...]`` along it; ``vertical``: the wall runs along y."""
+    spans, at = [], start
+    for a, b in sorted(doors):
+        spans.append((at, a))
+        at = b
+    spans.append((at, end))
+    if vertical:
+        return tuple((lo, s0, hi, s1) for s0, s1 in spans)
+    return tuple((s0, lo, s1, hi) for s0, s1 in spans)
+
+
 def _hwall_with_doors(y0, y1, x0, x1, doors):
     """Horizontal wall from x0 to x1 with door gaps ``[(a, b), ...]``."""
-    out, x = [], x0
-    for a, b in sorted(doors):
-        out.append((x, y0, a, y1))
-        x = b
-    out.append((x, y0, x1, y1))
-    return tuple(out)
+    return _wall_with_doors(y0, y1, x0, x1, doors, vertical=False)
 
 
 def _vwall_with_doors(x0, x1, y0, y1, doors):
-    out, y = [], y0
-    for a, b in sorted(doors):
-        out.append((x0, y, x1, a))
-        y = b
-    out.append((x0, y, x1, y1))
-    return tuple(out)
+    """Vertical wall from y0 to y1 with door gaps ``[(a, b), ...]``."""
+    return _wall_with_doors(x0, x1, y0, y1, doors, vertical=True)
 
 
 def _paper_office() -> Scenario:
