@@ -33,6 +33,7 @@ import numpy as np
 
 from experiments.errors import UserError
 from experiments.recorded.log import RecordedLog, check_times
+from jaxslam import se2_np
 
 __all__ = ["LASERSCAN", "ODOMETRY", "TFMESSAGE", "read_bag"]
 
@@ -52,17 +53,6 @@ def _yaw(q) -> float:
 
 def _pose2d(translation, rotation) -> np.ndarray:
     return np.array([translation.x, translation.y, _yaw(rotation)], np.float64)
-
-
-def _compose(a, b):
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
-                     math.remainder(a[2] + b[2], 2 * math.pi)])
-
-
-def _inverse(a):
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([-(c * a[0] + s * a[1]), s * a[0] - c * a[1], math.remainder(-a[2], 2 * math.pi)])
 
 
 def _unpacked(path: Path, tmp: Path) -> Path:
@@ -106,14 +96,14 @@ def _chain(edges: dict, parent: str, child: str):
     adj = defaultdict(list)
     for (p, c), tf in edges.items():
         adj[p].append((c, tf))
-        adj[c].append((p, _inverse(tf)))
+        adj[c].append((p, se2_np.inverse(tf)))
     seen = {parent: np.zeros(3)}
     queue = [parent]
     while queue:
         f = queue.pop(0)
         for g, tf in adj[f]:
             if g not in seen:
-                seen[g] = _compose(seen[f], tf)
+                seen[g] = se2_np.compose(seen[f], tf)
                 queue.append(g)
     return seen.get(child)
 

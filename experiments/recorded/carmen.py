@@ -44,6 +44,7 @@ import numpy as np
 
 from experiments.errors import UserError
 from experiments.recorded.log import RecordedLog, check_times
+from jaxslam import se2_np
 
 __all__ = ["flaser_bearings", "is_compressed", "open_text", "read_carmen", "write_carmen"]
 
@@ -127,18 +128,6 @@ def _check_ranges(r, what):
         raise _Malformed(f"{what}: range {int(np.argmax(np.isinf(r))) + 1} is infinite")
 
 
-def _compose(a, b):
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
-                     math.remainder(a[2] + b[2], 2 * math.pi)])
-
-
-def _between(a, b):
-    c, s = math.cos(a[2]), math.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, math.remainder(b[2] - a[2], 2 * math.pi)])
-
-
 def read_carmen(path, *, laser: str = "front", max_range: float | None = None,
                 min_range: float = 0.0, flaser_fov: float = math.pi,
                 skip_malformed: bool = False, max_backstep: float = 1.0) -> RecordedLog:
@@ -214,7 +203,7 @@ def read_carmen(path, *, laser: str = "front", max_range: float | None = None,
                             raise _Malformed(f"{kind}: bad geometry start {head[0]}, fov "
                                              f"{head[1]}, resolution {head[2]}, max range "
                                              f"{head[3]}")
-                        laser_in_robot = _between(tail[3:6], tail[0:3])
+                        laser_in_robot = se2_np.between(tail[3:6], tail[0:3])
                         scans[kind].append((lineno, tail[11], r, tail[3:6],
                                             (head[0], head[2], head[3], laser_in_robot)))
                     elif kind == "ODOM":
@@ -285,7 +274,7 @@ def read_carmen(path, *, laser: str = "front", max_range: float | None = None,
         if not all(math.isfinite(v) for v in (fwd, side, ang)):
             raise UserError(f"{path}: PARAM {prefix}_* offsets must be finite")
         laser_pose = np.array([fwd, side, ang]) if laser == "front" else \
-            np.array([-fwd, -side, math.remainder(math.pi + ang, 2 * math.pi)])
+            np.array([-fwd, -side, se2_np.wrap_angle(math.pi + ang)])
         bearings = flaser_bearings(n_b, flaser_fov)
         mr = 80.0 if max_range is None else float(max_range)
     if odom_t:
@@ -344,7 +333,7 @@ def write_carmen(path, log: RecordedLog, robot_poses: np.ndarray, hostname: str 
                      "odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp")
         pre = "robot_frontlaser" if log.scan_kind == "FLASER" else "robot_rearlaser"
         off = lp if log.scan_kind == "FLASER" else np.array(
-            [-lp[0], -lp[1], math.remainder(lp[2] - math.pi, 2 * math.pi)])
+            [-lp[0], -lp[1], se2_np.wrap_angle(lp[2] - math.pi)])
         for name, v in (("offset", off[0]), ("side_offset", off[1]),
                         ("angular_offset", off[2])):
             lines.append(f"PARAM {pre}_{name} {v:.6f} {hostname} 0")
@@ -365,7 +354,7 @@ def write_carmen(path, log: RecordedLog, robot_poses: np.ndarray, hostname: str 
                 f.write(f"{log.scan_kind} {log.n_beams} {rs} {p[0]:.6f} {p[1]:.6f} "
                         f"{p[2]:.6f} {o[0]:.6f} {o[1]:.6f} {o[2]:.6f} {stamp}\n")
             else:
-                lz = _compose(p, lp)
+                lz = se2_np.compose(p, lp)
                 f.write(f"ROBOTLASER1 0 {log.bearings[0]:.9f} {log.fov:.9f} {res:.9f} "
                         f"{log.max_range:g} 0.01 0 {log.n_beams} {rs} 0 {lz[0]:.6f} "
                         f"{lz[1]:.6f} {lz[2]:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} 0 0 0 0 "

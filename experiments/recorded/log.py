@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from experiments.errors import UserError
+from jaxslam import se2_np
 
 __all__ = [
     "RecordedLog",
@@ -180,37 +181,16 @@ def check_times(times: np.ndarray, where, max_backstep: float, what: str = "scan
     return int(np.sum(back))
 
 
-def _compose(a, b):
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
-                     a[..., 1] + s * b[..., 0] + c * b[..., 1],
-                     _wrap(a[..., 2] + b[..., 2])], axis=-1)
-
-
-def _inverse(a):
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack([-(c * a[..., 0] + s * a[..., 1]), s * a[..., 0] - c * a[..., 1],
-                     _wrap(-a[..., 2])], axis=-1)
-
-
-def _wrap(a):
-    """Angles wrapped to (-pi, pi]."""
-    w = (np.asarray(a, np.float64) + np.pi) % (2.0 * np.pi) - np.pi
-    return np.where(w <= -np.pi, w + 2.0 * np.pi, w)
-
-
 def relative_odometry(odom_from: np.ndarray, odom_to: np.ndarray) -> np.ndarray:
     """The odometry increment ``odom_from^-1 (+) odom_to`` (float64), ``(..., 3)``."""
-    return _compose(_inverse(np.asarray(odom_from, np.float64)),
-                    np.asarray(odom_to, np.float64))
+    return se2_np.between(odom_from, odom_to)
 
 
 def robot_to_laser(robot_poses: np.ndarray, laser_pose: np.ndarray) -> np.ndarray:
     """Laser poses ``robot (+) laser_pose`` of robot poses, ``(..., 3)`` float64."""
-    return _compose(np.asarray(robot_poses, np.float64), np.asarray(laser_pose, np.float64))
+    return se2_np.compose(robot_poses, laser_pose)
 
 
 def laser_to_robot(laser_poses: np.ndarray, laser_pose: np.ndarray) -> np.ndarray:
     """Robot poses ``laser (+) laser_pose^-1`` of laser poses, ``(..., 3)`` float64."""
-    return _compose(np.asarray(laser_poses, np.float64),
-                    _inverse(np.asarray(laser_pose, np.float64)))
+    return se2_np.compose(laser_poses, se2_np.inverse(laser_pose))

@@ -38,6 +38,7 @@ import numpy as np
 
 from experiments.recorded.log import RecordedLog, laser_to_robot, relative_odometry
 from experiments.recorded.options import MapOptions
+from jaxslam import se2_np
 from jaxslam import window as W
 from jaxslam.beams import Beams
 from jaxslam.laser_step import StepSpec
@@ -160,14 +161,12 @@ def carry_forward(odom: np.ndarray, chosen: np.ndarray, step_poses: np.ndarray) 
     Returns:
         ``(N, 3)`` float64.
     """
-    from experiments.recorded.log import _compose
-
     n = odom.shape[0]
     anchor = np.searchsorted(chosen, np.arange(n), side="right") - 1
     if np.any(anchor < 0):
         raise ValueError("the first scan must be integrated")
     rel = relative_odometry(odom[chosen[anchor]], odom)
-    return _compose(np.asarray(step_poses, np.float64)[anchor], rel)
+    return se2_np.compose(np.asarray(step_poses, np.float64)[anchor], rel)
 
 
 def scan_arrays(log: RecordedLog, indices: np.ndarray, r_max: float, beam_stride: int = 1):
