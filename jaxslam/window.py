@@ -1,5 +1,9 @@
 """The windowed step on tiled maps: the filter on a window round the robot, for building-sized maps.
 
+One file, over 400 lines, because the tiled state's layout (the pool, the tables, the window's
+corner) is what the jitted step reads and writes and what the host's :func:`assemble` and
+:func:`grow` read and enlarge: they change together.
+
 A building at 0.05 m cells has about half a million cells per particle; the filter's step
 (:func:`jaxslam.filter.step`) casts rays, tests visibility and updates every cell of the grid
 it is given, so its cost grows with the map's area. A scan only reaches ``R_max``: this module

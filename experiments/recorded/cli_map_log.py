@@ -46,7 +46,8 @@ def run(args) -> int:
 
     from experiments.recorded.formats import read_log
     from experiments.recorded.options import options_from_args
-    from experiments.recorded.run import map_log, write_outputs
+    from experiments.recorded.outputs import write_outputs
+    from experiments.recorded.run import map_log
 
     read_opts, opts = options_from_args(args)
     params = None
