@@ -41,6 +41,9 @@ class MappingResult:
         unique_ancestors: ``(T+1,)`` distinct particles surviving each step's resampling.
         pose_covered: ``(T+1,)`` bool, the true pose inside the particles' 95 % region
             (:func:`jaxslam.filter.pose_in_region`, pose ``(x, y, phi)``, chi-square(3)).
+        pose_mean: ``(T+1, 3)`` the particles' weighted mean pose after each step, map frame.
+        pose_cov: ``(T+1, 3, 3)`` their weighted covariance (:func:`jaxslam.filter.pose_moments`).
+        true_map: ``(T+1, 3)`` the true poses in the map (start) frame.
         wall_time_s: filter time, compilation included.
     """
 
@@ -55,6 +58,9 @@ class MappingResult:
     wall_time_s: float
     unique_ancestors: np.ndarray | None = None
     pose_covered: np.ndarray | None = None
+    pose_mean: np.ndarray | None = None
+    pose_cov: np.ndarray | None = None
+    true_map: np.ndarray | None = None
 
 
 def simulate_log(path, scenario: str = "paper-office", seed: int = 0, steps: int | None = None,
@@ -159,7 +165,8 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
         est_world=metrics.trajectory_to_world(est, log.start_pose),
         true_world=np.asarray(log.true_poses[: n + 1], np.float64),
         ess=info.ess, resampled=info.resampled, log_marginal=info.log_marginal,
-        wall_time_s=wall, unique_ancestors=info.unique_ancestors, pose_covered=covered)
+        wall_time_s=wall, unique_ancestors=info.unique_ancestors, pose_covered=covered,
+        pose_mean=info.pose_mean, pose_cov=info.pose_cov, true_map=true_map)
 
 
 def score(result: MappingResult, log) -> dict:

@@ -100,3 +100,78 @@ def test_unique_ancestors_counts_the_survivors():
     # systematic resampling gives particle 0 floor or ceil of 0.9 * 12 copies
     assert n_unique in (12 - 10 + 1, 12 - 11 + 1)
     assert float(info.ess) == pytest.approx(1.0 / (0.81 + 11 * (0.1 / 11) ** 2), rel=1e-5)
+
+
+def test_pose_coverage_of_a_run_against_numpy_from_the_particles(tmp_path):
+    """``map_log``'s ``pose_covered`` (the series behind ``pose_coverage_95``) against float64
+    NumPy from the particle set itself: the weighted mean and covariance of the particles after
+    each step, the true pose carried into the map frame by hand (rotation by minus the start
+    heading), the chi-square(3) 95 % quantile of SciPy."""
+    from experiments.mapping import filter_spec_for_log, map_log, simulate_log
+
+    steps = 8
+    log = simulate_log(tmp_path / "log.npz", "loop", seed=0, steps=steps)
+    spec = filter_spec_for_log(log, n_particles=16, proposal="gmapping", refine_steps=2)
+    params = log.sensor.params()._replace(likelihood_temperature=jnp.float32(15.0))
+    key = jax.random.PRNGKey(3)
+    result = map_log(key, log, params, spec, steps=steps)
+    # The same steps one by one (map_log runs a log shorter than its chunk as scans of one),
+    # keeping the particles.
+    controls = np.concatenate([np.zeros((1, 2), np.float32),
+                               np.asarray(log.controls, np.float32)[:steps]])
+    run = jax.jit(F.run, static_argnums=(5,))
+    state = F.init_state(spec)
+    keys = jax.random.split(key, steps + 1)
+    x0, y0, h0 = np.asarray(log.start_pose, np.float64)
+    q = stats.chi2.ppf(0.95, 3)
+    want = []
+    for k in range(steps + 1):
+        scan = Scan(*[jnp.asarray(np.asarray(a)[k:k + 1]) for a in log.scans])
+        state, _, _ = run(keys[k], state, jnp.asarray(controls[k:k + 1]), scan, params, spec)
+        poses = np.asarray(state.poses, np.float64)
+        lw = np.asarray(state.log_weights, np.float64)
+        w = np.exp(lw - lw.max())
+        w /= w.sum()
+        tx, ty, th = np.asarray(log.true_poses[k], np.float64)
+        c, s = math.cos(h0), math.sin(h0)
+        true = np.array([c * (tx - x0) + s * (ty - y0), -s * (tx - x0) + c * (ty - y0),
+                         (th - h0 + math.pi) % (2 * math.pi) - math.pi])
+        phi = math.atan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))
+        mean = np.array([w @ poses[:, 0], w @ poses[:, 1], phi])
+        dev = np.column_stack([poses[:, :2] - mean[:2],
+                               (poses[:, 2] - phi + math.pi) % (2 * math.pi) - math.pi])
+        cov = (w[:, None] * dev).T @ dev + 1e-12 * np.eye(3)
+        e = true - mean
+        e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+        m2 = e @ np.linalg.solve(cov, e)
+        want.append((m2 <= q, abs(m2 - q) > 1e-2 * q))
+    got = np.asarray(result.pose_covered)
+    decided = np.array([d for _, d in want])
+    assert decided.sum() >= steps  # at most one step is too close to the boundary to call
+    np.testing.assert_array_equal(got[decided], np.array([v for v, _ in want])[decided])
+    # both outcomes occur, so the comparison can fail either way
+    assert 0 < got.sum() < steps + 1
+
+
+def test_ideal_coverage_of_a_finite_cloud_against_monte_carlo():
+    """``ideal_coverage`` (the Hotelling bound the decision record quotes: 0.83 for 15
+    particles, 0.91 for 40) against Monte Carlo through ``pose_moments`` and ``pose_in_region``:
+    n draws from a Gaussian, equal weights, the truth one more draw."""
+    from experiments.study.filter_study import ideal_coverage
+
+    rng = np.random.default_rng(5)
+    chol = np.array([[0.01, 0.0, 0.0], [0.004, 0.02, 0.0], [0.001, -0.002, 0.005]])
+    moments = jax.jit(jax.vmap(F.pose_moments))
+    for n, quoted in ((15, 0.83), (40, 0.91)):
+        trials = 20000
+        draws = rng.standard_normal((trials, n + 1, 3)) @ chol.T + np.array([1.0, 2.0, 0.3])
+        mean, cov = moments(jnp.asarray(draws[:, :n], jnp.float32),
+                            jnp.zeros((trials, n), jnp.float32))
+        inside = np.asarray(F.pose_in_region(mean, cov, jnp.asarray(draws[:, n], jnp.float32)))
+        want = ideal_coverage(n)
+        assert round(want, 2) == quoted
+        assert abs(inside.mean() - want) < 5 * math.sqrt(want * (1 - want) / trials)
+        assert want < 0.95 - 10 * math.sqrt(0.95 * 0.05 / trials)  # the bound is below 0.95
+    assert ideal_coverage(40, dims=2) > ideal_coverage(40)
+    with pytest.raises(ValueError, match="more than 3"):
+        ideal_coverage(3)

@@ -1,0 +1,222 @@
+"""The filter's diversity study: settings x seeds on a scenario's route, one table.
+
+Each seed's route is simulated once (the simulator's seed is the seed, as ``jaxslam map
+--seed``), then the filter runs on it once per setting with ``PRNGKey(seed)``, so the settings
+see the same scans and the same filter keys. A setting is a comma-separated list of
+``name=value`` (any of :data:`FIELDS`); the rest keep the values of :data:`BASE`.
+
+    python -m experiments.study.filter_study --scenario loop --seeds 0-4 \
+        --setting proposal=gmapping,temperature=15 --setting ...
+
+It prints per setting the means over the seeds of the mean position error (a.u., world frame),
+the ESS median, the median number of distinct ancestors, the fraction of steps whose true pose
+lies in the particles' 95 % region (``pose_coverage_95``, chi-square(3) over ``(x, y, phi)``;
+``pose_coverage_95_xy`` the same over the position, chi-square(2)), the map accuracy and the
+milliseconds per filter step (the chunks after the first, i.e. without compilation), and with
+``--json`` writes every run's metrics. ``--save DIR`` writes each run's estimates and the
+filter's per-step diagnostics (``DIR/<setting>-seed<k>.npz``), which is how a refactor is
+checked bit for bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+__all__ = ["BASE", "FIELDS", "Setting", "main", "parse_setting", "run_one"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """One filter setting of the study (defaults: the missions' setting before issue 15).
+
+    Attributes:
+        proposal: ``FilterSpec.proposal``.
+        refine_steps, refine_stride, weight_stride: the ``FilterSpec`` fields.
+        particles: S.
+        temperature: ``Params.likelihood_temperature``.
+        threshold: ``Params.resample_threshold`` (resample when ESS < threshold * S).
+        motion_scale: the filter's motion-noise coefficients are the simulator's times this
+            (the simulator keeps the true ones).
+    """
+
+    proposal: str = "motion"
+    refine_steps: int = 3
+    refine_stride: int = 2
+    weight_stride: int = 1
+    particles: int = 40
+    temperature: float = 1.0
+    threshold: float = 0.5
+    motion_scale: float = 1.0
+
+    def name(self) -> str:
+        base = Setting()
+        parts = [f"{f.name}={getattr(self, f.name)}" for f in dataclasses.fields(self)
+                 if getattr(self, f.name) != getattr(base, f.name)]
+        return ",".join(parts) or "base"
+
+
+BASE = Setting()
+FIELDS = tuple(f.name for f in dataclasses.fields(Setting))
+
+
+def parse_setting(text: str) -> Setting:
+    """``"proposal=gmapping,temperature=15"`` -> :class:`Setting`; ``"base"`` is :data:`BASE`."""
+    if text.strip() in ("", "base"):
+        return BASE
+    values = {}
+    types = {f.name: f.type for f in dataclasses.fields(Setting)}
+    for item in text.split(","):
+        if "=" not in item:
+            raise ValueError(f"setting item {item!r} is not name=value")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if k not in types:
+            raise ValueError(f"unknown setting {k!r}; known: {', '.join(FIELDS)}")
+        t = types[k]
+        values[k] = v if t == "str" else (int(v) if t == "int" else float(v))
+    return Setting(**values)
+
+
+def ideal_coverage(n: int, level: float = 0.95, dims: int = 3) -> float:
+    """The coverage an honest cloud of ``n`` particles would score.
+
+    With ``n`` independent draws from the true Gaussian posterior, equally weighted, and the
+    truth one more draw from it, the Mahalanobis distance of the truth from the draws' mean
+    under their weighted (``1/n``) covariance, ``m2``, is Hotelling-distributed:
+    ``m2 (n - dims) / ((n + 1) dims) ~ F(dims, n - dims)``. So the chi-square
+    rule :func:`jaxslam.filter.pose_in_region` uses holds the truth with probability below
+    ``level`` (0.83 for 15 draws in ``(x, y, phi)``, 0.91 for 40).
+
+    Args:
+        n: particles (``n > dims``).
+        level: the region's probability.
+        dims: 3 (pose) or 2 (position).
+    """
+    from scipy import stats
+
+    if n <= dims:
+        raise ValueError(f"need more than {dims} particles, got {n}")
+    q = stats.chi2.ppf(level, dims)
+    return float(stats.f.cdf(q * (n - dims) / ((n + 1) * dims), dims, n - dims))
+
+
+def _seeds(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        else:
+            out.append(int(part))
+    return out
+
+
+def run_one(log, setting: Setting, seed: int, steps: int | None = None):
+    """Run the filter over ``log`` with one setting; ``(metrics dict, MappingResult)``."""
+    from experiments.mapping import filter_spec_for_log, map_log, score
+    from jaxslam import filter as F
+
+    spec = filter_spec_for_log(log, n_particles=setting.particles,
+                               refine_steps=setting.refine_steps,
+                               refine_stride=setting.refine_stride,
+                               weight_stride=setting.weight_stride, proposal=setting.proposal)
+    base = log.sensor.params()
+    params = base._replace(
+        likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,
+        resample_threshold=base.resample_threshold * 0 + setting.threshold,
+        motion_noise=base.motion_noise * setting.motion_scale)
+    times = []
+    last = [time.perf_counter()]
+
+    def progress(n):
+        now = time.perf_counter()
+        times.append((n, now - last[0]))
+        last[0] = now
+
+    result = map_log(jax.random.PRNGKey(seed), log, params, spec, steps=steps, progress=progress)
+    m = score(result, log)
+    # Chunks of full length after the first (compiled): milliseconds per step.
+    full = [t / n for n, t in times[1:] if n == times[0][0]]
+    m["ms_per_step"] = 1000.0 * float(np.median(full)) if full else float("nan")
+    m["pose_coverage_95_xy"] = float(np.mean(np.asarray(F.pose_in_region(
+        result.pose_mean, result.pose_cov, result.true_map, dims=2))))
+    # The particles' spread against the true error, per step: the median over the steps of
+    # |true - mean| in position over the root of the covariance's trace in position.
+    err = np.linalg.norm(result.true_map[:, :2] - result.pose_mean[:, :2], axis=1)
+    spread = np.sqrt(np.trace(result.pose_cov[:, :2, :2], axis1=1, axis2=2))
+    m["error_over_spread_median"] = float(np.median(err[1:] / np.maximum(spread[1:], 1e-9)))
+    m["spread_median"] = float(np.median(spread[1:]))
+    return m, result
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default="loop")
+    p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,3")
+    p.add_argument("--steps", type=int, default=None, help="only the first N moves")
+    p.add_argument("--setting", action="append", default=None,
+                   help=f"name=value,... of {', '.join(FIELDS)} (repeatable; default: base)")
+    p.add_argument("--json", metavar="FILE", help="write every run's metrics here")
+    p.add_argument("--save", metavar="DIR", help="write each run's estimates and diagnostics")
+    args = p.parse_args(argv)
+    try:
+        settings = [parse_setting(s) for s in (args.setting or ["base"])]
+        seeds = _seeds(args.seeds)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from experiments.mapping import simulate_log
+
+    rows, runs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = {s: simulate_log(Path(tmp) / f"log{s}.npz", args.scenario, seed=s,
+                                steps=args.steps) for s in seeds}
+        for st in settings:
+            per = []
+            for s in seeds:
+                m, result = run_one(logs[s], st, s, steps=args.steps)
+                m.update(setting=st.name(), seed=s)
+                per.append(m)
+                runs.append(m)
+                print(f"  {st.name()} seed {s}: err {m['mean_position_error']:.4f} ess "
+                      f"{m['ess_median']:.1f} anc {m['unique_ancestors_median']:.1f} cov "
+                      f"{m['pose_coverage_95']:.3f} (xy {m['pose_coverage_95_xy']:.3f}) err/spread "
+                      f"{m['error_over_spread_median']:.2f} {m['ms_per_step']:.0f} ms/step",
+                      flush=True)
+                if args.save:
+                    out = Path(args.save)
+                    out.mkdir(parents=True, exist_ok=True)
+                    np.savez(out / f"{st.name().replace('=', '').replace(',', '_')}-seed{s}.npz",
+                             est_world=result.est_world, prob=result.prob, ess=result.ess,
+                             log_marginal=result.log_marginal,
+                             unique_ancestors=result.unique_ancestors,
+                             pose_covered=result.pose_covered, pose_mean=result.pose_mean,
+                             pose_cov=result.pose_cov, true_map=result.true_map)
+            keys = ["mean_position_error", "ess_median", "unique_ancestors_median",
+                    "pose_coverage_95", "pose_coverage_95_xy", "error_over_spread_median",
+                    "map_accuracy", "ms_per_step"]
+            rows.append((st.name(), {k: float(np.mean([r[k] for r in per])) for k in keys}))
+    print(f"\n{args.scenario}, seeds {args.seeds}, means over the seeds")
+    print("| setting | mean position error | ESS median | unique ancestors | coverage 95 % "
+          "| coverage 95 % (x, y) | error / spread | map accuracy | ms per step |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, r in rows:
+        print(f"| {name} | {r['mean_position_error']:.4f} | {r['ess_median']:.1f} | "
+              f"{r['unique_ancestors_median']:.1f} | {r['pose_coverage_95']:.3f} | "
+              f"{r['pose_coverage_95_xy']:.3f} | {r['error_over_spread_median']:.2f} | "
+              f"{r['map_accuracy']:.3f} | {r['ms_per_step']:.0f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(runs, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
