@@ -164,8 +164,6 @@ def test_a_run_that_keeps_killing_its_worker_is_a_failure(tmp_path):
 _INTERRUPTED = """
 import os, sys, time
 from experiments.batch.engine import Task, run_tasks
-import procs
-from worlds import SMALL_ROOM
 
 def busy(i, d):
     open(os.path.join(d, f"busy_{os.getpid()}_{i}"), "w").close()
@@ -182,8 +180,6 @@ if __name__ == "__main__":
         sys.exit(130)
     sys.exit(0)
 """
-
-
 
 
 @pytest.mark.skipif(not LINUX, reason="needs Linux /proc")
