@@ -142,7 +142,11 @@ def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: Fi
     inside = grid.contains(row, col)
     flat = jnp.where(inside, grid.flat_index(row, col), 0)
     opaque = inside & (logodds.reshape(-1)[flat] > params.opaque_logodds)
-    blocked = (jnp.cumsum(opaque.astype(jnp.int32), axis=1) - opaque.astype(jnp.int32)) > 0
+    # An earlier sample of the beam was opaque: the beam's first opaque sample (K if none)
+    # lies before. (A minimum along the beam; a cumulative sum is a K-wide reduce-window.)
+    samples = jnp.arange(k, dtype=jnp.int32)
+    first = jnp.min(jnp.where(opaque, samples[None, :], k), axis=1)
+    blocked = samples[None, :] > first[:, None]
     free_end = jnp.where(scan.mask, beams.reach - 0.5 * res, beams.reach)
     seen = inside & (dist[None, :] < free_end[:, None]) & ~(beams.blockable[:, None] & blocked)
     n = grid.n_cells
@@ -162,23 +166,51 @@ def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
     return jnp.zeros((n + 1,), bool).at[idx].set(True)[:n]
 
 
-def seen_values(logodds, seen, ratio, params: Params):
-    """Eq. 2 (:func:`jaxslam.grid.update_logodds`) at the seen cells, one particle, ``(N,)``.
+def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSpec):
+    """Eq. 2 (:func:`jaxslam.grid.update_logodds`) at the seen cells of every particle, ``(S, N)``.
 
-    Writing them at ``seen`` (:func:`apply_update`) gives the same map as
+    Writing them at ``seen`` (:func:`apply_update`) gives the same maps as
     ``update_logodds(logodds, visible, ratio, params)`` with ``visible`` the mask of ``seen``
-    (every other cell keeps its log-odds, which lie within the clamp), for the cost of the
-    seen cells rather than of the grid; a repeated cell gets the same value each time.
+    and ``ratio`` eq. 3's sums (:func:`jaxslam.measurement.ratio_sums`; every other cell keeps
+    its log-odds, which lie within the clamp), for the cost of the seen cells rather than of
+    the ``(S, H, W)`` grids; a repeated cell gets the same value each time.
+
+    Eq. 3's sums are needed at the seen cells only, and are non-zero only at the cells of the
+    returns' stencils (:func:`jaxslam.measurement.ratio_stencil`, ``M G^2`` a particle): each
+    particle's are scattered (:func:`jaxslam.measurement.scatter_ratio`) into one grid-sized
+    buffer carried through a loop over the particles and read at its seen cells, the buffer's
+    stencil cells zeroed again before the next particle's. No ``(S, H, W)`` array is made
+    (zeroing one for all particles, 20 MB at Intel's window, was the step's largest single
+    operation).
 
     Args:
-        logodds: ``(H*W,)`` prior log-odds.
-        seen: ``(N,)`` flat indices (``H * W``: none), repeats allowed.
-        ratio: ``(H*W,)`` eq. 3's sums.
+        logodds: ``(S, H*W)`` prior log-odds.
+        seen: ``(S, N)`` flat indices (``H * W``: none), repeats allowed.
+        poses: ``(S, 3)`` the poses the scan is mapped from.
+        scan: the padded scan ``(M,)``.
         params: model parameters.
+        spec: grid, sensor and ``gate_cells``.
     """
-    safe = jnp.minimum(seen, logodds.shape[0] - 1)
-    return grid_ops.update_logodds(logodds[safe], jnp.ones(seen.shape, bool), ratio[safe],
-                                   params)
+    hw = spec.grid.n_cells
+    flat, value, _ = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
+        poses, scan, params, spec)
+    s = flat.shape[0]
+    flat = flat.reshape(s, -1)
+    safe = jnp.minimum(seen, hw - 1)
+
+    def one(carry, xs):
+        buffer, previous = carry
+        f, v, cells = xs
+        # Zero the previous particle's cells first: a buffer read after its last write in
+        # the loop body is copied every iteration.
+        buffer = buffer.at[previous].set(0.0, mode="promise_in_bounds")
+        buffer = measurement.scatter_ratio(f, v, hw, buffer=buffer)
+        return (buffer, f), buffer[cells]
+
+    _, ratio = jax.lax.scan(one, (jnp.zeros((hw,), jnp.float32), flat[0]),
+                            (flat, value.reshape(s, -1), safe))
+    return grid_ops.update_logodds(jnp.take_along_axis(logodds, safe, axis=1),
+                                   jnp.ones(seen.shape, bool), ratio, params)
 
 
 def apply_update(logodds, update):

@@ -12,9 +12,10 @@
    (:func:`jaxslam.measurement.log_likelihood`): what :func:`jaxslam.filter.step` does with a
    zero control and no map update (with ``visibility="filter"`` the filter's step itself runs,
    with no resampling);
-3. the map update, eq. 2 with eq. 3's sums (:func:`jaxslam.measurement.ratio_sums`,
-   :func:`jaxslam.grid.update_logodds`), on the cells a real laser sees
-   (``visibility="beams"``, the default, :mod:`jaxslam.beams`): the cells each beam crosses
+3. the map update, eq. 2 with eq. 3's sums (:func:`jaxslam.grid.update_logodds`,
+   :func:`jaxslam.measurement.ratio_stencil`), on the cells a real laser sees
+   (``visibility="beams"``, the default, :mod:`jaxslam.beams`, evaluated at those cells only,
+   :func:`jaxslam.beams.seen_values`): the cells each beam crosses
    up to its return, the return's own cell, and for a beam without a return the cells up to
    ``R_max`` or the first occupied cell of the prior map. ``visibility="filter"`` keeps the
    filter's own update (its polar depth buffer over a full circle, the simulated sensor's),
@@ -156,11 +157,10 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
     else:
         poses, loglik = _refine_and_weigh(k_filter, moved, zero, scan, no_resampling, fspec)
         stepped = moved._replace(poses=poses)
-        ratio = measurement.ratio_sums(poses, scan, params, fspec)[0].reshape(s, -1)
         seen = jax.vmap(seen_cells, in_axes=(0, 0, None, None, None, None))(
             poses, state.logodds, scan, beams, params, fspec)
-        logodds = MapUpdate(seen, jax.vmap(seen_values, in_axes=(0, 0, 0, None))(
-            state.logodds.reshape(s, -1), seen, ratio, params))
+        logodds = MapUpdate(seen, seen_values(state.logodds.reshape(s, -1), seen, poses, scan,
+                                              params, fspec))
     lw, log_marginal = resampling.normalise(state.log_weights + loglik / spec.temperature)
     ess = resampling.effective_sample_size(lw)
     threshold = params.resample_threshold

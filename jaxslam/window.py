@@ -202,6 +202,13 @@ def tiles_needed(n_particles: int, rows: int, cols: int, per_step: int) -> int:
     return 1 + n_particles * (rows * cols + per_step)
 
 
+def _check_pool(pool_size: int, tile: int) -> None:
+    """The step indexes the pool's cells with int32 (:func:`_write_sparse`)."""
+    if pool_size * tile * tile >= 2**31:
+        raise ValueError(f"a pool of {pool_size} tiles of {tile} x {tile} cells has more cells "
+                         f"than int32 indexes: use larger tiles or a smaller pool_size")
+
+
 def init_tiled(spec: TiledSpec, robot_pose=(0.0, 0.0, 0.0), pool_size: int | None = None,
                prior_logodds: float = 0.0):
     """Equal weights, every particle's laser at ``robot_pose (+) mount``, every tile unknown.
@@ -219,6 +226,7 @@ def init_tiled(spec: TiledSpec, robot_pose=(0.0, 0.0, 0.0), pool_size: int | Non
         if pool_size is None else int(pool_size)
     if p < 1 + spec.slots_per_step():
         raise ValueError(f"pool of {p} tiles is below one step's {1 + spec.slots_per_step()}")
+    _check_pool(p, spec.tile)
     laser = np.asarray(se2.compose(jnp.asarray(robot_pose, jnp.float32),
                                    jnp.asarray(spec.mount, jnp.float32)))
     return TiledState(
@@ -243,7 +251,8 @@ def _window_corner(poses, spec: TiledSpec):
 def _gather(pool, ids, spec: TiledSpec):
     """``(S, kh, kw)`` tile ids -> ``(S, kh T, kw T)`` window grids."""
     s, kh, kw, t = ids.shape[0], spec.win_rows, spec.win_cols, spec.tile
-    tiles = pool[ids]  # (S, kh, kw, T, T)
+    # One flat take (2x faster than indexing the pool with the (S, kh, kw) ids).
+    tiles = jnp.take(pool, ids.reshape(-1), axis=0).reshape(s, kh, kw, t, t)
     return tiles.transpose(0, 1, 3, 2, 4).reshape(s, kh * t, kw * t)
 
 
@@ -345,8 +354,9 @@ def _write_sparse(pool, ids, new_ids, update: MapUpdate, spec: TiledSpec):
     pool = pool.at[fresh].set(pool[flat_ids[jnp.minimum(which, n_tiles - 1)]], mode="drop")
     flat_ids = flat_ids.at[jnp.where(ok, which, n_tiles)].set(new_ids, mode="drop")
     slot = flat_ids[jnp.minimum(global_tile, n_tiles - 1)]
-    slot = jnp.where(valid, slot, pool.shape[0])
-    pool = pool.at[slot, row % t, col % t].set(update.values, mode="drop")
+    # The cells' flat index in the pool (one integer per cell, not three; P T T: none).
+    cell = jnp.where(valid, slot * (t * t) + (row % t) * t + col % t, pool.size)
+    pool = pool.reshape(-1).at[cell].set(update.values, mode="drop").reshape(pool.shape)
     overflow = jnp.sum(touched.astype(jnp.int32)) > u
     return pool, flat_ids.reshape(s, kh, kw), overflow
 
@@ -428,6 +438,7 @@ def grow(state: TiledState, spec: TiledSpec, rows_before: int = 0, rows_after: i
     p_old = state.pool.shape[0]
     p = tiles_needed(spec.filter.n_particles, new_spec.rows, new_spec.cols,
                      spec.touched_tiles) if pool_size is None else int(pool_size)
+    _check_pool(p, spec.tile)
     pool = state.pool
     if p > p_old:  # fresh slots hold the unknown tile's value (slot 0)
         pool = jnp.concatenate([pool, jnp.broadcast_to(pool[0], (p - p_old,) + pool.shape[1:])])

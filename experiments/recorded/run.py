@@ -27,7 +27,6 @@ import resource
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.recorded.log import RecordedLog, laser_to_robot, relative_odometry
@@ -266,7 +265,7 @@ def map_log(log: RecordedLog, options: MapOptions | None = None, progress=None,
     step = W.make_windowed_step(spec)
     compiles = 1
     key = jax.random.PRNGKey(options.seed)
-    keys = jax.random.split(key, len(chosen))
+    keys = np.asarray(jax.random.split(key, len(chosen)))  # host arrays: no dispatch per step
     k = len(chosen)
     before = np.zeros((k, spec.filter.n_particles, 3), np.float32)
     ancestors = np.zeros((k, spec.filter.n_particles), np.int32)
@@ -276,19 +275,19 @@ def map_log(log: RecordedLog, options: MapOptions | None = None, progress=None,
     first_step = 0.0
     done = 0
     for i in range(k):
-        scan = Scan(jnp.asarray(ranges[i]), jnp.asarray(bearings[i]), jnp.asarray(mask[i]))
-        beams = Beams(jnp.asarray(reach[i]), jnp.asarray(blockable[i]))
-        state, info = step(keys[i], state, jnp.asarray(incs[i]), scan, beams, params)
-        before[i] = np.asarray(info.poses)
-        ancestors[i] = np.asarray(info.ancestors)
-        ess[i] = float(info.step.ess)
-        resampled[i] = bool(info.step.resampled)
-        lw = np.asarray(state.log_weights, np.float64)
-        mean_laser[i] = _weighted_mean(np.asarray(state.poses, np.float64), lw)
+        state, info = step(keys[i], state, incs[i], Scan(ranges[i], bearings[i], mask[i]),
+                           Beams(reach[i], blockable[i]), params)
+        # One transfer (and one wait) for everything the host keeps of the step.
+        (before[i], ancestors[i], ess[i], resampled[i], lw, poses, clamped, window,
+         free) = jax.device_get((info.poses, info.ancestors, info.step.ess,
+                                 info.step.resampled, state.log_weights, state.poses,
+                                 info.clamped, info.window, info.free_slots))
+        mean_laser[i] = _weighted_mean(np.asarray(poses, np.float64),
+                                       np.asarray(lw, np.float64))
         if i == 0:
             first_step = time.perf_counter() - t0
-        grow = _growth(info.window, spec) if bool(info.clamped) else (0, 0, 0, 0)
-        if int(info.free_slots) < spec.slots_per_step() or any(grow):
+        grow = _growth(window, spec) if bool(clamped) else (0, 0, 0, 0)
+        if int(free) < spec.slots_per_step() or any(grow):
             state, spec = W.grow(state, spec, *grow)
             step = W.make_windowed_step(spec)
             compiles += 1

@@ -323,3 +323,41 @@ def test_specs_are_checked():
         L.StepSpec(ok, fov=(1.0, 0.5))
     with pytest.raises(ValueError, match="visibility"):
         L.StepSpec(ok, visibility="xray")
+
+
+@pytest.mark.parametrize("gate", [0, 1])
+def test_seen_values_equal_the_dense_update(gate):
+    # Eq. 2 at the seen cells (a loop over the particles sharing one buffer for eq. 3's sums)
+    # against the dense form: eq. 3's sums on every particle's whole grid
+    # (measurement.ratio_sums) and grid.update_logodds on the mask of the seen cells. Four
+    # particles at different poses on different maps, a 3 x 3 stencil where the returns'
+    # stencils overlap and some returns share a cell.
+    from jaxslam import grid as grid_ops
+    from jaxslam import measurement
+
+    grid = GridSpec(48, 56, 0.1, -2.8, -2.4)
+    sensor = SensorSpec(n_beams=N_BEAMS, r_max=R_MAX, fov=math.pi, max_clutter=0)
+    spec = FilterSpec(grid=grid, sensor=sensor, n_particles=4, gate_cells=gate)
+    rng = np.random.default_rng(3)
+    poses = jnp.asarray(np.c_[rng.uniform(-0.5, 0.5, (4, 2)), rng.uniform(-3, 3, 4)],
+                        jnp.float32)
+    # Within the clamp (the dense update clamps every cell, the sparse one the seen cells).
+    logodds = jnp.asarray(np.clip(rng.normal(0, 2, (4,) + grid.shape), -6.5, 6.5), jnp.float32)
+    r = np.where(np.arange(N_BEAMS) % 7 == 0, 5.0, 0.6 + 1.8 * rng.uniform(size=N_BEAMS))
+    r[10:14] = r[10]  # neighbouring beams returning from nearly the same cell
+    ok = r < R_MAX
+    scan = Scan(jnp.asarray(np.where(ok, r, 0.0), jnp.float32),
+                jnp.asarray(BEARINGS, jnp.float32), jnp.asarray(ok))
+    beams = B.beams_of(r, ok | (np.arange(N_BEAMS) % 11 != 0), R_MAX)
+    params = PARAMS
+    seen = jax.vmap(B.seen_cells, in_axes=(0, 0, None, None, None, None))(
+        poses, logodds, scan, beams, params, spec)
+    got = B.apply_update(logodds, B.MapUpdate(seen, B.seen_values(
+        logodds.reshape(4, -1), seen, poses, scan, params, spec)))
+    ratio, _ = measurement.ratio_sums(poses, scan, params, spec)
+    for p in range(4):
+        visible = B.beam_visibility(poses[p], logodds[p], scan, beams, params, spec)
+        want = grid_ops.update_logodds(logodds[p], visible.reshape(grid.shape), ratio[p], params)
+        np.testing.assert_array_equal(got[p], want)
+        assert int(np.sum(np.asarray(ratio[p]) > 0)) > 20  # returns were credited ...
+        assert int(np.sum(np.asarray(got[p]) != np.asarray(logodds[p]))) > 200  # ... and mapped
