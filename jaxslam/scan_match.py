@@ -43,14 +43,19 @@ def field_score(pose, logodds, scan: Scan, grid: GridSpec, sigma: float):
         The score, a scalar.
     """
     end = measurement.endpoints(pose, scan)
-    x, y = end[:, 0], end[:, 1]
+    return _score(_nearest_d2(end[:, 0], end[:, 1], logodds, grid), scan.mask, sigma)
+
+
+def _nearest_d2(x, y, logodds, grid: GridSpec):
+    """Squared distance from points ``(x, y)`` to the nearest occupied cell centre among the
+    3 x 3 cells round each (``inf`` when none is occupied)."""
     res = grid.resolution
     fc = (x - grid.origin_x) / res
     fr = (y - grid.origin_y) / res
     col0 = jnp.floor(fc).astype(jnp.int32)
     row0 = jnp.floor(fr).astype(jnp.int32)
     flat_map = logodds.reshape(-1)
-    best = jnp.zeros(x.shape, jnp.float32)
+    nearest = jnp.full(x.shape, jnp.inf, jnp.float32)
     for dr in (-1, 0, 1):
         for dc in (-1, 0, 1):
             r, c = row0 + dr, col0 + dc
@@ -58,8 +63,19 @@ def field_score(pose, logodds, scan: Scan, grid: GridSpec, sigma: float):
             occ = inside & (flat_map[jnp.where(inside, grid.flat_index(r, c), 0)] > 0.0)
             d2 = ((c.astype(jnp.float32) + 0.5 - fc) ** 2
                   + (r.astype(jnp.float32) + 0.5 - fr) ** 2) * (res * res)
-            best = jnp.maximum(best, jnp.where(occ, jnp.exp(-0.5 * d2 / (sigma * sigma)), 0.0))
-    return jnp.sum(jnp.where(scan.mask, best, 0.0))
+            nearest = jnp.minimum(nearest, jnp.where(occ, d2, jnp.inf))
+    return nearest
+
+
+def _score(nearest_d2, mask, sigma: float):
+    """The sum of ``exp(-d^2 / (2 sigma^2))`` over the returns (0 where nothing is occupied).
+
+    One ``exp`` per return, of the nearest distance: the same as the largest of the nine
+    cells' kernels, XLA's float32 ``exp`` being monotone (checked on every float32 in
+    [-104, 0]; docs/decisions.md), at a ninth of the cost.
+    """
+    best = jnp.where(nearest_d2 < jnp.inf, jnp.exp(-0.5 * nearest_d2 / (sigma * sigma)), 0.0)
+    return jnp.sum(jnp.where(mask, best, 0.0))
 
 
 def _offsets(half: float, step: float) -> np.ndarray:
@@ -98,11 +114,22 @@ def search_pose(pose, logodds, scan: Scan, spec: StepSpec):
         scores = jax.vmap(lambda q: field_score(q, logodds, scan, grid, spec.search_sigma))(cand)
         return cand[jnp.argmax(scores)]
 
+    def best_shift(p, deltas):
+        # The heading is the same for every candidate: the beams' directions computed once
+        # (the same numbers as field_score's end points of each candidate).
+        cand = p[None, :] + jnp.asarray(deltas, jnp.float32)
+        a = cand[0, 2] + scan.bearings
+        dx_beam, dy_beam = scan.ranges * jnp.cos(a), scan.ranges * jnp.sin(a)
+        nearest = jax.vmap(lambda q: _nearest_d2(q[0] + dx_beam, q[1] + dy_beam, logodds,
+                                                 grid))(cand)
+        scores = jax.vmap(lambda d2: _score(d2, scan.mask, spec.search_sigma))(nearest)
+        return cand[jnp.argmax(scores)]
+
     dh = _offsets(h_half, h_step)
     p = best_of(pose, np.stack([0 * dh, 0 * dh, dh], axis=1))
     dx = _offsets(xy_half, xy_step)
     gx, gy = np.meshgrid(dx, dx, indexing="ij")  # (0, 0) first
-    p = best_of(p, np.stack([gx.ravel(), gy.ravel(), 0 * gx.ravel()], axis=1))
+    p = best_shift(p, np.stack([gx.ravel(), gy.ravel(), 0 * gx.ravel()], axis=1))
     dh2 = _offsets(h_step, 0.5 * h_step)
     p = best_of(p, np.stack([0 * dh2, 0 * dh2, dh2], axis=1))
     return p.at[2].set(se2.wrap_angle(p[2]))
