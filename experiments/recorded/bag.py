@@ -1,7 +1,8 @@
 """Read ROS 1 and ROS 2 bags (``rosbags``, no ROS install) into a recorded log.
 
 Scans are ``sensor_msgs/LaserScan`` messages of one topic (``scan_topic``; default the bag's
-only LaserScan topic), in bag order, timed by their header stamps. A reading is a no return
+only LaserScan topic), in the order the bag was written, timed by their header stamps. A
+reading is a no return
 when it is not finite (REP 117: ``+inf`` no return, ``-inf`` too close), at or above the
 message's ``range_max`` (or ``max_range``), or below ``range_min`` or not above 0. A NaN
 reading is an error unless ``nan_as_no_return`` (REP 117 calls it an invalid measurement).
@@ -12,6 +13,19 @@ with ``odom_topic="/tf"`` or where the bag has no Odometry topic, the ``/tf`` tr
 ``base_footprint`` or ``base_link``). Its poses are interpolated at the scan stamps (linear in
 x, y and the unwrapped heading); a scan more than ``max_odom_gap`` seconds outside the
 odometry's time span is an error.
+
+**Order.** rosbags yields a bag's messages sorted by their record (receive) time. A recorder
+writes them as they arrive, so that order is the write order, and stamps that step back in it
+are sensor jitter. A bag converted from another log may have had its record times set to the
+header stamps, and then sorting by them reorders the messages: the Intel bag's 631 scans and
+602 odometry messages stamped later than the ones written after them come out of place, and
+the odometry interpolated at those stamps has a 593 m path against the log's 508 m
+(docs/decisions.md, "Recorded logs"). So the messages are read in the bag's write order (a
+ROS 1 bag's chunk positions and offsets; a ROS 2 bag's record times, its write order) and,
+where the scan or odometry stamps step back in that order, they are not used to match the
+two: each scan takes the odometry pose written last before it (what a CARMEN logger writes
+into its ``FLASER`` lines), with a counted warning. With stamps in order the odometry is
+interpolated at the scan stamps as above.
 
 The laser's mounting pose is the transform from the base frame to the scans' ``frame_id``,
 chained through ``/tf_static`` (and constant ``/tf``) transforms; identity when the scans are
@@ -89,6 +103,26 @@ def _interp_poses(t_query, t, poses):
                     np.interp(t_query, t, th)], axis=1)
     out[:, 2] = (out[:, 2] + np.pi) % (2 * np.pi) - np.pi
     return out
+
+
+def _write_keys(connections):
+    """The write positions of the messages ``reader.messages(connections=...)`` yields, in
+    its order, or ``None`` where the bag's record times are its write order (ROS 2).
+
+    A ROS 1 bag is read in record-time order from its index (``(time, chunk position,
+    offset)`` entries merged over the connections); the same merge gives each message's chunk
+    position and offset, which sort as the bag was written (one integer,
+    ``position * 2^32 + offset``).
+    """
+    import heapq
+
+    owners = {id(c.owner) for c in connections}
+    owner = connections[0].owner if connections else None
+    indexes = getattr(owner, "indexes", None)
+    if len(owners) != 1 or not isinstance(indexes, dict):
+        return None
+    entries = heapq.merge(*[indexes[c.id] for c in connections])
+    return ((int(e.chunk_pos) << 32) + int(e.offset) for e in entries)
 
 
 def _chain(edges: dict, parent: str, child: str):
@@ -207,7 +241,10 @@ def _read(reader, path, scan_topic, odom_topic, odom_frame, base_frame, laser_po
     n_nan = 0
     o_t, o_p = [], []
     tf_t, tf_edges, tf_moving = defaultdict(list), {}, set()
-    for con, _, raw in reader.messages(connections=sel):
+    written = _write_keys(sel)
+    s_key, o_key, tf_key = [], [], defaultdict(list)
+    for k, (con, _, raw) in enumerate(reader.messages(connections=sel)):
+        key = next(written) if written is not None else k
         try:
             msg = reader.deserialize(raw, con.msgtype)
         except Exception as exc:  # noqa: BLE001 (any deserializer failure)
@@ -234,22 +271,25 @@ def _read(reader, path, scan_topic, odom_topic, odom_frame, base_frame, laser_po
             lo = max(float(msg.range_min), float(min_range))
             rows.append((r, hi, lo))
             times.append(_stamp(msg.header))
+            s_key.append(key)
             frames.add(msg.header.frame_id)
         elif con.topic == odom_topic and not use_tf:
             o_t.append(_stamp(msg.header))
+            o_key.append(key)
             o_p.append(_pose2d(msg.pose.pose.position, msg.pose.pose.orientation))
             if base_frame is None and msg.child_frame_id:
                 base_frame = msg.child_frame_id
         else:
             for tr in msg.transforms:
-                key = (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))
+                edge = (tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/"))
                 pose = _pose2d(tr.transform.translation, tr.transform.rotation)
                 if con.topic == odom_topic and use_tf:
-                    tf_t[key].append((_stamp(tr.header), pose))
-                old = tf_edges.get(key)
+                    tf_t[edge].append((_stamp(tr.header), pose))
+                    tf_key[edge].append(key)
+                old = tf_edges.get(edge)
                 if old is not None and np.max(np.abs(old - pose)) > 1e-9:
-                    tf_moving.add(key)
-                tf_edges[key] = pose
+                    tf_moving.add(edge)
+                tf_edges[edge] = pose
     if not rows:
         raise UserError(f"{path}: topic {scan_topic} has no messages")
     n_b, a0, da = geometry
@@ -271,19 +311,27 @@ def _read(reader, path, scan_topic, odom_topic, odom_frame, base_frame, laser_po
         stream = tf_t[keys[0]]
         o_t = [s[0] for s in stream]
         o_p = [s[1] for s in stream]
+        o_key = tf_key[keys[0]]
     if not o_t:
         raise UserError(f"{path}: topic {odom_topic} has no odometry messages")
+    # The bag's write order (module docstring).
+    s_order = np.argsort(np.asarray(s_key), kind="stable")
+    rows = [rows[i] for i in s_order]
+    times = np.asarray(times)[s_order]
+    s_written = np.asarray(s_key)[s_order]
+    o_order = np.argsort(np.asarray(o_key), kind="stable")
+    o_written = np.asarray(o_key)[o_order]
     where = [f"{path}: {scan_topic} message {i + 1}" for i in range(len(times))]
-    times = np.asarray(times)
     warnings = []
     n_back = check_times(times, where, max_backstep)
     if n_back:
         warnings.append(f"{n_back} scan stamp(s) earlier than the scan before (at most "
-                        f"{max_backstep:g} s back): kept in bag order")
-    ot = np.asarray(o_t)
-    op = np.stack(o_p)
+                        f"{max_backstep:g} s back): kept in the bag's write order")
+    ot = np.asarray(o_t)[o_order]
+    op = np.stack(o_p)[o_order]
     if not np.all(np.isfinite(ot)) or not np.all(np.isfinite(op)):
         raise UserError(f"{path}: {odom_topic}: an odometry pose or stamp is not finite")
+    n_oback = int(np.sum(np.diff(ot) < 0))
     order = np.argsort(ot, kind="stable")
     ot_s, op_s = ot[order], op[order]
     early = times < ot_s[0] - max_odom_gap
@@ -292,7 +340,15 @@ def _read(reader, path, scan_topic, odom_topic, odom_frame, base_frame, laser_po
         i = int(np.argmax(early | late))
         raise UserError(f"{where[i]}: stamp {times[i]:.6f} lies outside the odometry's time "
                         f"span [{ot_s[0]:.6f}, {ot_s[-1]:.6f}] by more than {max_odom_gap:g} s")
-    odom = _interp_poses(times, ot_s, op_s)
+    if n_back or n_oback:
+        # Stamps out of write order: each scan takes the odometry written last before it.
+        before = np.maximum(np.searchsorted(o_written, s_written) - 1, 0)
+        odom = op[before]
+        warnings.append(f"{n_back} scan and {n_oback} odometry stamp(s) out of the bag's "
+                        f"write order: each scan takes the odometry pose written last before "
+                        f"it, not the one interpolated at its stamp")
+    else:
+        odom = _interp_poses(times, ot_s, op_s)
     if n_nan:
         warnings.append(f"{n_nan} NaN reading(s) taken as no returns")
     if laser_pose is not None:

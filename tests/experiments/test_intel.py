@@ -40,17 +40,24 @@ def test_intel_log_reads_as_documented(log):
 
 
 @pytest.mark.skipif(not BAG.is_file(), reason=f"no {BAG.name}")
-def test_intel_bag_has_the_same_scans(log):
+def test_intel_bag_reads_into_the_carmen_log(log):
+    # The bag was written in the CARMEN log's order with its record times set to the header
+    # stamps (the ipc_timestamps, 631 scans and 602 odometry messages stamped later than the
+    # ones logged after them). Read in its write order, with each scan taking the odometry
+    # written last before it, it is the CARMEN log: the same scans in the same order and the
+    # odometry of the FLASER lines (the logger's last ODOM), not the stamp-interpolated one
+    # (odometry path 593 m against 508 m).
     from experiments.recorded import read_log
 
     bag = read_log(BAG)
     assert bag.format == "ros1" and bag.n_scans == log.n_scans
-    # The bag is in stamp order, the CARMEN log in file order (631 stamps out of order).
-    np.testing.assert_allclose(np.sort(bag.times), np.sort(log.times), atol=1e-6)
-    order_c, order_b = np.argsort(log.times, kind="stable"), np.argsort(bag.times, kind="stable")
-    rc, rb = log.ranges[order_c], bag.ranges[order_b]
-    both = ~log.no_return[order_c] & ~bag.no_return[order_b]
-    np.testing.assert_allclose(rb[both], rc[both], atol=1e-5)
+    np.testing.assert_allclose(bag.times, log.times, atol=1e-6)
+    both = ~log.no_return & ~bag.no_return
+    np.testing.assert_allclose(bag.ranges[both], log.ranges[both], atol=1e-5)
+    np.testing.assert_allclose(bag.odom, log.odom, atol=1e-6)
+    assert "631 scan and 602 odometry stamp(s) out of the bag's write order" in bag.warnings[1]
+    path = np.sum(np.hypot(*np.diff(bag.odom[:, :2], axis=0).T))
+    assert path == pytest.approx(508.4, abs=0.1)
 
 
 def test_first_2500_scans_map_and_score(tmp_path, log, capsys):

@@ -196,3 +196,80 @@ def test_not_a_bag(tmp_path):
     d.mkdir()
     with pytest.raises(UserError, match="not a ROS 2 bag"):
         read_log(d)
+
+
+def _write_in_order(path, ros1: bool, events):
+    """Write ``(record_time, topic, stamp, payload)`` events in the order given."""
+    ts = _types(ros1)
+    if ros1:
+        from rosbags.rosbag1 import Writer
+        writer = Writer(path)
+    else:
+        from rosbags.rosbag2 import Writer
+        writer = Writer(path, version=8)
+    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    with writer:
+        kw = {"typestore": ts}
+        con = {"/scan": writer.add_connection("/scan", "sensor_msgs/msg/LaserScan", **kw),
+               "/odom": writer.add_connection("/odom", "nav_msgs/msg/Odometry", **kw)}
+        for rec, topic, stamp, payload in events:
+            msg = _scan(ts, stamp, payload, frame="base_link") if topic == "/scan" else \
+                _odom(ts, stamp, payload)
+            writer.write(con[topic], round(rec * 1e9), ser(msg, con[topic].msgtype))
+    return path
+
+
+def test_bag_written_out_of_stamp_order_keeps_its_write_order(tmp_path):
+    # As the Intel bag: messages written in the order they were logged, their record times
+    # set to their header stamps, one scan stamped late (2.4, written before the odometry
+    # stamped 2 and the scan stamped 2.2). Sorted by record time it would come after them
+    # and take the odometry interpolated at 2.4; in write order it follows the odometry
+    # written before it, as a CARMEN logger would have recorded it.
+    odom = [(T0 + 0.0, (0.0, 0.0, 0.0)), (T0 + 1.0, (1.0, 0.0, 0.2)),
+            (T0 + 2.0, (2.0, 0.5, 0.4)), (T0 + 3.0, (3.0, 1.5, 0.6))]
+    r = [1.0, 2.0, 3.0]
+    events = [(odom[0][0], "/odom", odom[0][0], odom[0][1]),
+              (T0 + 0.5, "/scan", T0 + 0.5, r),
+              (odom[1][0], "/odom", odom[1][0], odom[1][1]),
+              (T0 + 2.4, "/scan", T0 + 2.4, [4.0, 5.0, 6.0]),  # stamped late
+              (odom[2][0], "/odom", odom[2][0], odom[2][1]),
+              (T0 + 2.2, "/scan", T0 + 2.2, r),
+              (odom[3][0], "/odom", odom[3][0], odom[3][1])]
+    log = read_bag(_write_in_order(tmp_path / "late.bag", True, events))
+    np.testing.assert_allclose(log.times - T0, [0.5, 2.4, 2.2], atol=1e-6)
+    np.testing.assert_allclose(log.ranges[1], [4.0, 5.0, 6.0])
+    np.testing.assert_allclose(log.odom, [odom[0][1], odom[1][1], odom[2][1]], atol=1e-9)
+    assert len(log.warnings) == 2 and "1 scan stamp(s) earlier" in log.warnings[0]
+    assert "1 scan and 0 odometry stamp(s) out of the bag's write order" in log.warnings[1]
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_bag_in_stamp_order_interpolates_the_odometry(tmp_path, ros1):
+    # The same messages written in stamp order: no warning, the odometry interpolated at the
+    # scan stamps (the late scan now between the odometry at 2 and 3).
+    odom = [(T0 + 0.0, (0.0, 0.0, 0.0)), (T0 + 1.0, (1.0, 0.0, 0.2)),
+            (T0 + 2.0, (2.0, 0.5, 0.4)), (T0 + 3.0, (3.0, 1.5, 0.6))]
+    events = sorted([(t, "/odom", t, p) for t, p in odom]
+                    + [(T0 + s, "/scan", T0 + s, [1.0, 2.0, 3.0]) for s in (0.5, 2.2, 2.4)])
+    log = read_bag(_write_in_order(tmp_path / ("ok.bag" if ros1 else "ok"), ros1, events))
+    assert log.warnings == ()
+    np.testing.assert_allclose(log.times - T0, [0.5, 2.2, 2.4], atol=1e-6)
+    np.testing.assert_allclose(log.odom, [[0.5, 0.0, 0.1], [2.2, 0.7, 0.44], [2.4, 0.9, 0.48]],
+                               atol=1e-6)
+
+
+def test_ros2_bag_stamps_out_of_record_order(tmp_path):
+    # A ROS 2 bag's record times are its write order: a scan whose header stamp steps back
+    # stays where it was recorded and takes the odometry recorded before it.
+    odom = [(T0 + 0.0, (0.0, 0.0, 0.0)), (T0 + 1.0, (1.0, 0.0, 0.2)),
+            (T0 + 2.0, (2.0, 0.5, 0.4))]
+    events = [(odom[0][0], "/odom", odom[0][0], odom[0][1]),
+              (T0 + 0.5, "/scan", T0 + 0.5, [1.0, 2.0, 3.0]),
+              (odom[1][0], "/odom", odom[1][0], odom[1][1]),
+              (T0 + 1.5, "/scan", T0 + 1.6, [1.0, 2.0, 3.0]),  # recorded at 1.5, stamped 1.6
+              (T0 + 1.7, "/scan", T0 + 1.55, [1.0, 2.0, 3.0]),
+              (odom[2][0], "/odom", odom[2][0], odom[2][1])]
+    log = read_bag(_write_in_order(tmp_path / "r2", False, events))
+    np.testing.assert_allclose(log.times - T0, [0.5, 1.6, 1.55], atol=1e-6)
+    np.testing.assert_allclose(log.odom, [odom[0][1], odom[1][1], odom[1][1]], atol=1e-9)
+    assert "1 scan and 0 odometry stamp(s)" in log.warnings[1]
