@@ -103,13 +103,13 @@ class MissionConfig:
                                 "per-return gradients)", choices=REFINE_METHODS)
     refine_stride: int = option(2, "the refined proposal climbs eq. 4 on every k-th return; "
                                 "the weights use all", int_at_least(1))
-    proposal: str = option("motion", "the filter's proposal: motion (the note's, refined when "
+    proposal: str = option("gmapping", "the filter's proposal: motion (the note's, refined when "
                            "refine_steps > 0, weights uncorrected) or gmapping / gmapping-is "
                            "(GMapping's improved proposal with its importance weights)",
                            choices=PROPOSALS)
     weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
                                 "correlated beams); the map update uses all", int_at_least(1))
-    likelihood_temperature: float = option(1.0, "eq. 4 in the weights is divided by this "
+    likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
                                            "(>= 1, against correlated beams)",
                                            number(1.0))
     gate_cells: int = option(FilterSpec.gate_cells, "eq. 3 credits each return to the "
