@@ -175,13 +175,16 @@ def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSp
     its log-odds, which lie within the clamp), for the cost of the seen cells rather than of
     the ``(S, H, W)`` grids; a repeated cell gets the same value each time.
 
-    Eq. 3's sums are needed at the seen cells only, and are non-zero only at the cells of the
-    returns' stencils (:func:`jaxslam.measurement.ratio_stencil`, ``M G^2`` a particle): each
-    particle's are scattered (:func:`jaxslam.measurement.scatter_ratio`) into one grid-sized
-    buffer carried through a loop over the particles and read at its seen cells, the buffer's
-    stencil cells zeroed again before the next particle's. No ``(S, H, W)`` array is made
-    (zeroing one for all particles, 20 MB at Intel's window, was the step's largest single
-    operation).
+    Eq. 3's sums are non-zero only at the cells of the returns' stencils
+    (:func:`jaxslam.measurement.ratio_stencil`, ``M G^2`` a particle), so eq. 2's increment
+    (:func:`jaxslam.grid.logodds_increment`) is the same at every other seen cell. Each
+    particle's sums are scattered (:func:`jaxslam.measurement.scatter_ratio`) into one
+    grid-sized buffer carried through a loop over the particles, their increments written into
+    a second buffer that holds the ``S_n = 0`` increment elsewhere, and that one is read at the
+    particle's seen cells; the stencil cells of both are reset before the next particle's. No
+    ``(S, H, W)`` array is made (zeroing one for all particles, 20 MB at Intel's window, was
+    the step's largest single operation), and the logarithm is taken at the stencil cells
+    only (:func:`jaxslam.grid.add_increment` adds them, as ``update_logodds`` does).
 
     Args:
         logodds: ``(S, H*W)`` prior log-odds.
@@ -197,20 +200,24 @@ def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSp
     s = flat.shape[0]
     flat = flat.reshape(s, -1)
     safe = jnp.minimum(seen, hw - 1)
+    no_return = grid_ops.logodds_increment(jnp.zeros((), jnp.float32), params)
 
     def one(carry, xs):
-        buffer, previous = carry
+        sums, increments, previous = carry
         f, v, cells = xs
-        # Zero the previous particle's cells first: a buffer read after its last write in
-        # the loop body is copied every iteration.
-        buffer = buffer.at[previous].set(0.0, mode="promise_in_bounds")
-        buffer = measurement.scatter_ratio(f, v, hw, buffer=buffer)
-        return (buffer, f), buffer[cells]
+        # The previous particle's cells are reset first: a buffer read after its last write
+        # in the loop body is copied every iteration.
+        sums = sums.at[previous].set(0.0, mode="promise_in_bounds")
+        increments = increments.at[previous].set(no_return, mode="promise_in_bounds")
+        sums = measurement.scatter_ratio(f, v, hw, buffer=sums)
+        increments = increments.at[f].set(grid_ops.logodds_increment(sums[f], params),
+                                          mode="promise_in_bounds")
+        return (sums, increments, f), increments[cells]
 
-    _, ratio = jax.lax.scan(one, (jnp.zeros((hw,), jnp.float32), flat[0]),
-                            (flat, value.reshape(s, -1), safe))
-    return grid_ops.update_logodds(jnp.take_along_axis(logodds, safe, axis=1),
-                                   jnp.ones(seen.shape, bool), ratio, params)
+    init = (jnp.zeros((hw,), jnp.float32), jnp.full((hw,), no_return), flat[0])
+    _, increment = jax.lax.scan(one, init, (flat, value.reshape(s, -1), safe))
+    return grid_ops.add_increment(jnp.take_along_axis(logodds, safe, axis=1),
+                                  jnp.ones(seen.shape, bool), increment, params)
 
 
 def apply_update(logodds, update):

@@ -7,7 +7,18 @@ import math
 import jax
 import jax.numpy as jnp
 
-__all__ = ["update_logodds", "occupancy", "entropy_bits"]
+__all__ = ["add_increment", "entropy_bits", "logodds_increment", "occupancy", "update_logodds"]
+
+
+def logodds_increment(ratio, params):
+    """Eq. 2's log-odds increment of a visible cell, ``log(1 - d_n + d_n S_n)``, any shape.
+
+    Args:
+        ratio: ``S_n = sum_z g_n(z) / (lambda c(z))`` (eq. 3).
+        params: provides ``p_d``.
+    """
+    d = params.p_d
+    return jnp.log1p(-d + d * ratio)
 
 
 def update_logodds(logodds, visible, ratio, params):
@@ -26,9 +37,19 @@ def update_logodds(logodds, visible, ratio, params):
     Returns:
         ``(H, W)`` posterior log-odds.
     """
-    d = params.p_d
-    inc = jnp.log1p(-d + d * ratio)
-    new = jnp.where(visible, logodds + inc, logodds)
+    return add_increment(logodds, visible, logodds_increment(ratio, params), params)
+
+
+def add_increment(logodds, visible, increment, params):
+    """Eq. 2's last step: ``l + increment`` where visible, clamped to ``|l| <= logodds_clamp``.
+
+    Args:
+        logodds: prior log-odds, any shape.
+        visible: bool, ``logodds``'s shape (or broadcastable).
+        increment: :func:`logodds_increment` of the cells.
+        params: provides ``logodds_clamp``.
+    """
+    new = jnp.where(visible, logodds + increment, logodds)
     return jnp.clip(new, -params.logodds_clamp, params.logodds_clamp)
 
 

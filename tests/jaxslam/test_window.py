@@ -358,6 +358,10 @@ def test_seen_values_equal_the_dense_update(gate):
     for p in range(4):
         visible = B.beam_visibility(poses[p], logodds[p], scan, beams, params, spec)
         want = grid_ops.update_logodds(logodds[p], visible.reshape(grid.shape), ratio[p], params)
-        np.testing.assert_array_equal(got[p], want)
+        # The same cells change; their values agree to float32 rounding (two XLA programs:
+        # eq. 2's multiply-add may be fused into one rounding in one and not the other).
+        changed = np.asarray(got[p]) != np.asarray(logodds[p])
+        np.testing.assert_array_equal(changed, np.asarray(want) != np.asarray(logodds[p]))
+        np.testing.assert_allclose(got[p], want, rtol=0, atol=1e-6)
         assert int(np.sum(np.asarray(ratio[p]) > 0)) > 20  # returns were credited ...
         assert int(np.sum(np.asarray(got[p]) != np.asarray(logodds[p]))) > 200  # ... and mapped
