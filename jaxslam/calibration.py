@@ -84,6 +84,7 @@ __all__ = [
     "FITTABLE",
     "CalibrationResult",
     "calibrate",
+    "fit",
     "from_unconstrained",
     "log_marginal_likelihood",
     "make_loss",
@@ -233,7 +234,7 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
               names: Sequence[str], iterations: int = 100, lr: float = 0.05,
               init_pose=None, poisson_clutter: bool = False, init_logodds=None,
               callback: Callable[[int, float, Params], None] | None = None) -> CalibrationResult:
-    """Fit ``names`` by maximising the log marginal likelihood with Adam.
+    """Fit ``names`` by maximising the filter's log marginal likelihood with Adam.
 
     The same ``key`` is used at every iteration (common random numbers), so the objective is
     one deterministic function of the parameters and the loss curve is not masked by the
@@ -258,13 +259,46 @@ def calibrate(key, controls, scans: Scan, spec: FilterSpec, init: Params,
     Raises:
         FloatingPointError: if the loss or a gradient becomes NaN or infinite.
     """
+
+    def objective(k, params):
+        return log_marginal_likelihood(k, params, controls, scans, spec, init_pose,
+                                       poisson_clutter, init_logodds)
+
+    return fit(key, objective, int(np.shape(controls)[0]), init, names, iterations, lr,
+               callback)
+
+
+def fit(key, objective: Callable, n_steps: int, init: Params, names: Sequence[str],
+        iterations: int = 100, lr: float = 0.05,
+        callback: Callable[[int, float, Params], None] | None = None) -> CalibrationResult:
+    """Maximise ``objective(key, params)`` (a log-likelihood of ``n_steps`` scans) with Adam.
+
+    What :func:`calibrate` does for the filter's replay, for any differentiable objective
+    (e.g. :func:`jaxslam.laplace_replay.log_marginal_likelihood`). The loss is
+    ``-objective / n_steps``; the same ``key`` at every iteration (common random numbers).
+
+    Args:
+        key: PRNG key.
+        objective: ``(key, Params) -> scalar``, jittable, differentiable in the params.
+        n_steps: the number of scans it sums over (the loss's scale).
+        init, names, iterations, lr, callback: as :func:`calibrate`.
+
+    Returns:
+        :class:`CalibrationResult`.
+
+    Raises:
+        FloatingPointError: if the loss or a gradient becomes NaN or infinite.
+    """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if not (lr > 0 and math.isfinite(lr)):
         raise ValueError(f"lr must be a positive number, got {lr}")
     names = _check_names(names)
-    value_and_grad = make_loss(controls, scans, spec, init, init_pose, poisson_clutter,
-                               init_logodds)
+
+    def loss(theta, k):
+        return -objective(k, from_unconstrained(theta, init)) / n_steps
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
     theta = to_unconstrained(init, names)
     # Cosine decay to lr / 20: Adam at a constant rate keeps oscillating by about lr around
     # the optimum; the decay lets the last iterations settle.

@@ -192,6 +192,16 @@ def test_cli_bad_logs_and_options_exit_2_with_one_line(log_file, tmp_path, capsy
                         (["--init", "p_d"], "NAME=VALUE"),
                         (["--init", "motion_noise=1:2"], "1 or 4 numbers"),
                         (["--iterations", "0"], "--iterations"),
+                        (["--init", "alpha_x=1"], "unknown parameter 'alpha_x'"),
+                        (["--init", "p_d=0"], "p_d must be in (0, 1)"),
+                        (["--init", "p_d=1"], "p_d must be in (0, 1)"),
+                        (["--init", "clutter_rate=-1"], "clutter_rate must be > 0"),
+                        (["--init", "sigma_r=-0.01"], "sigma_r must be > 0"),
+                        (["--init", "sigma_r=nan"], "sigma_r must be finite"),
+                        (["--init", "motion_noise=0.1:0.1:-1:0.1"], "motion_noise"),
+                        (["--steps", "99"], "--steps 99: the log has only 6 moves"),
+                        (["--time-range", "5"], "--time-range"),
+                        (["--method", "laplace", "--likelihood", "nearest"], "--method filter"),
                         (["--params", str(tmp_path / "nope.json")], "not found")]:
         rc = main(["calibrate", "--log", str(log_file), "--out", str(tmp_path / "o"), *opts])
         err = capsys.readouterr().err.strip()
