@@ -52,7 +52,7 @@ missed-detection factor would change the weights and belongs in the filter. The 
 spreads (``sigma_b``) and the motion noise have interior maxima and are fitted well.
 
 What does identify them: ``FilterSpec(likelihood="rfs", update_map=False)`` with the known
-map as ``init_logodds`` (``jaxslam calibrate``'s default). The particles localise in the fixed
+map as ``init_logodds`` (``jaxslam calibrate --method filter``). The particles localise in the fixed
 map and are weighted by the normalised Poisson likelihood of
 :func:`jaxslam.measurement.rfs_log_likelihood` (clutter ``exp(-lambda)``, expected detections
 ``exp(-P_d N)``, returns scored against the cells the beams meet). On simulated logs it lands on
@@ -61,6 +61,14 @@ true ``lambda``, ``P_d`` and ``sigma_r`` with 32 particles under the default mot
 (``tests/jaxslam/test_rfs_calibration.py``). With the map unknown (SLAM from an empty map) the
 likelihood of a return from a not-yet-mapped wall is the clutter's, which biases ``lambda``
 upward; that set-up is not a calibration this library supports.
+
+``jaxslam calibrate``'s default is :mod:`jaxslam.laplace_replay` instead (through :func:`fit`):
+this module's replay draws particles from the motion model, and when a scan is far sharper
+than the motion noise its best particle misses the likelihood's peak by a distance the fit
+then explains with a wider ``sigma_r``, more clutter and a higher ``P_d`` (25 % off on
+``paper-office`` seed 5 with 32 particles). The Laplace replay draws each particle from a
+Gaussian fitted to its move's posterior, and its likelihood restricted to the known part of a
+map makes the built-map (SLAM) calibration well posed too.
 
 Constrained parameterisation for the optimiser (:data:`FITTABLE`): ``P_d`` through a logit,
 ``lambda``, ``sigma_r``, ``sigma_b`` and the motion-noise coefficients through logs.
