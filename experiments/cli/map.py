@@ -33,10 +33,17 @@ __all__ = ["register", "run", "write_outputs"]
 
 
 SIM_DEFAULTS = {"particles": FilterSpec.n_particles, "likelihood": FilterSpec.likelihood,
-                "gate_cells": FilterSpec.gate_cells, "refine_steps": FilterSpec.refine_steps,
+                "gate_cells": FilterSpec.gate_cells, "refine_steps": 3,
                 "refine_method": FilterSpec.refine_method,
-                "refine_stride": FilterSpec.refine_stride, "out": "runs/map"}
-"""The shared options' defaults for a simulated source (the filter's own; the note's S)."""
+                "refine_stride": FilterSpec.refine_stride, "temperature": 15.0,
+                "out": "runs/map"}
+"""The shared options' defaults for a simulated source: the filter's own (the note's S), except
+GMapping's proposal (``--proposal``, :data:`SIM_PROPOSAL`) with 3 Newton steps and eq. 4
+tempered by 15 against correlated beams (``--temperature``), the setting whose uncertainty was
+measured most honest at the note's S (``docs/decisions.md``, "Filter")."""
+
+SIM_PROPOSAL = "gmapping"
+"""A simulated source's default proposal (``FilterSpec.proposal``)."""
 
 
 def _is_recorded(path) -> bool:
@@ -46,6 +53,7 @@ def _is_recorded(path) -> bool:
 def register(subparsers) -> None:
     from experiments.recorded import cli_map_log
     from experiments.sim.scenarios import SCENARIOS
+    from jaxslam.spec import PROPOSALS
 
     p = subparsers.add_parser(
         "map", help="run the SLAM filter on a route, a simulated log or a recorded log",
@@ -70,7 +78,12 @@ def register(subparsers) -> None:
     s.add_argument("--steps", type=int, default=None, help="use only the first N moves")
     s.add_argument("--map-estimate", choices=["mean", "weighted"], default="mean")
     s.add_argument("--known-poses", action="store_true",
-                   help="map with the true poses (one particle, no motion noise)")
+                   help="map with the true poses (one particle, no motion noise, the plain "
+                        "proposal untempered)")
+    s.add_argument("--proposal", choices=list(PROPOSALS), default=SIM_PROPOSAL,
+                   help=f"how the filter draws and weights the poses (default {SIM_PROPOSAL})")
+    s.add_argument("--weight-stride", type=int, default=1,
+                   help="the weights use every k-th return (default 1)")
     s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
     p.set_defaults(func=run, recorded_defaults=recorded)
 
@@ -131,14 +144,23 @@ def _run_simulated(args) -> int:
     MapOptions(**{k: getattr(args, k) for k in SIM_DEFAULTS if k != "out"}).check()
     if args.steps is not None and args.steps < 0:
         raise UserError(f"--steps must be >= 0, got {args.steps}")
+    if args.weight_stride < 1:
+        raise UserError(f"--weight-stride must be >= 1, got {args.weight_stride}")
     log = _load_or_simulate(args)
     params = _params(args, log)
     n_particles = 1 if args.known_poses else args.particles
+    # Known poses: the one particle follows the executed controls, unrefined and untempered.
+    proposal = "motion" if args.known_poses else args.proposal
+    refine_steps = 0 if args.known_poses else args.refine_steps
+    temperature = 1.0 if args.known_poses else float(args.temperature)
+    params = params._replace(likelihood_temperature=params.likelihood_temperature * 0
+                             + temperature)
     spec = filter_spec_for_log(log, n_particles=n_particles, likelihood=args.likelihood,
                                map_estimate=args.map_estimate, gate_cells=args.gate_cells,
-                               refine_steps=args.refine_steps,
+                               refine_steps=refine_steps,
                                refine_method=args.refine_method,
-                               refine_stride=args.refine_stride)
+                               refine_stride=args.refine_stride, proposal=proposal,
+                               weight_stride=args.weight_stride)
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
         result = map_log(jax.random.PRNGKey(args.seed), log, params, spec,
@@ -146,7 +168,9 @@ def _run_simulated(args) -> int:
     metrics = score(result, log)
     metrics.update(particles=n_particles, known_poses=bool(args.known_poses),
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
-                   gate_cells=args.gate_cells, refine_steps=args.refine_steps,
+                   gate_cells=args.gate_cells, refine_steps=refine_steps,
+                   proposal=proposal, weight_stride=args.weight_stride,
+                   likelihood_temperature=temperature,
                    refine_method=args.refine_method, refine_stride=args.refine_stride,
                    source=str(args.log or args.world or args.scenario or "paper-office"),
                    seed=args.seed)
