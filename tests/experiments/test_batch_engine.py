@@ -6,6 +6,7 @@ process's ``sys.path`` and import this module by name.
 """
 
 import collections
+import contextlib
 import csv
 import io
 import json
@@ -206,8 +207,12 @@ def test_ctrl_c_stops_the_batch_and_its_workers(tmp_path, workers):
         # the running tasks were stopped, the queued ones never started
         assert len(list(tmp_path.glob("busy_*"))) == workers
     finally:
-        if proc.poll() is None:
+        if proc.poll() is None:  # reap it, so that a failure here does not leak into the next test
             proc.kill()
+            proc.wait()
+        for p in tmp_path.glob("busy_*"):
+            with contextlib.suppress(OSError):
+                os.kill(int(p.name.split("_")[1]), signal.SIGKILL)
 
 
 # ---------------------------------------------------------------- clusters
