@@ -205,7 +205,8 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     scan = Scan(*[jnp.asarray(a) for a in world.simulate_scan(
         np.random.default_rng(0), np.array([0.5, 0.52, 0.25]), sensor)])
     key = jax.random.key(4)
-    new, info = F.step(key, state, u, scan, params, spec)
+    # jitted, as the filter runs: op by op, the three refinement steps took minutes
+    new, info = jax.jit(F.step, static_argnums=5)(key, state, u, scan, params, spec)
     key_motion, _ = jax.random.split(key)
     starts = jax.random.normal(key_motion, (3, 2))
     draws = jax.random.normal(jax.random.fold_in(key_motion, 1), (3, 2))
@@ -214,9 +215,9 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     def loglik(p):
         return jnp.sum(terms(p))
 
+    proposal = jax.jit(lambda p, s0, d: F.gmapping_proposal(p, s0, d, u, loglik, params, spec))
     for i in range(3):
-        pose, lw = F.gmapping_proposal(state.poses[i], starts[i], draws[i], u, loglik, params,
-                                       spec)
+        pose, lw = proposal(state.poses[i], starts[i], draws[i])
         np.testing.assert_allclose(np.asarray(new.poses[i]), np.asarray(pose), atol=1e-6)
         np.testing.assert_allclose(float(info.log_likelihoods[i]), float(lw), rtol=1e-5)
     want = lw0 + np.asarray(info.log_likelihoods)
