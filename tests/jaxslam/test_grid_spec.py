@@ -98,7 +98,8 @@ def test_odometry_model_moves_particles_by_the_increment():
     state = F.init_state(spec, start)
     inc = jnp.asarray([0.08, 0.02, -0.3], jnp.float32)
     quiet = default_params(motion_noise=(0.0, 0.0, 0.0, 0.0))
-    moved, _ = F.step(jax.random.key(1), state, inc, _empty_scan(), quiet, spec)
+    step = jax.jit(F.step, static_argnums=5)  # as the filter runs it (op by op: 35 s)
+    moved, _ = step(jax.random.key(1), state, inc, _empty_scan(), quiet, spec)
     want = np.asarray(se2.compose(start, inc))
     np.testing.assert_allclose(np.asarray(moved.poses), np.broadcast_to(want, (5, 3)),
                                atol=1e-6)
@@ -108,10 +109,10 @@ def test_odometry_model_moves_particles_by_the_increment():
                                       0.4], atol=1e-6)
     noisy = default_params(motion_noise=(0.05, 0.02, 0.1, 0.01))
     key = jax.random.key(2)
-    got, _ = F.step(key, state, inc, _empty_scan(), noisy, spec)
+    got, _ = step(key, state, inc, _empty_scan(), noisy, spec)
     key_motion, _ = jax.random.split(key)
     normals = jax.random.normal(key_motion, (5, 3), jnp.float32)
-    ref = odometry.sample_from_normals(state.poses, inc, noisy.motion_noise, normals)
+    ref = jax.jit(odometry.sample_from_normals)(state.poses, inc, noisy.motion_noise, normals)
     np.testing.assert_array_equal(np.asarray(got.poses), np.asarray(ref))
     assert float(np.ptp(np.asarray(got.poses)[:, 0])) > 0
 
