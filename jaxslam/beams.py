@@ -29,6 +29,7 @@ __all__ = [
     "beams_of",
     "fov_mask",
     "seen_cells",
+    "seen_cells_and_prior",
     "seen_values",
 ]
 
@@ -130,6 +131,17 @@ def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: Fi
         ``(M K + M,)`` int32 flat cell indices (``K`` samples per beam), ``H * W`` where a
         sample is not seen; a cell may appear more than once.
     """
+    return seen_cells_and_prior(pose, logodds, scan, beams, params, spec)[0]
+
+
+def seen_cells_and_prior(pose, logodds, scan: Scan, beams: Beams, params: Params,
+                         spec: FilterSpec):
+    """:func:`seen_cells` and the prior log-odds at them, ``((M K + M,), (M K + M,))``.
+
+    The visibility test reads every sample's cell already; the map update needs the same
+    values (:func:`seen_values`), so they are returned rather than read twice. Where a sample
+    is not seen the value is that of some other cell.
+    """
     grid = spec.grid
     res = grid.resolution
     step = spec.sensor.ray_step * res
@@ -141,7 +153,8 @@ def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: Fi
     row, col = grid.cell_of(px, py)
     inside = grid.contains(row, col)
     flat = jnp.where(inside, grid.flat_index(row, col), 0)
-    opaque = inside & (logodds.reshape(-1)[flat] > params.opaque_logodds)
+    prior = logodds.reshape(-1)[flat]
+    opaque = inside & (prior > params.opaque_logodds)
     # An earlier sample of the beam was opaque: the beam's first opaque sample (K if none)
     # lies before. (A minimum along the beam; a cumulative sum is a K-wide reduce-window.)
     samples = jnp.arange(k, dtype=jnp.int32)
@@ -155,7 +168,9 @@ def seen_cells(pose, logodds, scan: Scan, beams: Beams, params: Params, spec: Fi
     row0, col0 = grid.cell_of(end[:, 0], end[:, 1])
     in0 = grid.contains(row0, col0)
     idx0 = jnp.where(scan.mask & in0, grid.flat_index(row0, col0), n)
-    return jnp.concatenate([idx, idx0]).astype(jnp.int32)
+    prior0 = logodds.reshape(-1)[jnp.minimum(idx0, n - 1)]
+    return (jnp.concatenate([idx, idx0]).astype(jnp.int32),
+            jnp.concatenate([prior.reshape(-1), prior0]))
 
 
 def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
@@ -166,7 +181,8 @@ def beam_visibility(pose, logodds, scan: Scan, beams: Beams, params: Params,
     return jnp.zeros((n + 1,), bool).at[idx].set(True)[:n]
 
 
-def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSpec):
+def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSpec,
+                prior=None):
     """Eq. 2 (:func:`jaxslam.grid.update_logodds`) at the seen cells of every particle, ``(S, N)``.
 
     Writing them at ``seen`` (:func:`apply_update`) gives the same maps as
@@ -193,6 +209,8 @@ def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSp
         scan: the padded scan ``(M,)``.
         params: model parameters.
         spec: grid, sensor and ``gate_cells``.
+        prior: ``(S, N)`` the log-odds at ``seen`` where seen (:func:`seen_cells_and_prior`),
+            or ``None`` to read them from ``logodds``.
     """
     hw = spec.grid.n_cells
     flat, value, _ = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
@@ -216,8 +234,9 @@ def seen_values(logodds, seen, poses, scan: Scan, params: Params, spec: FilterSp
 
     init = (jnp.zeros((hw,), jnp.float32), jnp.full((hw,), no_return), flat[0])
     _, increment = jax.lax.scan(one, init, (flat, value.reshape(s, -1), safe))
-    return grid_ops.add_increment(jnp.take_along_axis(logodds, safe, axis=1),
-                                  jnp.ones(seen.shape, bool), increment, params)
+    if prior is None:
+        prior = jnp.take_along_axis(logodds, safe, axis=1)
+    return grid_ops.add_increment(prior, jnp.ones(seen.shape, bool), increment, params)
 
 
 def apply_update(logodds, update):

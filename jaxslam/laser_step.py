@@ -36,7 +36,14 @@ import jax.numpy as jnp
 
 from jaxslam import filter as F
 from jaxslam import measurement, odometry, resampling, se2
-from jaxslam.beams import Beams, MapUpdate, apply_update, fov_mask, seen_cells, seen_values
+from jaxslam.beams import (
+    Beams,
+    MapUpdate,
+    apply_update,
+    fov_mask,
+    seen_cells_and_prior,
+    seen_values,
+)
 from jaxslam.scan_match import search_pose
 from jaxslam.spec import FilterSpec, Params, Scan, _static_pytree
 
@@ -157,10 +164,10 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
     else:
         poses, loglik = _refine_and_weigh(k_filter, moved, zero, scan, no_resampling, fspec)
         stepped = moved._replace(poses=poses)
-        seen = jax.vmap(seen_cells, in_axes=(0, 0, None, None, None, None))(
+        seen, prior = jax.vmap(seen_cells_and_prior, in_axes=(0, 0, None, None, None, None))(
             poses, state.logodds, scan, beams, params, fspec)
         logodds = MapUpdate(seen, seen_values(state.logodds.reshape(s, -1), seen, poses, scan,
-                                              params, fspec))
+                                              params, fspec, prior=prior))
     lw, log_marginal = resampling.normalise(state.log_weights + loglik / spec.temperature)
     ess = resampling.effective_sample_size(lw)
     threshold = params.resample_threshold

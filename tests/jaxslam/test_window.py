@@ -354,6 +354,16 @@ def test_seen_values_equal_the_dense_update(gate):
         poses, logodds, scan, beams, params, spec)
     got = B.apply_update(logodds, B.MapUpdate(seen, B.seen_values(
         logodds.reshape(4, -1), seen, poses, scan, params, spec)))
+    # The prior read by the visibility test gives the same values as reading it again.
+    seen2, prior = jax.vmap(B.seen_cells_and_prior, in_axes=(0, 0, None, None, None, None))(
+        poses, logodds, scan, beams, params, spec)
+    np.testing.assert_array_equal(seen2, seen)
+    valid = np.asarray(seen) < grid.n_cells  # the values of the others are never written
+    np.testing.assert_array_equal(
+        np.asarray(B.seen_values(logodds.reshape(4, -1), seen, poses, scan, params, spec,
+                                 prior=prior))[valid],
+        np.asarray(B.seen_values(logodds.reshape(4, -1), seen, poses, scan, params,
+                                 spec))[valid])
     ratio, _ = measurement.ratio_sums(poses, scan, params, spec)
     for p in range(4):
         visible = B.beam_visibility(poses[p], logodds[p], scan, beams, params, spec)
@@ -365,3 +375,4 @@ def test_seen_values_equal_the_dense_update(gate):
         np.testing.assert_allclose(got[p], want, rtol=0, atol=1e-6)
         assert int(np.sum(np.asarray(ratio[p]) > 0)) > 20  # returns were credited ...
         assert int(np.sum(np.asarray(got[p]) != np.asarray(logodds[p]))) > 200  # ... and mapped
+
