@@ -188,3 +188,26 @@ def test_refined_slam_on_the_loop_five_seeds_within_0_05(refined_loop_errors):
     """
     slam, dr = refined_loop_errors.mean(axis=0)
     assert slam <= 0.05 and slam <= 0.5 * dr
+
+
+@pytest.mark.slow
+def test_the_kept_gmapping_default_on_the_loop_five_seeds(tmp_path):
+    """The missions' filter since issue 15 (GMapping's proposal, 3 Newton steps, eq. 4 tempered
+    by 15, S = 40) on the loop route, seeds 0-4 with key = seed, through the study command's
+    path (``python -m experiments.study.filter_study --setting
+    proposal=gmapping,temperature=15``). ``docs/decisions.md`` ("Filter") quotes the means
+    0.0081 (error), 15.3 (ESS median), 0.508 (coverage) against 0.0327, 1.2 and 0.001 for the
+    missions' previous filter; this checks the goals they meet (error <= 0.025, ESS median >=
+    S / 3) and that the coverage, short of its goal (0.85), stays at 0.4 or more (about 7
+    minutes)."""
+    from experiments.study.filter_study import Setting, run_one
+
+    setting = Setting(proposal="gmapping", temperature=15.0)
+    runs = [run_one(simulate_log(tmp_path / f"loop{s}.npz", "loop", seed=s), setting, s)[0]
+            for s in range(5)]
+    err = np.mean([m["mean_position_error"] for m in runs])
+    ess = np.mean([m["ess_median"] for m in runs])
+    cover = np.mean([m["pose_coverage_95"] for m in runs])
+    assert err <= 0.025
+    assert ess >= 40 / 3
+    assert cover >= 0.4
