@@ -398,7 +398,8 @@ class Params(NamedTuple):
         resample_threshold: resample when ESS < threshold * S (0.5 -> S/2; 1.0 or more
             resamples every step; 0 never).                                     shape=()
         likelihood_temperature: ``T >= 1`` divides eq. 4 in the weights (and in the
-            ``"gmapping"`` proposal's target): ``log w += log f / T``. 1 is the note's
+            ``"gmapping"`` proposal's target, and in the Renyi reward's eq. 7,
+            :mod:`planning.reward`): ``log w += log f / T``. 1 is the note's
             likelihood; above 1 it tempers the product over returns, which treats correlated
             neighbouring beams as independent (GMapping divides by its ``ogain``, 3).  shape=()
         alpha: the Renyi divergence order (reward only; alpha >= 0).             shape=()

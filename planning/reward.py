@@ -23,7 +23,12 @@ steps are :mod:`planning.reward_settings`.
 
 Likelihood inside gamma (:class:`~planning.reward_settings.RewardSettings` ``likelihood=``):
 ``"eq7"`` (default), as printed, so that if all particles agree the reward is 0; ``"joint"``,
-the exact divergence over pose and map (:mod:`planning.joint_reward`).
+the exact divergence over pose and map (:mod:`planning.joint_reward`). Under ``"eq7"`` the
+likelihood is eq. 4 tempered as the filter's weights are, ``l_ij / T`` with
+``T = params.likelihood_temperature`` (1: the note's): the posterior the reward predicts is the
+one the filter will hold. Untempered while the filter tempers by 15, eq. 7 saturated at
+``log S`` on every decision and alpha changed no mission (``docs/decisions.md``). The joint form
+is not tempered (its cells' Bernoulli marginals have no tempered counterpart in the filter).
 
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
@@ -247,6 +252,9 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         per_draw = jax.vmap(measurement.log_likelihood, in_axes=(None, None, None, 0, None, None))
         log_lik = jax.vmap(per_draw, in_axes=(0, 0, 0, None, None, None))(
             poses, logodds, depth_l, scans, params, vspec)
+    # The posterior of eq. 7 is the filter's: its weights take eq. 4 tempered by T
+    # (jaxslam.filter; Params.likelihood_temperature), so the hypothetical ones do too.
+    log_lik = log_lik / params.likelihood_temperature
     return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
 
 

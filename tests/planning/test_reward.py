@@ -252,16 +252,17 @@ def test_fast_likelihood_equals_library(vis_sigmas):
         assert np.all(np.abs(fast_depth - depth)[~same] <= GRID.resolution)
 
 
-@pytest.mark.parametrize("vis_sigmas", [None, 3.0])
-def test_batched_equals_loop(vis_sigmas):
+@pytest.mark.parametrize(("vis_sigmas", "temperature"), [(None, 1.0), (3.0, 1.0), (None, 15.0)])
+def test_batched_equals_loop(vis_sigmas, temperature):
     """The jitted batch against a Python loop over candidates, steps, draws and particles
     using the library's single-item functions and the same random inputs (eq. 4 with and
-    without its occlusion test)."""
+    without its occlusion test; tempered by T as the filter's weights are: the posterior is
+    ``w_i f_ij^(1/T)``)."""
     spec = dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas)
     settings = SETTINGS
     st_ = _state(0.03, seed=11, weights=np.array([0.25, 0.1, 0.2, 0.15, 0.1, 0.2]))
     ctrl, mask = _paths([0.0, 0.6, math.pi, -1.0], n_steps=(5, 3, 4, 0))
-    params = default_params(alpha=0.7)
+    params = default_params(alpha=0.7, likelihood_temperature=temperature)
     key = jax.random.key(12)
     rnd = R.draw_randomness(key, spec, settings, params, K, L)
     batched = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
@@ -304,6 +305,7 @@ def test_batched_equals_loop(vis_sigmas):
                 for i in range(S):
                     table[i, j] = float(lik_fn(jnp.asarray(pe[i]), st_.logodds[i], depth[i], scan,
                                                params, vspec))
-            total += weights[k, e] * np.mean(npref.divergence_per_draw(table, lw, 0.7))
+            total += weights[k, e] * np.mean(npref.divergence_per_draw(table / temperature,
+                                                                       lw, 0.7))
         np.testing.assert_allclose(batched[k], total, rtol=2e-4, atol=1e-5)
     assert batched[3] == 0.0
