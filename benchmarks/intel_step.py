@@ -1,7 +1,7 @@
 """The recorded-log step's time on a real log, this checkout beside an earlier revision.
 
-Maps the first ``--scans`` scans of a recorded log (e.g. the Intel Research Lab log) with the
-default :class:`~experiments.recorded.options.MapOptions` and times every integrated scan's
+Maps a recorded log (e.g. the Intel Research Lab log; ``--scans``: only its first scans) with
+the default :class:`~experiments.recorded.options.MapOptions` and times every integrated scan's
 step (the windowed filter step and the host work around it, as ``jaxslam map`` runs it):
 the median wall and CPU milliseconds per step after the first (compiling) one, and the 10th
 percentile of the wall times (on a machine shared with other work, the steps that ran
@@ -12,7 +12,11 @@ gives each side's median over the repeats and their ratio. The relations error (
 shows whether the two compute the same.
 
     python benchmarks/intel_step.py --log intel.log.xz [--relations intel.relations]
-        [--scans 2500] [--baseline REV] [--repeats 3] [--profile] [--json]
+        [--scans N] [--baseline REV] [--repeats 1] [--profile] [--json]
+
+The map's size follows the odometry of the scans mapped: the first 2,500 of Intel's scans map
+a smaller building than the whole log, and the step's cost on the whole map differs (docs/
+decisions.md, "Recorded logs").
 
 ``--profile`` also prints, for this checkout, where the step's time goes: the compiled
 program's operations (``jax.profiler``), summed over 20 steps and sorted.
@@ -34,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _measure(log_path: str, scans: int, relations: str | None, profile: bool) -> dict:
+def _measure(log_path: str, scans: int | None, relations: str | None, profile: bool) -> dict:
     """Map the first ``scans`` scans here (this process's ``experiments``); the timings."""
     from jaxslam.runtime import retain_freed_memory
 
@@ -57,6 +61,7 @@ def _measure(log_path: str, scans: int, relations: str | None, profile: bool) ->
     res = map_log(log, MapOptions(max_scans=scans), progress=progress)
     dw, dc = np.diff(wall)[1:], np.diff(cpu)[1:]  # after the first (compiling) step
     out = {"steps": len(wall), "first_step_s": round(res.first_step_s, 2),
+           "wall_s": round(res.wall_time_s, 1),
            "wall_ms_median": round(1000 * float(np.median(dw)), 2),
            "wall_ms_p10": round(1000 * float(np.percentile(dw, 10)), 2),
            "cpu_ms_median": round(1000 * float(np.median(dc)), 2),
@@ -133,8 +138,9 @@ def _child(args) -> None:
 
 
 def _run(tree: Path, args, profile: bool = False) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--log", args.log,
-           "--scans", str(args.scans)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--log", args.log]
+    if args.scans is not None:
+        cmd += ["--scans", str(args.scans)]
     if args.relations:
         cmd += ["--relations", args.relations]
     if profile:
@@ -148,9 +154,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", required=True, help="a recorded log (e.g. intel.log.xz)")
     ap.add_argument("--relations", default=None, help="ground-truth relations of the log")
-    ap.add_argument("--scans", type=int, default=2500, help="map the first N scans")
+    ap.add_argument("--scans", type=int, default=None, help="map only the first N scans")
     ap.add_argument("--baseline", default=None, help="a git revision to measure beside")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -182,6 +188,7 @@ def main(argv=None) -> int:
                "wall_ms_p10": float(np.median([r["wall_ms_p10"] for r in rs])),
                "cpu_ms_median": float(np.median([r["cpu_ms_median"] for r in rs])),
                "first_step_s": float(np.median([r["first_step_s"] for r in rs])),
+               "wall_s": float(np.median([r["wall_s"] for r in rs])),
                "load": [r["load"] for r in rs]}
         for k in ("trans_mean_m", "rot_mean_deg"):
             if k in rs[0]:
@@ -190,14 +197,16 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps({"scans": args.scans, "rows": rows}))
         return 0
-    print(f"first {args.scans} scans of {Path(args.log).name}, default MapOptions; median ms "
-          f"per step after the first, median of {args.repeats} runs (each in its own process)")
+    what = "every scan" if args.scans is None else f"the first {args.scans} scans"
+    print(f"{what} of {Path(args.log).name}, default MapOptions; median ms per step after the "
+          f"first, median of {args.repeats} run(s), each in its own process; total: the "
+          f"filter's wall time (s)")
     print(f"{'':24s} {'steps':>5s} {'wall ms':>8s} {'p10 ms':>8s} {'CPU ms':>8s} {'first s':>8s} "
-          f"{'trans m':>8s} {'rot deg':>8s}  load")
+          f"{'total s':>8s} {'trans m':>8s} {'rot deg':>8s}  load")
     for row in rows:
         print(f"{row['side']:24s} {row['steps']:5d} {row['wall_ms_median']:8.1f} "
               f"{row['wall_ms_p10']:8.1f} "
-              f"{row['cpu_ms_median']:8.1f} {row['first_step_s']:8.1f} "
+              f"{row['cpu_ms_median']:8.1f} {row['first_step_s']:8.1f} {row['wall_s']:8.1f} "
               f"{row.get('trans_mean_m', float('nan')):8.4f} "
               f"{row.get('rot_mean_deg', float('nan')):8.3f}  {row['load']}")
     if len(rows) == 2:
