@@ -34,16 +34,9 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxslam import beams as B
 from jaxslam import filter as F
 from jaxslam import measurement, odometry, resampling, se2
-from jaxslam.beams import (
-    Beams,
-    MapUpdate,
-    apply_update,
-    fov_mask,
-    seen_cells_and_prior,
-    seen_values,
-)
 from jaxslam.scan_match import search_pose
 from jaxslam.spec import FilterSpec, Params, Scan, _static_pytree
 
@@ -119,7 +112,7 @@ def _refine_and_weigh(key, state: F.FilterState, control, scan: Scan, params: Pa
     return poses, loglik
 
 
-def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: Params,
+def core_step(key, state: F.FilterState, inc, scan: Scan, beams: B.Beams, params: Params,
               spec: StepSpec):
     """One step on a grid (the window, or a whole grid): motion, filter, map update, weights.
 
@@ -159,15 +152,16 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
         loglik = finfo.log_likelihoods
         logodds = stepped.logodds
         if spec.fov is not None:
-            logodds = jnp.where(fov_mask(stepped.poses, fspec.grid, spec.fov), logodds,
+            logodds = jnp.where(B.fov_mask(stepped.poses, fspec.grid, spec.fov), logodds,
                                 state.logodds)
     else:
         poses, loglik = _refine_and_weigh(k_filter, moved, zero, scan, no_resampling, fspec)
         stepped = moved._replace(poses=poses)
-        seen, prior = jax.vmap(seen_cells_and_prior, in_axes=(0, 0, None, None, None, None))(
+        seen, prior = jax.vmap(B.seen_cells_and_prior, in_axes=(0, 0, None, None, None, None))(
             poses, state.logodds, scan, beams, params, fspec)
-        logodds = MapUpdate(seen, seen_values(state.logodds.reshape(s, -1), seen, poses, scan,
-                                              params, fspec, prior=prior))
+        values = B.seen_values(state.logodds.reshape(s, -1), seen, poses, scan, params, fspec,
+                               prior=prior)
+        logodds = B.MapUpdate(seen, values)
     lw, log_marginal = resampling.normalise(state.log_weights + loglik / spec.temperature)
     ess = resampling.effective_sample_size(lw)
     threshold = params.resample_threshold
@@ -185,7 +179,7 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
     return new_lw, new_poses, logodds, info, idx, stepped.poses
 
 
-def full_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: Params,
+def full_step(key, state: F.FilterState, inc, scan: Scan, beams: B.Beams, params: Params,
               spec: StepSpec):
     """:func:`core_step` on one whole grid per particle (no window, no tiles).
 
@@ -195,4 +189,4 @@ def full_step(key, state: F.FilterState, inc, scan: Scan, beams: Beams, params: 
         ``(state, info, ancestors, poses_before)`` with the maps resampled.
     """
     lw, poses, update, info, idx, before = core_step(key, state, inc, scan, beams, params, spec)
-    return F.FilterState(lw, poses, apply_update(state.logodds, update)[idx]), info, idx, before
+    return F.FilterState(lw, poses, B.apply_update(state.logodds, update)[idx]), info, idx, before

@@ -76,7 +76,8 @@ SCANS = [(T0 + 0.5, [1.0, math.inf, 3.0]), (T0 + 1.5, [2.0, 12.0, 0.05]),
 MOUNT = (0.2, -0.1, 0.05)
 
 
-def _write_bag(path, ros1: bool, scans=SCANS, with_odom=True, with_tf=True, extra_scan=False):
+def _writer(path, ros1: bool):
+    """``(writer, typestore, serialize)`` for a ROS 1 bag file or a ROS 2 bag folder."""
     ts = _types(ros1)
     if ros1:
         from rosbags.rosbag1 import Writer
@@ -84,7 +85,11 @@ def _write_bag(path, ros1: bool, scans=SCANS, with_odom=True, with_tf=True, extr
     else:
         from rosbags.rosbag2 import Writer
         writer = Writer(path, version=8)
-    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    return writer, ts, ts.serialize_ros1 if ros1 else ts.serialize_cdr
+
+
+def _write_bag(path, ros1: bool, scans=SCANS, with_odom=True, with_tf=True, extra_scan=False):
+    writer, ts, ser = _writer(path, ros1)
     with writer:
         kw = {"typestore": ts}
         c_scan = writer.add_connection("/scan", "sensor_msgs/msg/LaserScan", **kw)
@@ -200,14 +205,7 @@ def test_not_a_bag(tmp_path):
 
 def _write_in_order(path, ros1: bool, events):
     """Write ``(record_time, topic, stamp, payload)`` events in the order given."""
-    ts = _types(ros1)
-    if ros1:
-        from rosbags.rosbag1 import Writer
-        writer = Writer(path)
-    else:
-        from rosbags.rosbag2 import Writer
-        writer = Writer(path, version=8)
-    ser = ts.serialize_ros1 if ros1 else ts.serialize_cdr
+    writer, ts, ser = _writer(path, ros1)
     with writer:
         kw = {"typestore": ts}
         con = {"/scan": writer.add_connection("/scan", "sensor_msgs/msg/LaserScan", **kw),
