@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -42,6 +43,7 @@ from jaxslam import filter as F
 from jaxslam import se2
 from jaxslam.beams import Beams, MapUpdate
 from jaxslam.laser_step import StepSpec, core_step
+from jaxslam.runtime import as_raw_key
 from jaxslam.spec import FilterSpec, GridSpec, Params, Scan, _static_pytree
 
 __all__ = [
@@ -51,6 +53,7 @@ __all__ = [
     "assemble",
     "grow",
     "init_tiled",
+    "WindowedStep",
     "make_windowed_step",
     "tiles_needed",
     "window_tiles",
@@ -361,8 +364,26 @@ def _write_sparse(pool, ids, new_ids, update: MapUpdate, spec: TiledSpec):
     return pool, flat_ids.reshape(s, kh, kw), overflow
 
 
-def make_windowed_step(spec: TiledSpec, donate: bool = True):
-    """``step(key, state, inc, scan, beams, params) -> (state, info)``, jitted once per spec.
+class WindowedStep(NamedTuple):
+    """The windowed step for one :class:`TiledSpec`, as :func:`make_windowed_step` builds it.
+
+    Calling it calls ``step``: ``step(key, state, inc, scan, beams, params) -> (state, info)``.
+
+    Attributes:
+        step: the step; ``key`` a PRNG key (typed or raw), the rest as :func:`windowed_step`.
+        jitted: the compiled core, raw keys only (``jitted._cache_size()`` counts its
+            compilations).
+    """
+
+    step: Callable
+    jitted: Callable
+
+    def __call__(self, key, state, inc, scan, beams, params):
+        return self.step(key, state, inc, scan, beams, params)
+
+
+def make_windowed_step(spec: TiledSpec, donate: bool = True) -> WindowedStep:
+    """The windowed step, jitted once per spec (:class:`WindowedStep`).
 
     Args:
         spec: the tiled spec.
@@ -375,12 +396,9 @@ def make_windowed_step(spec: TiledSpec, donate: bool = True):
     jitted = jax.jit(_step, donate_argnums=(1,) if donate else ())
 
     def step_fn(key, state, inc, scan, beams, params):
-        from jaxslam.runtime import as_raw_key
-
         return jitted(as_raw_key(key), state, inc, scan, beams, params)
 
-    step_fn.jitted = jitted
-    return step_fn
+    return WindowedStep(step=step_fn, jitted=jitted)
 
 
 def assemble(state: TiledState, spec: TiledSpec, particle: int | None = None,
