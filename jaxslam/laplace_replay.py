@@ -1,5 +1,9 @@
 """A particle replay for calibration: Laplace proposal, RFS likelihood on the known part of a map.
 
+One file, over 400 lines, because the replay's likelihood, map update and Laplace proposal are
+one differentiable program whose pieces share the known-map targets; two fifths of it is
+documentation.
+
 :func:`jaxslam.calibration.log_marginal_likelihood` replays a log through the filter, whose
 particles are drawn from the motion model and weighed by the scan. When the scan is far
 sharper than the motion noise (a hundred returns at ``sigma_r`` = 0.01 pin the pose to about

@@ -1,5 +1,8 @@
 """The batch engine on Dask: killed workers, raising runs, interrupts, resumption, clusters.
 
+One file, over 400 lines, because every test here drives the one engine through its clusters and
+faults with the same task functions, which spawned workers import from this module by name.
+
 Cheap tasks (sleeps, files) stand in for missions, except in the end-to-end test. The task
 functions live at module level: the local cluster's worker processes are spawned with this
 process's ``sys.path`` and import this module by name.
