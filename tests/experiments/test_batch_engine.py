@@ -177,6 +177,10 @@ def busy(i, d):
     return i
 
 if __name__ == "__main__":
+    # A process started in the background by a non-interactive shell inherits SIGINT ignored;
+    # Ctrl-C at a terminal is what this test stands for, so take SIGINT as Python does there.
+    import signal
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         run_tasks(busy, [Task(f"t{i}", (i, sys.argv[2])) for i in range(4)],
                   workers=int(sys.argv[1]), progress=False)
