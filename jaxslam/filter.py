@@ -223,17 +223,12 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         loglik = jax.vmap(_weigh_only, in_axes=(0, 0, None, None, None))(
             poses, state.logodds, scan, params, spec)
         return _reweigh_and_resample(key_resample, state.log_weights, poses, state.logodds,
-                                     loglik, _weight_increment(loglik, params), params, spec)
+                                     loglik, measurement.tempered(loglik, params), params, spec)
     ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
     logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
         poses, state.logodds, ratio, nearest, scan, params, spec)
     return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, loglik,
-                                 _weight_increment(loglik, params), params, spec)
-
-
-def _weight_increment(loglik, params: Params):
-    """Eq. 4 tempered by ``params.likelihood_temperature`` (``log f / T``), ``(S,)``."""
-    return loglik / params.likelihood_temperature
+                                 measurement.tempered(loglik, params), params, spec)
 
 
 def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, increment,

@@ -270,6 +270,13 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     return jnp.where(scan.mask, total, 0.0)
 
 
+def tempered(log_lik, params: Params):
+    """Eq. 4 tempered against correlated beams: ``log f / T``, ``T = params.likelihood_temperature``
+    (1: the note's likelihood). The one place the filter's weights, the ``"gmapping"``
+    proposal's target and the Renyi reward's eq. 7 temper it."""
+    return log_lik / params.likelihood_temperature
+
+
 def log_likelihood(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):
     """The particle weight's log-likelihood ``log f(Z | r, theta)`` (eq. 4), a scalar.
 

@@ -46,7 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxslam import motion
+from jaxslam import measurement, motion
 from jaxslam.spec import FilterSpec, Params
 
 __all__ = ["IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal", "gmapping_proposal"]
@@ -191,7 +191,7 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
 
     def target(e):
         moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
-        return loglik(moved) / params.likelihood_temperature - 0.5 * (e @ e) + log_norm
+        return measurement.tempered(loglik(moved), params) - 0.5 * (e @ e) + log_norm
 
     if spec.proposal == "gmapping-is":
         fit = gaussian_proposal(target, start, spec.refine_steps, normals,

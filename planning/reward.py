@@ -252,9 +252,8 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         per_draw = jax.vmap(measurement.log_likelihood, in_axes=(None, None, None, 0, None, None))
         log_lik = jax.vmap(per_draw, in_axes=(0, 0, 0, None, None, None))(
             poses, logodds, depth_l, scans, params, vspec)
-    # The posterior of eq. 7 is the filter's: its weights take eq. 4 tempered by T
-    # (jaxslam.filter; Params.likelihood_temperature), so the hypothetical ones do too.
-    log_lik = log_lik / params.likelihood_temperature
+    # The posterior of eq. 7 is the filter's: its weights take eq. 4 tempered, so these do too.
+    log_lik = measurement.tempered(log_lik, params)
     return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
 
 

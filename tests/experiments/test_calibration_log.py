@@ -27,6 +27,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from worlds import walled_room
 import pytest
 
 from experiments.cli import main
@@ -38,12 +39,7 @@ INTEL = Path(__file__).resolve().parents[3] / "shared" / "data" / "intel" / "int
 
 
 def _room() -> World:
-    occ = np.zeros((100, 120), bool)
-    occ[:2] = occ[-2:] = True
-    occ[:, :2] = occ[:, -2:] = True
-    occ[40:60, 50:58] = True
-    occ[75:78, 20:60] = True
-    return World(occ, 0.05, (0.0, 0.0), "room")
+    return walled_room((100, 120), 0.05, [(40, 60, 50, 58), (75, 78, 20, 60)])
 
 
 def write_simulated_carmen(path, n_scans=24, seed=0) -> np.ndarray:
