@@ -56,7 +56,8 @@ def _boolean(v):
 
 
 def option(default, help: str, check: Check | None = None, choices: Sequence[str] | None = None,
-           cli: bool = True, metavar: str | None = None, parse: Callable | None = None):
+           cli: bool = True, metavar: str | None = None, parse: Callable | None = None,
+           aliases: Sequence[str] = ()):
     """A configuration field: its default, help and check, declared once.
 
     Args:
@@ -68,6 +69,8 @@ def option(default, help: str, check: Check | None = None, choices: Sequence[str
         cli: whether :func:`add_field_options` adds a command-line option for it.
         metavar: the option's placeholder in ``--help``.
         parse: turns the option's text into the value (default: the default's type).
+        aliases: more flags for the same option (``"--other-name"``), for a name another
+            command uses for the same thing.
     """
     if check is None and choices is not None:
         check = one_of(choices)
@@ -75,7 +78,7 @@ def option(default, help: str, check: Check | None = None, choices: Sequence[str
         check = _boolean
     return dataclasses.field(default=default, metadata=dict(
         help=help, check=check, choices=None if choices is None else tuple(choices), cli=cli,
-        metavar=metavar, parse=parse))
+        metavar=metavar, parse=parse, aliases=tuple(aliases)))
 
 
 
@@ -123,4 +126,4 @@ def add_field_options(p, cls, exclude: Sequence[str] = (), defaults: dict | None
             kw["type"] = type(default)
         if md.get("metavar"):
             kw["metavar"] = md["metavar"]
-        p.add_argument(flag, **kw)
+        p.add_argument(flag, *md.get("aliases", ()), dest=f.name, **kw)

@@ -176,7 +176,9 @@ class MapOptions:
     sigma_b: float = option(0.01, "bearing noise (rad)", _positive)
     logodds_clamp: float = option(7.0, "log-odds bound", _positive)
     resample_threshold: float = option(0.5, "resample when ESS < this * S", _non_negative)
-    temperature: float = option(50.0, "weights f(Z)^(1/temperature)", _positive)
+    temperature: float = option(50.0, "weights f(Z)^(1/temperature) (the missions' "
+                                "--likelihood-temperature)", _positive,
+                                aliases=("--likelihood-temperature",))
     tile: int = option(32, "map tile side in cells", int_at_least(1))
     visibility: str = option("beams", "cells a scan updates: those the beams cross or the "
                              "filter's own depth buffer", choices=VISIBILITIES)

@@ -97,3 +97,16 @@ def test_map_shared_options_default_per_source():
                                                            "runs/map-log")
     assert given.particles == 7 and d.particles != 7
     assert sim.particles != rec.particles  # the test is not vacuous
+
+
+def test_map_takes_the_missions_name_for_the_temperature():
+    # ``explore`` calls eq. 4's tempering --likelihood-temperature; ``map`` accepts that name
+    # beside its own --temperature, for the same setting.
+    from experiments.cli import build_parser
+
+    parser = build_parser()
+    for flag in ("--temperature", "--likelihood-temperature"):
+        args = parser.parse_args(["map", "--scenario", "loop", flag, "7.5"])
+        assert args.temperature == 7.5
+    args = parser.parse_args(["explore", "--likelihood-temperature", "7.5"])
+    assert args.likelihood_temperature == 7.5
