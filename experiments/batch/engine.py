@@ -335,7 +335,11 @@ def open_client(workers: int = 1, scheduler=None, pin_cores: bool = True) -> Ite
     if scheduler is None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise UserError(f"workers must be an integer >= 1, got {workers!r}")
+        # No dashboard, and the scheduler's bare HTTP server on a free local port: on its
+        # default port (8787) a second batch on the same machine warned "Port 8787 is already
+        # in use" (an error under the tests' warning filter).
         common = dict(n_workers=workers, threads_per_worker=1, dashboard_address=None,
+                      scheduler_kwargs=dict(dashboard=False, dashboard_address="127.0.0.1:0"),
                       silence_logs=logging.CRITICAL)  # failures are reported here
         if workers == 1:
             cluster = LocalCluster(processes=False, **common)

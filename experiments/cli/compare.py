@@ -2,8 +2,9 @@
 
 Runs ``<scenario>/<planner>/run_<i>`` (the batch engine of ``jaxslam mc``: resumable, local
 or on a Dask cluster) and writes ``compare.json`` (the table and every run's row),
-``compare.csv`` and ``compare.png`` (each metric's mean paired difference to the baseline with
-its 95 % interval, per scenario) into ``--out``.
+``compare.csv``, ``compare.png`` (each metric's mean paired difference to the baseline with
+its 95 % interval, per scenario) and ``compare_coverage.png`` (mean coverage against the time
+step, per planner and scenario) into ``--out``.
 """
 
 from __future__ import annotations
@@ -17,7 +18,15 @@ from experiments.errors import UserError
 from experiments.mission.config import add_mission_options, config_from_args
 from experiments.mission.outputs import write_json_atomic
 from experiments.sim.scenarios import SCENARIOS
-from experiments.study.compare import COMPARE_METRICS, compare_runs, paired_table, parse_planners
+from experiments.study.compare import (
+    COMPARE_METRICS,
+    compare_runs,
+    coverage_curves,
+    history_metrics,
+    paired_table,
+    parse_planners,
+    read_histories,
+)
 
 
 def register(subparsers) -> None:
@@ -58,15 +67,27 @@ def run(args) -> int:
                                 desc="compare")
         except BatchFailed as exc:
             return report_failures(exc, out, "jaxslam compare")
+    hist = read_histories(out, runs)
+    metrics = [{**m, **(history_metrics(hist[r.name]) if r.name in hist else {})}
+               for r, m in zip(runs, metrics)]
     table = paired_table(runs, metrics, baseline=args.baseline)
     write_json_atomic(out / "compare.json", dict(
         baseline=args.baseline, base_seed=base.seed, config=base.to_dict(), table=table,
         runs=[dict(run=r.name, **{k: m.get(k) for k in ("seed",) + COMPARE_METRICS})
               for r, m in zip(runs, metrics)]))
     write_rows_csv(out / "compare.csv", table, list(table[0].keys()))
-    from experiments.figures.study import plot_compare
+    from experiments.figures.study import plot_compare, plot_coverage_curves
 
     plot_compare(out / "compare.png", table, args.baseline)
+    curves = {}
+    for sc in scenarios:
+        by_label = {}
+        for r in runs:
+            s, label, _ = r.name.split("/")
+            if s == sc and r.name in hist:
+                by_label.setdefault(label, []).append(hist[r.name]["coverage"])
+        curves[sc] = coverage_curves(by_label)
+    plot_coverage_curves(out / "compare_coverage.png", curves)
     print(f"{len(runs)} runs; mean paired difference to {args.baseline} [95 % interval]:")
     for row in table:
         parts = []
@@ -79,5 +100,5 @@ def run(args) -> int:
                 ci = "" if lo is None else f" [{lo:+.4g}, {hi:+.4g}]"
                 parts.append(f"{k} {d:+.4g}{ci}")
         print(f"  {row['scenario']:12s} {row['planner']:14s} " + "; ".join(parts))
-    print(f"wrote {out}/compare.json, compare.csv and compare.png")
+    print(f"wrote {out}/compare.json, compare.csv, compare.png and compare_coverage.png")
     return 0

@@ -7,7 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["plot_rescore"]
+__all__ = ["plot_compare", "plot_coverage_curves", "plot_rescore"]
 
 
 def plot_rescore(path, summary: list[dict]) -> None:
@@ -67,6 +67,29 @@ def plot_compare(path, table: list[dict], baseline: str) -> None:
             labels.setdefault(label, h)
     if labels:
         fig.legend(list(labels.values()), list(labels), fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_coverage_curves(path, curves: dict[str, dict]) -> None:
+    """Mean coverage of the free space against the time step, one panel per scenario, one
+    line per planner (``curves``: scenario -> label -> curve, from
+    :func:`experiments.study.compare.coverage_curves`); dotted lines at 90 and 95 %."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, max(len(curves), 1), figsize=(4.2 * max(len(curves), 1), 3.4),
+                             squeeze=False)
+    for ax, (sc, by_label) in zip(axes[0], curves.items()):
+        for j, (label, curve) in enumerate(by_label.items()):
+            ax.plot(np.arange(len(curve)), 100 * np.asarray(curve), color=f"C{j}", label=label)
+        for level in (90, 95):
+            ax.axhline(level, color="k", lw=0.6, ls=":")
+        ax.set_title(sc, fontsize=9)
+        ax.set_xlabel("time step")
+        ax.set_ylabel("coverage of the free space, % (mean over runs)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -7,6 +7,11 @@ collisions; and for each metric the mean paired difference to the baseline plann
 ``nearest``) with its two-sided 95 % confidence interval (Student's t on the per-seed
 differences). A run that never reaches a coverage level leaves its seed out of that metric's
 pairs; the count of pairs is reported.
+
+"At equal coverage": a planner that ends later averages its position error over more steps,
+so the table also compares ``position_error_to_coverage_90``, the mean position error over
+the steps up to the one where the run first covers 90 % of the free space
+(:func:`history_metrics`, from each run's ``history.npz``).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
@@ -23,11 +29,68 @@ from experiments.errors import UserError
 from experiments.mission.config import MissionConfig
 from planning.planners import PLANNERS
 
-__all__ = ["COMPARE_METRICS", "PlannerEntry", "compare_runs", "paired_table", "parse_planners"]
+__all__ = ["COMPARE_METRICS", "PlannerEntry", "compare_runs", "coverage_curves",
+           "history_metrics", "paired_table", "parse_planners", "read_histories"]
 
 COMPARE_METRICS = ("steps_to_coverage_90", "steps_to_coverage_95", "mean_position_error",
-                   "map_accuracy", "collisions")
+                   "position_error_to_coverage_90", "map_accuracy", "collisions")
 """The metrics compared; lower is better for all but ``map_accuracy``."""
+
+
+def history_metrics(history) -> dict:
+    """The metrics a run's per-step history gives beyond its ``metrics.json``.
+
+    Args:
+        history: a mapping with ``coverage`` and ``pos_err``, one value per time step
+            (``history.npz`` of a mission, index 0 the start).
+
+    Returns:
+        ``{"position_error_to_coverage_90": mean of pos_err[0..k]}``, ``k`` the first step
+        with coverage >= 0.9 (None when the run never gets there).
+    """
+    cov = np.asarray(history["coverage"], np.float64)
+    err = np.asarray(history["pos_err"], np.float64)
+    if cov.shape != err.shape:
+        raise ValueError(f"history: coverage {cov.shape} and pos_err {err.shape} differ in "
+                         "length")
+    hit = np.nonzero(cov >= 0.90)[0]
+    return dict(position_error_to_coverage_90=float(err[:hit[0] + 1].mean()) if hit.size
+                else None)
+
+
+def coverage_curves(histories: dict[str, list], n_steps: int | None = None) -> dict:
+    """Mean coverage against the time step, per planner label.
+
+    A run that ended holds its final coverage for the rest of the curve (the robot stopped,
+    the map stays), so every run counts at every step.
+
+    Args:
+        histories: label -> list of coverage series (each ``(T_i + 1,)``).
+        n_steps: the curves' length (default: the longest run).
+
+    Returns:
+        label -> ``(n_steps + 1,)`` mean coverage.
+    """
+    longest = max((len(c) for cs in histories.values() for c in cs), default=1)
+    n = longest if n_steps is None else n_steps + 1
+    out = {}
+    for label, series in histories.items():
+        padded = [np.concatenate([np.asarray(c, np.float64)[:n],
+                                  np.full(max(0, n - len(c)), float(c[-1]))]) for c in series]
+        out[label] = np.mean(padded, axis=0)
+    return out
+
+
+def read_histories(out: Path, runs: Sequence[RunSpec]) -> dict[str, dict]:
+    """Each run's ``history.npz`` in a batch folder (name -> arrays); runs without one are
+    left out."""
+    hist = {}
+    for r in runs:
+        f = Path(out) / r.name / "history.npz"
+        if f.is_file():
+            with np.load(f) as h:
+                hist[r.name] = {k: h[k] for k in ("coverage", "pos_err") if k in h.files}
+    return hist
 
 
 @dataclasses.dataclass(frozen=True)

@@ -228,7 +228,8 @@ def test_a_running_scheduler_by_address_client_or_cluster_object(tmp_path):
     from distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster:
+                      dashboard_address=None, scheduler_kwargs=dict(
+                          dashboard=False, dashboard_address="127.0.0.1:0")) as cluster:
         tasks = [Task(f"e{i}", ("nap", f"e{i}", str(tmp_path))) for i in range(4)]
         by_address = run_tasks(_dispatch, tasks, scheduler=cluster.scheduler_address,
                                progress=False)
@@ -246,6 +247,25 @@ def test_a_running_scheduler_by_address_client_or_cluster_object(tmp_path):
         assert sorted(again.results) == ["e0", "e1"]
         assert sorted(run_tasks(_dispatch, tasks[:1], scheduler=cluster,
                                 progress=False).results) == ["e0"]
+
+
+def test_two_batches_on_one_machine_at_once(tmp_path):
+    # Each cluster's scheduler serves HTTP on a free port: a second batch while one runs (two
+    # commands, or the tests beside a batch) neither fails nor warns about port 8787 (the
+    # tests turn warnings into errors). The port is taken first, as a running batch would.
+    blocker = socket.socket()
+    try:
+        blocker.bind(("127.0.0.1", 8787))
+    except OSError:
+        pass  # something (a running batch) already holds it: the case itself
+    try:
+        with engine.open_client(workers=1) as a, engine.open_client(workers=1) as b:
+            assert a.client.scheduler.address != b.client.scheduler.address
+            tasks = [Task("e0", ("nap", "e0", str(tmp_path)))]
+            assert list(run_tasks(_dispatch, tasks, scheduler=a.client,
+                                  progress=False).results) == ["e0"]
+    finally:
+        blocker.close()
 
 
 def test_claim_cores_gives_each_process_cores_of_its_own(tmp_path):

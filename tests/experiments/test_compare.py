@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from experiments import cli
@@ -12,6 +13,8 @@ from experiments.study.compare import (
     COMPARE_METRICS,
     PlannerEntry,
     compare_runs,
+    coverage_curves,
+    history_metrics,
     paired_table,
     parse_planners,
 )
@@ -79,7 +82,29 @@ def test_compare_command_end_to_end(tmp_path, capsys):
     assert {r["planner"] for r in data["table"]} == {"renyi_a2", "nearest"}
     assert len(data["runs"]) == 4
     assert (out / "compare.png").stat().st_size > 0 and (out / "compare.csv").exists()
+    assert (out / "compare_coverage.png").stat().st_size > 0
+    # 8 steps never cover 90 % of the loop: the error at that coverage is absent, not 0
+    assert all(r["position_error_to_coverage_90"] is None for r in data["runs"])
     assert "mean paired difference to nearest" in capsys.readouterr().out
+
+
+def test_position_error_up_to_ninety_percent_coverage_by_hand():
+    # coverage first reaches 0.9 at index 2: the mean of the errors at indices 0, 1 and 2
+    h = dict(coverage=np.array([0.1, 0.5, 0.9, 0.95, 0.97]),
+             pos_err=np.array([0.0, 0.03, 0.06, 5.0, 5.0]))
+    assert history_metrics(h)["position_error_to_coverage_90"] == pytest.approx(0.03)
+    h["coverage"] = np.array([0.1, 0.5, 0.89, 0.89, 0.89])
+    assert history_metrics(h)["position_error_to_coverage_90"] is None
+    with pytest.raises(ValueError, match="differ in length"):
+        history_metrics(dict(coverage=np.zeros(3), pos_err=np.zeros(4)))
+
+
+def test_coverage_curves_hold_a_finished_run_at_its_final_value():
+    curves = coverage_curves({"a": [np.array([0.0, 0.4, 0.8]), np.array([0.2, 1.0])],
+                              "b": [np.array([0.5])]})
+    np.testing.assert_allclose(curves["a"], [0.1, 0.7, 0.9])  # (0.8 + 1.0) / 2 at step 2
+    np.testing.assert_allclose(curves["b"], [0.5, 0.5, 0.5])
+    assert len(coverage_curves({"a": [np.array([0.0, 1.0, 1.0])]}, n_steps=5)["a"]) == 6
 
 
 @pytest.mark.parametrize("argv, message", [
