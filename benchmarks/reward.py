@@ -74,12 +74,12 @@ def office_state(rng):
     return grid, state, lo, poses
 
 
-def candidates(k=K, l=L):
-    ctrl = np.zeros((k, l, 2), np.float32)
+def candidates(k=K, n_len=L):
+    ctrl = np.zeros((k, n_len, 2), np.float32)
     ctrl[:, 0, 1] = np.linspace(-math.pi, math.pi, k, endpoint=False)
     ctrl[:, 1:, 0] = 0.1
     ctrl[:, 0, 0] = 0.1
-    return ctrl, np.ones((k, l), bool)
+    return ctrl, np.ones((k, n_len), bool)
 
 
 def median_ms(fn, repeats):

@@ -394,8 +394,8 @@ def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()) -
 
     def core(key, state, controls, mask, params):
         traces[0] += 1
-        k, l = controls.shape[0], controls.shape[1]
-        rnd = draw_randomness(runtime.as_raw_key(key), spec, settings, params, k, l)
+        k, n_len = controls.shape[0], controls.shape[1]
+        rnd = draw_randomness(runtime.as_raw_key(key), spec, settings, params, k, n_len)
         return reward_from_randomness(rnd, state, controls.astype(jnp.float32),
                                       mask.astype(bool), params, spec, settings)
 

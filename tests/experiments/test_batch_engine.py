@@ -23,17 +23,22 @@ import time
 from pathlib import Path
 
 import numpy as np
+import procs
 import pytest
+from worlds import SMALL_ROOM
 
 from experiments import cli
 from experiments.batch import engine, montecarlo
 from experiments.batch.engine import Task, run_tasks
-from experiments.batch.montecarlo import BatchFailed, finished_metrics, mc_runs, run_batch
-from experiments.batch.montecarlo import write_run_folder
+from experiments.batch.montecarlo import (
+    BatchFailed,
+    finished_metrics,
+    mc_runs,
+    run_batch,
+    write_run_folder,
+)
 from experiments.errors import UserError
 from experiments.mission import METRIC_KEYS, TIMING_KEYS, MissionConfig
-import procs
-from worlds import SMALL_ROOM
 
 ROOM = SMALL_ROOM
 LINUX = procs.HAS_PROC

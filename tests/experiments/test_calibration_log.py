@@ -27,8 +27,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-from worlds import walled_room
 import pytest
+from worlds import walled_room
 
 from experiments.cli import main
 from experiments.sim.world import World

@@ -8,13 +8,18 @@ import os
 from pathlib import Path
 
 import numpy as np
-import pytest
 import procs
+import pytest
 from worlds import SMALL_ROOM
 
 from experiments import cli
-from experiments.batch.montecarlo import derive_seed, finished_metrics, mc_runs, run_batch
-from experiments.batch.montecarlo import statistics
+from experiments.batch.montecarlo import (
+    derive_seed,
+    finished_metrics,
+    mc_runs,
+    run_batch,
+    statistics,
+)
 from experiments.mission import TIMING_KEYS, Mission, MissionConfig
 from experiments.mission.loop import _reward_engine
 

@@ -33,7 +33,9 @@ def reference_frontier(classes):
                 continue
             four = [(i + a, j + b) for a, b in ((-1, 0), (1, 0), (0, -1), (0, 1))]
             eight = [(i + a, j + b) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)]
-            inside = lambda c: 0 <= c[0] < h and 0 <= c[1] < w
+            def inside(c):
+                return 0 <= c[0] < h and 0 <= c[1] < w
+
             unk = any(inside(c) and classes[c] == UNKNOWN for c in four)
             occ = any(inside(c) and classes[c] == OCCUPIED for c in eight)
             out[i, j] = unk and not occ
