@@ -4,7 +4,8 @@ Runs ``<scenario>/<planner>/run_<i>`` (the batch engine of ``jaxslam mc``: resum
 or on a Dask cluster) and writes ``compare.json`` (the table and every run's row),
 ``compare.csv``, ``compare.png`` (each metric's mean paired difference to the baseline with
 its 95 % interval, per scenario) and ``compare_coverage.png`` (mean coverage against the time
-step, per planner and scenario) into ``--out``.
+step, per planner and scenario) and ``compare_paths.png`` (the first run's true path per
+planner and scenario) into ``--out``.
 """
 
 from __future__ import annotations
@@ -76,7 +77,9 @@ def run(args) -> int:
         runs=[dict(run=r.name, **{k: m.get(k) for k in ("seed",) + COMPARE_METRICS})
               for r, m in zip(runs, metrics)]))
     write_rows_csv(out / "compare.csv", table, list(table[0].keys()))
-    from experiments.figures.study import plot_compare, plot_coverage_curves
+    from experiments.figures.study import plot_compare, plot_compare_paths, plot_coverage_curves
+    from experiments.io.tum import read_tum
+    from experiments.sim.scenarios import load_scenario
 
     plot_compare(out / "compare.png", table, args.baseline)
     curves = {}
@@ -88,6 +91,16 @@ def run(args) -> int:
                 by_label.setdefault(label, []).append(hist[r.name]["coverage"])
         curves[sc] = coverage_curves(by_label)
     plot_coverage_curves(out / "compare_coverage.png", curves)
+    first = {}
+    for r in runs:
+        sc, label, name = r.name.split("/")
+        f = out / r.name / "trajectory_true.tum"
+        if name == runs[0].name.split("/")[2] and f.is_file():
+            first.setdefault(sc, {})[label] = read_tum(f)[1][:, :2]
+    plot_compare_paths(out / "compare_paths.png",
+                       {sc: load_scenario(sc).world for sc in first}, first,
+                       title=f"the true path of {runs[0].name.split('/')[2]} (seed "
+                             f"{runs[0].config.seed}) per planner")
     print(f"{len(runs)} runs; mean paired difference to {args.baseline} [95 % interval]:")
     for row in table:
         parts = []
@@ -100,5 +113,6 @@ def run(args) -> int:
                 ci = "" if lo is None else f" [{lo:+.4g}, {hi:+.4g}]"
                 parts.append(f"{k} {d:+.4g}{ci}")
         print(f"  {row['scenario']:12s} {row['planner']:14s} " + "; ".join(parts))
-    print(f"wrote {out}/compare.json, compare.csv, compare.png and compare_coverage.png")
+    print(f"wrote {out}/compare.json, compare.csv, compare.png, compare_coverage.png and "
+          "compare_paths.png")
     return 0

@@ -7,7 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-__all__ = ["plot_compare", "plot_coverage_curves", "plot_rescore"]
+__all__ = ["plot_compare", "plot_compare_paths", "plot_coverage_curves", "plot_rescore"]
 
 
 def plot_rescore(path, summary: list[dict]) -> None:
@@ -90,6 +90,38 @@ def plot_coverage_curves(path, curves: dict[str, dict]) -> None:
         ax.set_ylabel("coverage of the free space, % (mean over runs)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_compare_paths(path, worlds: dict, paths: dict[str, dict], title: str = "") -> None:
+    """The true paths of one run per planner, one row per scenario over its ground truth
+    (``worlds``: scenario -> :class:`~experiments.sim.world.World`; ``paths``: scenario ->
+    label -> ``(T, 2)`` world-frame positions), coloured by time (start dark, end light)."""
+    import numpy as np
+
+    rows = [sc for sc in paths if paths[sc]]
+    cols = max((len(paths[sc]) for sc in rows), default=1)
+    fig, axes = plt.subplots(max(len(rows), 1), cols, figsize=(3.3 * cols, 3.1 * len(rows)),
+                             squeeze=False)
+    for ax in axes.ravel():
+        ax.set_axis_off()
+    for i, sc in enumerate(rows):
+        world = worlds[sc]
+        for j, (label, xy) in enumerate(paths[sc].items()):
+            ax = axes[i, j]
+            ax.set_axis_on()
+            ax.imshow(world.occupied, origin="lower", extent=world.extent, cmap="gray_r",
+                      interpolation="nearest")
+            xy = np.asarray(xy)
+            ax.scatter(xy[:, 0], xy[:, 1], c=np.arange(len(xy)), s=2, cmap="viridis")
+            ax.set_title(f"{sc}: {label} ({len(xy) - 1} steps)", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_aspect("equal")
+    if title:
+        fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

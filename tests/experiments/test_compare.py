@@ -83,6 +83,7 @@ def test_compare_command_end_to_end(tmp_path, capsys):
     assert len(data["runs"]) == 4
     assert (out / "compare.png").stat().st_size > 0 and (out / "compare.csv").exists()
     assert (out / "compare_coverage.png").stat().st_size > 0
+    assert (out / "compare_paths.png").stat().st_size > 0
     # 8 steps never cover 90 % of the loop: the error at that coverage is absent, not 0
     assert all(r["position_error_to_coverage_90"] is None for r in data["runs"])
     assert "mean paired difference to nearest" in capsys.readouterr().out
