@@ -3,7 +3,7 @@
 Runs ``<scenario>/<planner>/run_<i>`` (the batch engine of ``jaxslam mc``: resumable, local
 or on a Dask cluster) and writes ``compare.json`` (the table and every run's row),
 ``compare.csv``, ``compare.png`` (each metric's mean paired difference to the baseline with
-its 95 % interval, per scenario) and ``compare_coverage.png`` (mean coverage against the time
+its 95 % interval, per scenario), ``compare_coverage.png`` (mean coverage against the time
 step, per planner and scenario) and ``compare_paths.png`` (the first run's true path per
 planner and scenario) into ``--out``.
 """
@@ -22,11 +22,13 @@ from experiments.sim.scenarios import SCENARIOS
 from experiments.study.compare import (
     COMPARE_METRICS,
     compare_runs,
-    coverage_curves,
+    coverage_by_scenario,
+    first_run_paths,
     history_metrics,
     paired_table,
     parse_planners,
     read_histories,
+    run_parts,
 )
 
 
@@ -78,28 +80,14 @@ def run(args) -> int:
               for r, m in zip(runs, metrics)]))
     write_rows_csv(out / "compare.csv", table, list(table[0].keys()))
     from experiments.figures.study import plot_compare, plot_compare_paths, plot_coverage_curves
-    from experiments.io.tum import read_tum
     from experiments.sim.scenarios import load_scenario
 
     plot_compare(out / "compare.png", table, args.baseline)
-    curves = {}
-    for sc in scenarios:
-        by_label = {}
-        for r in runs:
-            s, label, _ = r.name.split("/")
-            if s == sc and r.name in hist:
-                by_label.setdefault(label, []).append(hist[r.name]["coverage"])
-        curves[sc] = coverage_curves(by_label)
-    plot_coverage_curves(out / "compare_coverage.png", curves)
-    first = {}
-    for r in runs:
-        sc, label, name = r.name.split("/")
-        f = out / r.name / "trajectory_true.tum"
-        if name == runs[0].name.split("/")[2] and f.is_file():
-            first.setdefault(sc, {})[label] = read_tum(f)[1][:, :2]
+    plot_coverage_curves(out / "compare_coverage.png", coverage_by_scenario(runs, hist))
+    paths = first_run_paths(out, runs)
     plot_compare_paths(out / "compare_paths.png",
-                       {sc: load_scenario(sc).world for sc in first}, first,
-                       title=f"the true path of {runs[0].name.split('/')[2]} (seed "
+                       {sc: load_scenario(sc).world for sc in paths}, paths,
+                       title=f"the true path of {run_parts(runs[0].name)[2]} (seed "
                              f"{runs[0].config.seed}) per planner")
     print(f"{len(runs)} runs; mean paired difference to {args.baseline} [95 % interval]:")
     for row in table:

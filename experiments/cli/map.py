@@ -153,8 +153,8 @@ def _run_simulated(args) -> int:
     proposal = "motion" if args.known_poses else args.proposal
     refine_steps = 0 if args.known_poses else args.refine_steps
     temperature = 1.0 if args.known_poses else float(args.temperature)
-    params = params._replace(likelihood_temperature=params.likelihood_temperature * 0
-                             + temperature)
+    params = params._replace(likelihood_temperature=jax.numpy.asarray(
+        temperature, params.likelihood_temperature.dtype))
     spec = filter_spec_for_log(log, n_particles=n_particles, likelihood=args.likelihood,
                                map_estimate=args.map_estimate, gate_cells=args.gate_cells,
                                refine_steps=refine_steps,

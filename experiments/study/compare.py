@@ -26,11 +26,13 @@ from scipy import stats
 
 from experiments.batch.montecarlo import RunSpec, mc_runs
 from experiments.errors import UserError
+from experiments.metrics import steps_to_fraction
 from experiments.mission.config import MissionConfig
 from planning.planners import PLANNERS
 
-__all__ = ["COMPARE_METRICS", "PlannerEntry", "compare_runs", "coverage_curves",
-           "history_metrics", "paired_table", "parse_planners", "read_histories"]
+__all__ = ["COMPARE_METRICS", "PlannerEntry", "compare_runs", "coverage_by_scenario",
+           "coverage_curves", "first_run_paths", "history_metrics", "paired_table",
+           "parse_planners", "read_histories", "run_parts"]
 
 COMPARE_METRICS = ("steps_to_coverage_90", "steps_to_coverage_95", "mean_position_error",
                    "position_error_to_coverage_90", "map_accuracy", "collisions")
@@ -53,9 +55,8 @@ def history_metrics(history) -> dict:
     if cov.shape != err.shape:
         raise ValueError(f"history: coverage {cov.shape} and pos_err {err.shape} differ in "
                          "length")
-    hit = np.nonzero(cov >= 0.90)[0]
-    return dict(position_error_to_coverage_90=float(err[:hit[0] + 1].mean()) if hit.size
-                else None)
+    k = steps_to_fraction(cov, 0.90)  # the same first step as steps_to_coverage_90
+    return dict(position_error_to_coverage_90=None if k is None else float(err[:k + 1].mean()))
 
 
 def coverage_curves(histories: dict[str, list], n_steps: int | None = None) -> dict:
@@ -147,6 +148,37 @@ def compare_runs(base: MissionConfig, scenarios: Sequence[str],
     return runs
 
 
+def run_parts(name: str) -> tuple[str, str, str]:
+    """``"<scenario>/<planner label>/run_<i>"`` (:func:`compare_runs`) -> its three parts."""
+    sc, label, run = name.split("/")
+    return sc, label, run
+
+
+def coverage_by_scenario(runs: Sequence[RunSpec], histories: dict) -> dict:
+    """scenario -> :func:`coverage_curves` of its planners, from :func:`read_histories`."""
+    series = {}
+    for r in runs:
+        sc, label, _ = run_parts(r.name)
+        series.setdefault(sc, {})
+        if r.name in histories:
+            series[sc].setdefault(label, []).append(histories[r.name]["coverage"])
+    return {sc: coverage_curves(by_label) for sc, by_label in series.items()}
+
+
+def first_run_paths(out: Path, runs: Sequence[RunSpec]) -> dict:
+    """scenario -> planner label -> ``(T, 2)`` true positions of the first run (by index)."""
+    from experiments.io.tum import read_tum
+
+    first = run_parts(runs[0].name)[2]
+    paths = {}
+    for r in runs:
+        sc, label, name = run_parts(r.name)
+        f = Path(out) / r.name / "trajectory_true.tum"
+        if name == first and f.is_file():
+            paths.setdefault(sc, {})[label] = read_tum(f)[1][:, :2]
+    return paths
+
+
 def _ci(diff: np.ndarray) -> tuple[float | None, float | None, float | None]:
     if diff.size == 0:
         return None, None, None
@@ -163,7 +195,7 @@ def paired_table(runs: Sequence[RunSpec], metrics: Sequence[dict],
     difference to ``baseline`` (a planner label) with the 95 % interval and the pair count."""
     by = {}
     for r, m in zip(runs, metrics):
-        sc, label, _ = r.name.split("/")
+        sc, label, _ = run_parts(r.name)
         by.setdefault((sc, label), {})[m["seed"]] = m
     rows = []
     for (sc, label), ms in by.items():
