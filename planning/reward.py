@@ -212,6 +212,24 @@ def _predict_path(poses0, controls, mask, normals, motion_noise):
     return out
 
 
+def _predict_eval_steps(poses0, controls, mask, steps, normals, motion_noise, prediction):
+    """Particle poses at the evaluated steps ``steps (E,)`` of one path, ``(E, S, 3)``
+    (:class:`RewardSettings` ``prediction``).
+
+    ``"open_loop"``: every control's motion noise is drawn (``normals (L, S, 2)``), as dead
+    reckoning from the decision would spread the particles. ``"one_step"``: the controls before
+    step ``k`` are applied noise-free and only control ``k`` draws its noise (``normals[k]``),
+    the spread the filter holds at step ``k`` when each step before it has had its scan.
+    """
+    if prediction == "open_loop":
+        return _predict_path(poses0, controls, mask, normals, motion_noise)[steps]
+    mean_path = _predict_path(poses0, controls, mask, jnp.zeros_like(normals), motion_noise)
+    before = jnp.concatenate([poses0[None], mean_path], axis=0)[steps]  # pose before step k
+    move = jax.vmap(motion.sample_from_normals, in_axes=(0, None, None, 0))
+    return jax.vmap(move, in_axes=(0, 0, None, 0))(before, controls[steps], motion_noise,
+                                                   normals[steps])
+
+
 def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
                  spec: FilterSpec, settings: RewardSettings, tables=None):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
@@ -286,8 +304,8 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
         u, m, st, wt, normals, pick, noise = xs
 
         def evaluate(_):
-            poses_path = _predict_path(state.poses, u, m, normals[:, rank], params.motion_noise)
-            poses_eval = poses_path[st]  # (E, S, 3)
+            poses_eval = _predict_eval_steps(state.poses, u, m, st, normals[:, rank],
+                                             params.motion_noise, settings.prediction)
             chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
             if settings.likelihood == "eq7":
                 per_step = jax.vmap(_step_reward, in_axes=(0, None, None, None, None, 0, 0, None,

@@ -23,11 +23,15 @@ import numpy as np
 
 from jaxslam.spec import FilterSpec
 
-__all__ = ["STEP_WEIGHTS", "RewardSettings", "eval_schedule", "footprint_bins", "reward_spec"]
+__all__ = ["PREDICTIONS", "STEP_WEIGHTS", "RewardSettings", "eval_schedule", "footprint_bins",
+           "reward_spec"]
 
 
 STEP_WEIGHTS = ("stride", "one", "mean")
 """How a path's evaluated steps make its reward (:class:`RewardSettings` ``step_weights``)."""
+
+PREDICTIONS = ("open_loop", "one_step")
+"""How the particles are predicted to an evaluated step (:class:`RewardSettings` ``prediction``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +50,14 @@ class RewardSettings:
         estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
             printed eq. 6 with ``gamma_1`` normalised over the draws).
         likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
+        prediction: how each particle reaches an evaluated step ``k`` of the path:
+            ``"open_loop"`` (default, the note's single-step rewards read literally) draws the
+            motion noise of every control from the decision up to ``k``, so the particles
+            spread as dead reckoning would, with no scan in between; ``"one_step"`` moves each
+            particle noise-free through the controls before ``k`` and draws the noise of
+            control ``k`` only: the spread the filter will hold at step ``k``, when every
+            step before it will have had its scan (the particles' present spread, carried
+            along the path, plus one step of motion noise). See :mod:`planning.reward`.
         joint_base: the joint form's scan-independent part (the visible cells without a
             return, summed over the window within ``R_max``): ``"particle"`` (default) for each
             particle at its own pose in its own map, as the model has it; ``"shared"`` that of
@@ -67,6 +79,7 @@ class RewardSettings:
     tie_tolerance: float = 1e-4
     estimator: str = "mean"
     likelihood: str = "eq7"
+    prediction: str = "open_loop"  # one of PREDICTIONS
     joint_base: str = "particle"
     vis_bins: int = 256
     vis_ray_step: float = 1.0
@@ -90,6 +103,8 @@ class RewardSettings:
             bad("estimator", "'mean' or 'eq6'")
         if self.likelihood not in ("eq7", "joint"):
             bad("likelihood", "'eq7' or 'joint'")
+        if self.prediction not in PREDICTIONS:
+            bad("prediction", f"one of {', '.join(PREDICTIONS)}")
         if self.joint_base not in ("particle", "shared"):
             bad("joint_base", "'particle' or 'shared'")
         for name in ("vis_ray_step", "scan_ray_step"):

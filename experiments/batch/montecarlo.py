@@ -130,9 +130,21 @@ def _normalised(config: MissionConfig) -> dict:
     return json.loads(json.dumps(config.to_dict()))
 
 
+def _saved_config(saved) -> dict | None:
+    """A run's saved config with the fields it predates at their defaults (a field added to
+    :class:`MissionConfig` later defaults to what the code did before it), or None where it
+    does not read as a config (not a dict, an unknown field, a bad value)."""
+    if not isinstance(saved, dict):
+        return None
+    try:
+        return _normalised(MissionConfig.from_dict(saved))
+    except (TypeError, ValueError):
+        return None
+
+
 def _valid(m, config: MissionConfig) -> bool:
     return (isinstance(m, dict) and all(k in m for k in METRIC_KEYS)
-            and m.get("config") == _normalised(config))
+            and _saved_config(m.get("config")) == _normalised(config))
 
 
 def finished_metrics(folder, config: MissionConfig) -> dict | None:

@@ -29,7 +29,7 @@ from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
 from planning.planners import PLANNERS
-from planning.reward_settings import STEP_WEIGHTS, RewardSettings
+from planning.reward_settings import PREDICTIONS, STEP_WEIGHTS, RewardSettings
 from planning.settings import PlannerSettings
 
 __all__ = [
@@ -69,6 +69,11 @@ class MissionConfig:
     planner: str = option("renyi", "how to choose among the candidates", choices=PLANNERS)
     reward_variant: str = option("eq7", "likelihood inside gamma: eq7 (the note) or joint "
                                  "(pose and map)", choices=REWARD_VARIANTS)
+    reward_prediction: str = option("open_loop", "how the reward predicts the particles to a "
+                                    "path's step: open_loop (every control's motion noise, "
+                                    "no scan in between) or one_step (noise-free to the step "
+                                    "before, then one step's noise: the spread the filter "
+                                    "will hold)", choices=PREDICTIONS)
     estimator: str = option("mean", "reward estimator over the draws: mean or eq6 (as printed)",
                             choices=ESTIMATORS)
     draws: int = option(10, "J, hypothetical scans per evaluated step", int_at_least(1))
@@ -179,6 +184,7 @@ class MissionConfig:
     def reward_settings(self) -> RewardSettings:
         return RewardSettings(n_draws=int(self.draws), max_eval_steps=int(self.eval_steps),
                               estimator=self.estimator, likelihood=self.reward_variant,
+                              prediction=self.reward_prediction,
                               step_weights=self.step_weights,
                               tie_tolerance=float(self.tie_tolerance),
                               candidate_batch=int(self.candidate_batch))

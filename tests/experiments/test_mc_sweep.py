@@ -99,6 +99,27 @@ def test_corrupt_partial_or_foreign_run_folders_are_redone(tmp_path):
             {k: v for k, v in b.items() if k not in drop}
 
 
+def test_a_run_from_before_a_new_option_stays_finished(tmp_path):
+    """A finished run whose saved config predates a field (it lacks the key) is still the run
+    of a config with that field at its default; at another value, or with a field the code
+    does not know, it is not."""
+    from experiments.mission.outputs import METRIC_KEYS
+
+    config = MissionConfig(scenario="loop", seed=5)
+    saved = json.loads(json.dumps(config.to_dict()))
+    del saved["reward_prediction"]  # written before the option existed
+    folder = tmp_path / "run_000"
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps(dict(dict.fromkeys(METRIC_KEYS, 0),
+                                                         config=saved)))
+    assert finished_metrics(folder, config) is not None
+    other = MissionConfig(scenario="loop", seed=5, reward_prediction="one_step")
+    assert finished_metrics(folder, other) is None
+    (folder / "metrics.json").write_text(json.dumps(dict(dict.fromkeys(METRIC_KEYS, 0),
+                                                         config=dict(saved, warp_drive=1))))
+    assert finished_metrics(folder, config) is None
+
+
 def test_statistics_by_hand():
     ms = [dict(steps=s, terminated=t, collisions=c, final_entropy=e)
           for s, t, c, e in ((10, True, 0, 0.5), (20, True, 1, 0.7), (60, False, 0, None))]

@@ -177,14 +177,22 @@ def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
     assert loop_errors.mean(axis=0)[0] <= 0.05
 
 
+def test_refined_slam_beats_dead_reckoning_short(loop_logs):
+    """Default-run version of the next test: the refined proposal on one seed, the first 150
+    steps of the loop route, at most half of dead reckoning's error (one seed's error swings
+    too much to test the five seeds' 0.05 bound fairly)."""
+    slam, dr = _slam_errors(loop_logs[0], 1, steps=150, refine_steps=3)
+    assert slam <= 0.5 * dr
+
+
+@pytest.mark.slow
 def test_refined_slam_on_the_loop_five_seeds_within_0_05(refined_loop_errors):
-    """The gradient-refined proposal (3 saddle-free Newton steps, the default), S = 40, 5 seeds.
+    """The gradient-refined motion proposal (3 saddle-free Newton steps), S = 40, 5 seeds
+    (about 150 s, so ``slow``; the short version above runs by default).
 
     Measured 0.018 (keys 1-5); with eq. 3 over a 5 x 5 stencil it was 0.034 (keys 1-5) and
     0.032 (keys 101-105), and the outer-product curvature (``refine_method="bhhh"``) 0.035
-    and 0.034; dead reckoning 0.298. In the default run
-    (about 75 s): one seed's error swings too much for a short
-    version to test the 0.05 bound fairly.
+    and 0.034; dead reckoning 0.298.
     """
     slam, dr = refined_loop_errors.mean(axis=0)
     assert slam <= 0.05 and slam <= 0.5 * dr

@@ -252,14 +252,17 @@ def test_fast_likelihood_equals_library(vis_sigmas):
         assert np.all(np.abs(fast_depth - depth)[~same] <= GRID.resolution)
 
 
-@pytest.mark.parametrize(("vis_sigmas", "temperature"), [(None, 1.0), (3.0, 1.0), (None, 15.0)])
-def test_batched_equals_loop(vis_sigmas, temperature):
+@pytest.mark.parametrize(("vis_sigmas", "temperature", "prediction"),
+                         [(None, 1.0, "open_loop"), (3.0, 1.0, "open_loop"),
+                          (None, 15.0, "open_loop"), (None, 15.0, "one_step")])
+def test_batched_equals_loop(vis_sigmas, temperature, prediction):
     """The jitted batch against a Python loop over candidates, steps, draws and particles
     using the library's single-item functions and the same random inputs (eq. 4 with and
     without its occlusion test; tempered by T as the filter's weights are: the posterior is
-    ``w_i f_ij^(1/T)``)."""
+    ``w_i f_ij^(1/T)``; the particles predicted open loop, or noise-free up to the step and
+    one step's noise there)."""
     spec = dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas)
-    settings = SETTINGS
+    settings = dataclasses.replace(SETTINGS, prediction=prediction)
     st_ = _state(0.03, seed=11, weights=np.array([0.25, 0.1, 0.2, 0.15, 0.1, 0.2]))
     ctrl, mask = _paths([0.0, 0.6, math.pi, -1.0], n_steps=(5, 3, 4, 0))
     params = default_params(alpha=0.7, likelihood_temperature=temperature)
@@ -286,8 +289,15 @@ def test_batched_equals_loop(vis_sigmas, temperature):
         path = []
         for l_ in range(L):
             if mask[k, l_]:
-                poses = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
-                                         rnd.motion_normals[k, l_, rank[i]])) for i in range(S)]
+                normals = [rnd.motion_normals[k, l_, rank[i]] for i in range(S)]
+                moved = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
+                                         normals[i])) for i in range(S)]
+                if prediction == "one_step":  # this step's noise only; noise-free onwards
+                    path.append(moved)
+                    poses = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
+                                             np.zeros(2, np.float32))) for i in range(S)]
+                    continue
+                poses = moved
             path.append(poses)
         total = 0.0
         for e in range(settings.max_eval_steps):
