@@ -30,6 +30,17 @@ one the filter will hold. Untempered while the filter tempers by 15, eq. 7 satur
 ``log S`` on every decision and alpha changed no mission (``docs/decisions.md``). The joint form
 is not tempered (its cells' Bernoulli marginals have no tempered counterpart in the filter).
 
+Prediction to a path's steps (:class:`~planning.reward_settings.RewardSettings`
+``prediction=``): the note approximates a path's reward by single-step rewards (end of its
+section 3.2). Read literally (``"open_loop"``, default), the particles reach step ``k`` through
+every control's motion noise with no scan in between, so at a long path's later steps they
+are spread as dead reckoning would spread them, and a scan that sees mapped walls tells them
+apart completely: ``D_alpha = -log w`` of the drawing particle, ``log S`` after a resampling,
+whatever alpha is. ``"one_step"`` moves each particle noise-free through the controls before
+``k`` and draws only control ``k``'s noise: the present spread carried along the path plus
+one step's noise, which is what the filter will hold at step ``k`` once every step before it
+has had its scan. Its measured effect is in ``docs/decisions.md`` ("Reward and planner").
+
 Visibility inside the reward follows the filter's eq. 4 (:func:`jaxslam.measurement.log_likelihood`):
 by default (``FilterSpec.likelihood_vis_sigmas = None``) eq. 4 has no occlusion test, ``d_n = P_d``
 within ``R_max``, and no depth buffer is cast at all. With an occlusion test, and for the
