@@ -53,7 +53,7 @@ import numpy as np
 
 from experiments import metrics as mx
 from experiments.mission.config import MissionConfig, resolve_world
-from experiments.mission.outputs import MissionResult, write_outputs
+from experiments.mission.outputs import MissionResult, installation, write_outputs
 from experiments.sim.robot import TrueRobot
 from experiments.sim.world import filter_grid_spec
 from jaxslam import se2_np
@@ -531,6 +531,7 @@ class Mission:
                 grid=dict(height=self.grid.height, width=self.grid.width,
                           resolution=self.grid.resolution, origin_x=self.grid.origin_x,
                           origin_y=self.grid.origin_y),
+                installation=installation(),
             ),
         )
         return MissionResult(

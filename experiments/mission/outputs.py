@@ -14,8 +14,8 @@ from experiments import metrics as mx
 from experiments.mission.config import MissionConfig
 from experiments.sim.world import World
 
-__all__ = ["METRIC_KEYS", "TIMING_KEYS", "MissionResult", "load_metrics", "write_json_atomic",
-           "write_outputs"]
+__all__ = ["METRIC_KEYS", "TIMING_KEYS", "MissionResult", "installation", "load_metrics",
+           "write_json_atomic", "write_outputs"]
 
 METRIC_KEYS = (
     "steps", "terminated", "termination_reason", "termination_detail", "final_entropy",
@@ -31,6 +31,31 @@ METRIC_KEYS = (
 
 TIMING_KEYS = ("wall_time_s", "decision_time_s", "filter_time_s")
 """The metrics that measure time: the only ones that differ between two runs of one seed."""
+
+
+def installation() -> dict:
+    """What a mission's numbers depend on beyond its config: the Python, the machine's
+    architecture, JAX's backend and the versions of the numerical libraries
+    (``metrics.json`` ``settings.installation``). A mission is reproducible bit for bit on
+    one installation; another build of XLA may round a float differently and the mission
+    then takes another branch at some decision (README, top)."""
+    import platform
+    from importlib import metadata
+
+    import cv2
+    import jax
+    import scipy
+
+    def version(dist):
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return dict(python=platform.python_version(), machine=platform.machine(),
+                jax=jax.__version__, jaxlib=version("jaxlib"), jax_backend=jax.default_backend(),
+                numpy=np.__version__, scipy=scipy.__version__, opencv=cv2.__version__,
+                matplotlib=version("matplotlib"))
 
 
 @dataclasses.dataclass(eq=False)

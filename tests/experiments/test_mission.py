@@ -8,7 +8,9 @@ particles and a tiny reward (J = 2, two evaluated steps) keep each mission at a 
 import dataclasses
 import json
 import math
+import platform
 
+import jax
 import numpy as np
 import pytest
 from worlds import SMALL_ROOM
@@ -37,6 +39,9 @@ def test_short_mission_terminates_and_writes_every_file(tmp_path):
     result = run_mission(SMALL, out)
     m = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(m)
+    inst = m["settings"]["installation"]  # what a mission's bits depend on, recorded
+    assert inst["jax"] == jax.__version__ and inst["numpy"] == np.__version__
+    assert inst["python"] == platform.python_version() and inst["jax_backend"] == jax.default_backend()
     assert m["terminated"] is True and m["termination_reason"] == "frontier"
     assert m["collisions"] == 0
     assert 1 <= m["steps"] < SMALL.max_steps
