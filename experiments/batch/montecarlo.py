@@ -133,7 +133,8 @@ def _normalised(config: MissionConfig) -> dict:
 def _saved_config(saved) -> dict | None:
     """A run's saved config with the fields it predates at their defaults (a field added to
     :class:`MissionConfig` later defaults to what the code did before it), or None where it
-    does not read as a config (not a dict, an unknown field, a bad value)."""
+    does not read as a config (not a dict, or a field the code does not know). Values are not
+    checked here: one that differs from the current config's makes the run foreign anyway."""
     if not isinstance(saved, dict):
         return None
     try:

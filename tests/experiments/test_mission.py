@@ -41,7 +41,8 @@ def test_short_mission_terminates_and_writes_every_file(tmp_path):
     assert set(METRIC_KEYS) <= set(m)
     inst = m["settings"]["installation"]  # what a mission's bits depend on, recorded
     assert inst["jax"] == jax.__version__ and inst["numpy"] == np.__version__
-    assert inst["python"] == platform.python_version() and inst["jax_backend"] == jax.default_backend()
+    assert inst["python"] == platform.python_version()
+    assert inst["jax_backend"] == jax.default_backend()
     assert m["terminated"] is True and m["termination_reason"] == "frontier"
     assert m["collisions"] == 0
     assert 1 <= m["steps"] < SMALL.max_steps
