@@ -57,14 +57,16 @@ def _cell_terms(r, d, s_n, eps):
 
 
 def joint_cell_tables(logodds, params: Params, eps):
-    """The scan-independent cell terms of the joint form, per particle, ``3 x (S, H, W)``.
+    """The scan-independent cell terms of the joint form, per particle, ``(3, S, H, W)``.
 
     For a visible cell without a return (``S_n = 0``, ``d = P_d``): ``log P(1)``,
-    ``log P(alpha) - log P(1)`` and its ``eps -> 0`` slope (:func:`_cell_terms`). Computed once
-    per reward call; the visible cells of each predicted pose are summed from them.
+    ``log P(alpha) - log P(1)`` and its ``eps -> 0`` slope (:func:`_cell_terms`). Computed and
+    stacked once per reward call (stacked per evaluated step, the copy of the three grids cost
+    as much as the free-space sums); the visible cells of each predicted pose are summed from
+    them.
     """
     r = jax.nn.sigmoid(logodds)
-    return _cell_terms(r, params.p_d, jnp.zeros_like(r), eps)
+    return jnp.stack(_cell_terms(r, params.p_d, jnp.zeros_like(r), eps))
 
 
 def _window_shape(vspec: FilterSpec) -> tuple[int, int]:
@@ -97,8 +99,8 @@ def _joint_base(pose, depth, tables, params: Params, vspec: FilterSpec):
     return jnp.sum(win * vis[None], axis=(1, 2))
 
 
-def _joint_draw_terms(poses, logodds_flat, depth, scans, tables, params: Params,
-                      vspec: FilterSpec, eps):
+def _joint_draw_terms(poses, logodds_flat, depth, scans, params: Params, vspec: FilterSpec,
+                      eps):
     """The joint terms' scan-dependent part, ``3 x (S, J)``: over the cells with returns,
     ``log P(1)``, ``log P(alpha) - log P(1)`` and its slope less the same at ``S_n = 0``.
 
@@ -114,9 +116,12 @@ def _joint_draw_terms(poses, logodds_flat, depth, scans, tables, params: Params,
     grid = vspec.grid
     hw = grid.n_cells
     s, j = poses.shape[0], scans.ranges.shape[0]
-    stencil = jax.vmap(jax.vmap(measurement.ratio_stencil, in_axes=(None, 0, None, None)),
-                       in_axes=(0, None, None, None))
-    flat, value, _ = stencil(poses, scans, params, vspec)  # (S, J, M, G*G)
+    # A loop over the particles, not a vmap: vmapped, XLA fused the stencil's arithmetic (the
+    # end points' sines and cosines) into each of its consumers below and computed it there
+    # again, barrier or not (2x slower; docs/jax-cpu-notes.md). A loop's outputs stay computed.
+    per_draw = jax.vmap(measurement.ratio_stencil, in_axes=(None, 0, None, None))
+    flat, value, _ = jax.lax.map(lambda p: per_draw(p, scans, params, vspec),
+                                 poses)  # (S, J, M, G*G)
     flat = flat.reshape(s * j, -1)
     value = value.reshape(s * j, -1)
     ok = value > 0
@@ -171,7 +176,7 @@ def joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, param
         logodds: ``(S, H, W)`` the particles' maps.
         depth: ``(S, N)`` their depth buffers at ``poses`` (``N = vspec.sensor.n_vis_bins``).
         scans: :class:`~jaxslam.spec.Scan` of ``(J, M)`` arrays.
-        tables: :func:`joint_cell_tables` of ``logodds`` at this ``alpha``.
+        tables: :func:`joint_cell_tables` of ``logodds`` at this ``alpha``, ``(3, S, H, W)``.
         params: ``p_d``, ``clutter_rate``, ``sigma_r``, ``sigma_b``, ``alpha``.
         vspec: the reward's filter spec (grid, sensor, ``gate_cells``, ``update_vis_slack``).
         base: ``"particle"`` or ``"shared"`` (:class:`RewardSettings` ``joint_base``).
@@ -181,16 +186,19 @@ def joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, param
     """
     alpha = params.alpha
     eps = alpha - 1.0
-    stacked = jnp.stack(tables)  # (3, S, H, W)
     if base == "shared":
         k = jnp.argmax(log_w)
-        base = jnp.broadcast_to(_joint_base(poses[k], depth[k], stacked[:, k], params, vspec),
+        base = jnp.broadcast_to(_joint_base(poses[k], depth[k], tables[:, k], params, vspec),
                                 (poses.shape[0], 3))
     else:
-        base = jax.vmap(_joint_base, in_axes=(0, 0, 1, None, None))(
-            poses, depth, stacked, params, vspec)  # (S, 3)
-    a1, da, da0 = _joint_draw_terms(poses, logodds.reshape(-1), depth, scans, tables, params,
-                                    vspec, eps)  # 3 x (S, J)
+        # A loop over the particles: vmapped, each particle's window slice became a gather
+        # (2.5x slower, same sums bit for bit; docs/jax-cpu-notes.md).
+        base = jax.lax.map(
+            lambda xs: _joint_base(xs[0], xs[1], jax.lax.dynamic_index_in_dim(
+                tables, xs[2], 1, keepdims=False), params, vspec),
+            (poses, depth, jnp.arange(poses.shape[0])))  # (S, 3)
+    a1, da, da0 = _joint_draw_terms(poses, logodds.reshape(-1), depth, scans, params, vspec,
+                                    eps)  # 3 x (S, J)
     a1 = a1 + base[:, 0:1]
     da = da + base[:, 1:2]
     da0 = da0 + base[:, 2:3]
