@@ -12,7 +12,7 @@ The stable form of :func:`planning.divergence.divergence_from_terms` is used wit
 ``log1p(r L expm1(eps log L) / (1 - r + r L))``, and the sum over particles formed as a
 logsumexp where it is far from 1 (:func:`joint_divergence_per_draw`; checked against a
 float64 enumeration of every map of a small grid in ``tests/planning/test_joint_reward.py``).
-It costs about 7x the eq. 7 reward per decision (``benchmarks/reward.py``,
+It costs about 4x the eq. 7 reward per decision (``benchmarks/reward.py``,
 ``docs/decisions.md``).
 
 The cells counted are those visible from each particle's predicted pose in its prior map, with
