@@ -319,3 +319,66 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
                                                                        lw, 0.7))
         np.testing.assert_allclose(batched[k], total, rtol=2e-4, atol=1e-5)
     assert batched[3] == 0.0
+
+
+def test_joint_batched_equals_loop():
+    """The joint form through the jitted batch (evaluated steps one at a time, the particles'
+    windows and stencils in loops) against a Python loop over candidates and evaluated steps:
+    the same random inputs, the scans drawn one at a time, each particle's depth buffer cast
+    alone, and the per-draw divergences of :func:`planning.joint_reward.joint_divergence_per_draw`
+    (itself checked against an enumeration of every map in ``test_joint_reward.py``)."""
+    from planning import joint_reward as JR
+
+    settings = dataclasses.replace(SETTINGS, likelihood="joint")
+    lo = _world_map().copy()
+    lo[:, GRID.width // 2:] = 0.0  # half the map unknown: the map part has something to learn
+    st_ = _state(0.03, lo=lo, seed=13, weights=np.array([0.25, 0.1, 0.2, 0.15, 0.1, 0.2]))
+    ctrl, mask = _paths([0.0, 0.6, math.pi, -1.0], n_steps=(5, 3, 4, 0))
+    params = default_params(alpha=0.7)
+    rnd = R.draw_randomness(jax.random.key(14), SPEC, settings, params, K, L)
+    batched = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
+        rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, SPEC, settings))
+
+    vspec = RS.reward_spec(SPEC, settings)
+    order = np.asarray(R.canonical_order(st_))
+    rank = np.argsort(order)
+    lw = np.asarray(st_.log_weights - jax.scipy.special.logsumexp(st_.log_weights))
+    cdf = np.cumsum(np.exp(lw[order].astype(np.float64)))
+    cdf /= cdf[-1]
+    steps, weights = map(np.asarray, RS.eval_schedule(jnp.asarray(mask), settings))
+    thr = hy.occupancy_thresholds(st_.logodds)
+    opaque = (st_.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
+    tables = JR.joint_cell_tables(st_.logodds, params, params.alpha - 1.0)
+    move = jax.jit(motion.sample_from_normals)
+    depth_fn = jax.jit(R._depth_buffer_fast, static_argnums=(3,))
+    scan_fn = jax.jit(hy.draw_scan, static_argnums=(4,))
+    joint_fn = jax.jit(JR.joint_divergence_per_draw, static_argnums=(7,))
+    for k in range(K):
+        poses = [np.asarray(st_.poses[i]) for i in range(S)]
+        path = []
+        for l_ in range(L):
+            if mask[k, l_]:
+                poses = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
+                                         rnd.motion_normals[k, l_, rank[i]])) for i in range(S)]
+            path.append(poses)
+        total = 0.0
+        for e in range(settings.max_eval_steps):
+            if weights[k, e] == 0:
+                continue
+            pe = np.stack(path[steps[k, e]])
+            depth = jnp.stack([raycast.widen_depth(
+                depth_fn(jnp.asarray(pe[i, :2]), opaque, i * GRID.n_cells, vspec),
+                RS.footprint_bins(SPEC, settings)) for i in range(S)])
+            scans = []
+            for j in range(settings.n_draws):
+                a = order[min(np.searchsorted(cdf, float(rnd.pick[k, e, j]), side="right"), S - 1)]
+                noise = jax.tree.map(lambda x, k=k, e=e, j=j: x[k, e, j], rnd.noise)
+                scans.append(scan_fn(jnp.asarray(pe[a]), thr[a], noise, params, SPEC))
+            scans = jax.tree.map(lambda *x: jnp.stack(x), *scans)
+            d, _ = joint_fn(jnp.asarray(pe), jnp.asarray(lw), st_.logodds, depth, scans,
+                            tables, params, vspec)
+            total += weights[k, e] * float(np.mean(np.asarray(d, np.float64)))
+        if mask[k].any():  # half the map unknown: far from the all-known limit of 0
+            assert total > 1.0
+        np.testing.assert_allclose(batched[k], total, rtol=2e-4, atol=1e-5)
+    assert batched[3] == 0.0
