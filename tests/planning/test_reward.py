@@ -252,6 +252,30 @@ def test_fast_likelihood_equals_library(vis_sigmas):
         assert np.all(np.abs(fast_depth - depth)[~same] <= GRID.resolution)
 
 
+_move = jax.jit(motion.sample_from_normals)
+
+
+def _loop_path(st_, ctrl, mask, normals, rank, params, prediction):
+    """The particles' poses after each control of one candidate, one particle and step at a
+    time (the loop references below): ``path[l][i]``. ``normals (L, S, 2)`` in canonical
+    order (``rank`` maps a particle to its slot); ``"one_step"`` draws only that step's noise
+    and moves on noise-free."""
+    poses = [np.asarray(st_.poses[i]) for i in range(S)]
+    path = []
+    for l_ in range(ctrl.shape[0]):
+        if mask[l_]:
+            moved = [np.asarray(_move(poses[i], ctrl[l_], params.motion_noise,
+                                      normals[l_, rank[i]])) for i in range(S)]
+            if prediction == "one_step":  # this step's noise only; noise-free onwards
+                path.append(moved)
+                poses = [np.asarray(_move(poses[i], ctrl[l_], params.motion_noise,
+                                          np.zeros(2, np.float32))) for i in range(S)]
+                continue
+            poses = moved
+        path.append(poses)
+    return path
+
+
 @pytest.mark.parametrize(("vis_sigmas", "temperature", "prediction"),
                          [(None, 1.0, "open_loop"), (3.0, 1.0, "open_loop"),
                           (None, 15.0, "open_loop"), (None, 15.0, "one_step")])
@@ -280,25 +304,11 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
     cdf /= cdf[-1]
     steps, weights = map(np.asarray, RS.eval_schedule(jnp.asarray(mask), settings))
     thr = hy.occupancy_thresholds(st_.logodds)
-    move = jax.jit(motion.sample_from_normals)
     depth_fn = jax.jit(raycast.depth_buffer, static_argnums=(2, 3))
     lik_fn = jax.jit(measurement.log_likelihood, static_argnums=(5,))
     scan_fn = jax.jit(hy.draw_scan, static_argnums=(4,))
     for k in range(K):
-        poses = [np.asarray(st_.poses[i]) for i in range(S)]
-        path = []
-        for l_ in range(L):
-            if mask[k, l_]:
-                normals = [rnd.motion_normals[k, l_, rank[i]] for i in range(S)]
-                moved = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
-                                         normals[i])) for i in range(S)]
-                if prediction == "one_step":  # this step's noise only; noise-free onwards
-                    path.append(moved)
-                    poses = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
-                                             np.zeros(2, np.float32))) for i in range(S)]
-                    continue
-                poses = moved
-            path.append(poses)
+        path = _loop_path(st_, ctrl[k], mask[k], rnd.motion_normals[k], rank, params, prediction)
         total = 0.0
         for e in range(settings.max_eval_steps):
             if weights[k, e] == 0:
@@ -349,18 +359,12 @@ def test_joint_batched_equals_loop():
     thr = hy.occupancy_thresholds(st_.logodds)
     opaque = (st_.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     tables = JR.joint_cell_tables(st_.logodds, params, params.alpha - 1.0)
-    move = jax.jit(motion.sample_from_normals)
     depth_fn = jax.jit(R._depth_buffer_fast, static_argnums=(3,))
     scan_fn = jax.jit(hy.draw_scan, static_argnums=(4,))
     joint_fn = jax.jit(JR.joint_divergence_per_draw, static_argnums=(7,))
     for k in range(K):
-        poses = [np.asarray(st_.poses[i]) for i in range(S)]
-        path = []
-        for l_ in range(L):
-            if mask[k, l_]:
-                poses = [np.asarray(move(poses[i], ctrl[k, l_], params.motion_noise,
-                                         rnd.motion_normals[k, l_, rank[i]])) for i in range(S)]
-            path.append(poses)
+        path = _loop_path(st_, ctrl[k], mask[k], rnd.motion_normals[k], rank, params,
+                          "open_loop")
         total = 0.0
         for e in range(settings.max_eval_steps):
             if weights[k, e] == 0:
