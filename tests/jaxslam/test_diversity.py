@@ -90,9 +90,10 @@ def test_unique_ancestors_counts_the_survivors():
     state = state._replace(log_weights=jnp.asarray(lw, jnp.float32))
     u = jnp.asarray([0.1, 0.2], jnp.float32)
     keep = default_params(resample_threshold=0.0)
-    _, info = F.step(jax.random.key(0), state, u, scan, keep, spec)
+    step = jax.jit(F.step, static_argnums=(5,))  # as the filter runs it (op by op: 15 s)
+    _, info = step(jax.random.key(0), state, u, scan, keep, spec)
     assert not bool(info.resampled) and int(info.unique_ancestors) == 12
-    new, info = F.step(jax.random.key(0), state, u, scan, default_params(), spec)
+    new, info = step(jax.random.key(0), state, u, scan, default_params(), spec)
     assert bool(info.resampled)
     # the moved poses are distinct, so the distinct poses after resampling are the ancestors
     n_unique = len(np.unique(np.round(np.asarray(new.poses), 7), axis=0))

@@ -150,10 +150,28 @@ def _slam_errors(log, seed, steps=None, refine_steps=0):
     return float(np.mean(pos)), float(np.mean(dr))
 
 
-def test_slam_beats_dead_reckoning_short(loop_logs):
-    """Default-run version: one seed, the first 150 steps of the loop route."""
-    slam, dr = _slam_errors(loop_logs[0], 1, steps=150)
+@pytest.fixture(scope="module")
+def short_errors(loop_logs):
+    """Mean position errors of SLAM and of dead reckoning on one seed (log and key 1), the
+    first 150 of the loop route's 212 steps: the default run's version of the five seeds."""
+    return _slam_errors(loop_logs[0], 1, steps=150)
+
+
+def test_slam_beats_dead_reckoning_short(short_errors):
+    """Default-run version of the five seeds' test: one seed, the first 150 steps."""
+    slam, dr = short_errors
     assert slam <= 0.5 * dr
+
+
+def test_slam_within_0_05_short(short_errors):
+    """Default-run version of the five seeds' 0.05 bound, on the one seed of the test above.
+
+    The bound is the five seeds' mean and holds here seed by seed: each seed's error over the
+    whole loop was 0.011-0.038 (keys 1-5; mean 0.027), over the first 150 steps 0.014-0.035
+    (seed 1: 0.015), while dead reckoning's over those 150 steps is 0.064-0.40 (seed 1:
+    0.086), so a filter that tracked no better than its odometry would fail it.
+    """
+    assert short_errors[0] <= 0.05
 
 
 @pytest.fixture(scope="module")
@@ -166,14 +184,19 @@ def refined_loop_errors(loop_logs):
     return np.array([_slam_errors(log, s, refine_steps=3) for s, log in enumerate(loop_logs, 1)])
 
 
+@pytest.mark.slow
 def test_slam_on_the_loop_five_seeds_halves_dead_reckoning(loop_errors):
+    """Five seeds over the whole loop (about 45 s with the next test, which shares them, so
+    both ``slow``; ``test_slam_beats_dead_reckoning_short`` runs by default)."""
     slam, dr = loop_errors.mean(axis=0)
     assert slam <= 0.5 * dr
 
 
+@pytest.mark.slow
 def test_slam_on_the_loop_five_seeds_within_0_05(loop_errors):
     """The note's plain proposal: measured 0.027 (S = 40, keys 1-5); with eq. 3 over a
-    5 x 5 stencil it was 0.086, the walls mapped a cell thick towards the robot."""
+    5 x 5 stencil it was 0.086, the walls mapped a cell thick towards the robot.
+    (``slow``: ``test_slam_within_0_05_short`` runs by default.)"""
     assert loop_errors.mean(axis=0)[0] <= 0.05
 
 

@@ -71,8 +71,10 @@ FD64 = SETUP + textwrap.dedent("""
     p = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p)
     key = jax.random.PRNGKey(1)
     lml = lambda prm: log_marginal_likelihood(key, prm, controls, scans, spec)
-    f = jax.jit(lml)
-    g = jax.jit(jax.grad(lml))(p)
+    # One compiled program for the value and the gradient (compiling f apart took 5 s more).
+    vg = jax.jit(jax.value_and_grad(lml))
+    f = lambda prm: vg(prm)[0]
+    g = vg(p)[1]
     out = {"value": float(f(p)), "dtype": str(f(p).dtype), "rows": []}
     for name in ["p_d", "clutter_rate", "sigma_r", "sigma_b"]:
         v = float(getattr(p, name)); e = 1e-3 * v

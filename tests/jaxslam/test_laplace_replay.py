@@ -11,9 +11,9 @@ What is checked:
 * the Laplace weight of one move against a brute-force integral over the move's noise;
 * the replay tracks the true poses of a simulated log in its known map to a millimetre;
 * a fit on a short simulated log lands within 20 % of the simulator's ``P_d``, ``lambda`` and
-  ``sigma_r`` (the bound: the realised clutter count of 31 scans has a standard deviation of
-  ``sqrt(8 / 31) / 8 = 6 %`` of ``lambda``; 20 % is three of them, and the known-pose fit lands
-  within 5 % of the realised values);
+  ``sigma_r`` in 30 Adam steps (50 in the slow version; the bound: the realised clutter count
+  of 25 scans has a standard deviation of ``sqrt(8 / 25) / 8 = 7 %`` of ``lambda``; 20 % is
+  nearly three of them, and the known-pose fit lands within 5 % of the realised values);
 * slow: the README's command on ``paper-office`` seeds 0-4 within 20 % on every seed.
 """
 
@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fits import assert_recovers_pd_lambda_sigma_r
 from worlds import box_world
 
 from experiments.sim.simulate import simulate
@@ -58,14 +59,16 @@ def test_known_map_likelihood_is_the_rfs_likelihood(case):
     fspec = FilterSpec(grid=grid, sensor=SENSOR.sensor_spec(), n_particles=1, likelihood="rfs",
                        update_map=False)
     occ, blk = jnp.asarray(known > 0), jnp.asarray(~(known < 0))
+    # Jitted (the spec static), as the filter and the replay run them; op by op this took 30 s.
+    rfs = jax.jit(measurement.rfs_log_likelihood, static_argnums=(4,))
+    replay = jax.jit(L.scan_log_likelihood, static_argnums=(5,))
     for k in (2, 9, 17):
         z = Scan(*[a[k] for a in scans])
         pose = jnp.asarray(res.true_poses[k], jnp.float32)
         for prm in (default_params(), default_params(p_d=0.5, clutter_rate=2.0, sigma_r=0.03)):
-            ref = float(measurement.rfs_log_likelihood(pose, jnp.asarray(known), z, prm, fspec))
-            every = float(L.scan_log_likelihood(pose, occ, blk, z, prm,
-                                                _spec(grid, beam_window=None)))
-            window = float(L.scan_log_likelihood(pose, occ, blk, z, prm, _spec(grid)))
+            ref = float(rfs(pose, jnp.asarray(known), z, prm, fspec))
+            every = float(replay(pose, occ, blk, z, prm, _spec(grid, beam_window=None)))
+            window = float(replay(pose, occ, blk, z, prm, _spec(grid)))
             assert every == pytest.approx(ref, rel=1e-6, abs=1e-3)
             assert window == pytest.approx(ref, rel=1e-5, abs=1e-2)
 
@@ -111,6 +114,7 @@ def test_restricted_likelihood_matches_float64_reference(case):
     occupied[:, 45:] = False
     lo = np.where(occupied, 7.0, np.where(unknown, 0.0, -7.0)).astype(np.float32)
     occ, blk = jnp.asarray(lo > 0.3), jnp.asarray(~(lo < -0.3))
+    replay = jax.jit(L.scan_log_likelihood, static_argnums=(5,))  # as the replay runs it
     # A pose off the cell corners (the two traversals agree on ties away from grid lines).
     for k in (4, 13, 21):
         pose = res.true_poses[k] + np.array([0.0031, -0.0027, 0.0])
@@ -118,11 +122,11 @@ def test_restricted_likelihood_matches_float64_reference(case):
         prm = default_params(sigma_r=0.02)
         ref = _reference_restricted(occupied, unknown, world.resolution, pose, z, prm,
                                     SENSOR.sensor_spec())
-        got = float(L.scan_log_likelihood(jnp.asarray(pose, jnp.float32), occ, blk, z, prm,
-                                          _spec(grid, beam_window=None)))
+        got = float(replay(jnp.asarray(pose, jnp.float32), occ, blk, z, prm,
+                           _spec(grid, beam_window=None)))
         assert got == pytest.approx(ref, rel=2e-5, abs=0.05)
-        full = float(L.scan_log_likelihood(jnp.asarray(pose, jnp.float32), jnp.asarray(known > 0),
-                                           jnp.asarray(~(known < 0)), z, prm, _spec(grid)))
+        full = float(replay(jnp.asarray(pose, jnp.float32), jnp.asarray(known > 0),
+                            jnp.asarray(~(known < 0)), z, prm, _spec(grid)))
         assert got < full  # fewer returns scored
 
 
@@ -159,13 +163,20 @@ def test_laplace_weight_matches_brute_force_integral(case):
     e0 = jnp.zeros(2, jnp.float32)
     from jaxslam import motion
 
-    def brute(prm):
-        def loglik(e):
-            x = motion.move(prev, controls[k], prm.motion_noise, e, "note")
-            return (L.scan_log_likelihood(x, occ, blk, z, prm, spec) - 0.5 * e @ e
-                    - math.log(2 * math.pi))
+    def loglik(e, prm):
+        x = motion.move(prev, controls[k], prm.motion_noise, e, "note")
+        return (L.scan_log_likelihood(x, occ, blk, z, prm, spec) - 0.5 * e @ e
+                - math.log(2 * math.pi))
 
-        f = jax.jit(jax.vmap(loglik))
+    # Jitted once for both parameter values (they are traced), as is the proposal: op by op,
+    # the proposal alone took 20 s.
+    f_all = jax.jit(jax.vmap(loglik, in_axes=(0, None)))
+    propose = jax.jit(L._propose, static_argnums=(8,))
+
+    def brute(prm):
+        def f(ee):
+            return f_all(ee, prm)
+
         coarse = np.linspace(-4, 4, 41)
         ee = jnp.asarray(np.stack(np.meshgrid(coarse, coarse), -1).reshape(-1, 2), jnp.float32)
         mode = np.asarray(ee[np.argmax(np.asarray(f(ee)))])
@@ -178,7 +189,7 @@ def test_laplace_weight_matches_brute_force_integral(case):
 
     got, want = [], []
     for prm in (default_params(), default_params(p_d=0.6, sigma_r=0.015)):
-        new, log_eta = L._propose(prev, controls[k], e0, e0, occ, blk, z, prm, spec)
+        new, log_eta = propose(prev, controls[k], e0, e0, occ, blk, z, prm, spec)
         assert np.all(np.isfinite(np.asarray(new)))
         got.append(float(log_eta))
         want.append(brute(prm))
@@ -202,7 +213,7 @@ def test_replay_tracks_the_true_poses(case):
 WRONG = {"clutter_rate": 2.0, "p_d": 0.5, "sigma_r": 0.03}
 
 
-def test_fit_recovers_pd_lambda_sigma_r_within_20_percent(case):
+def _fit(case, iterations):
     _, _, grid, known, scans, controls = case
     spec = _spec(grid)
     p0 = jnp.asarray(START, jnp.float32)
@@ -210,14 +221,30 @@ def test_fit_recovers_pd_lambda_sigma_r_within_20_percent(case):
     def objective(key, prm):
         return L.log_marginal_likelihood(key, prm, controls, scans, spec, p0, known)
 
-    out = calibration.fit(jax.random.key(0), objective, controls.shape[0],
-                          default_params(**WRONG), ("p_d", "clutter_rate", "sigma_r", "sigma_b"),
-                          iterations=50, lr=0.1)
-    p = out.params
-    assert float(p.clutter_rate) == pytest.approx(SENSOR.clutter_rate, rel=0.2)
-    assert float(p.p_d) == pytest.approx(SENSOR.p_d, rel=0.2)
-    assert float(p.sigma_r) == pytest.approx(SENSOR.sigma_r, rel=0.2)
-    assert out.losses[-1] < out.losses[0]
+    return calibration.fit(jax.random.key(0), objective, controls.shape[0],
+                           default_params(**WRONG), ("p_d", "clutter_rate", "sigma_r", "sigma_b"),
+                           iterations=iterations, lr=0.1)
+
+
+@pytest.mark.slow
+def test_fit_recovers_pd_lambda_sigma_r_within_20_percent(case):
+    """50 Adam steps (about 35 s, so ``slow``; the 30-step version below runs by default)."""
+    out = _fit(case, 50)
+    assert_recovers_pd_lambda_sigma_r(out, SENSOR)
+
+
+def test_fit_in_30_steps_recovers_pd_lambda_sigma_r_within_20_percent(case):
+    """Default-run version of the test above: the same log and bound (the module docstring's),
+    30 Adam steps instead of 50.
+
+    30 steps are about the fewest that can reach the bound from ``lambda = 2``: Adam moves
+    the log of ``lambda`` by at most about ``lr`` a step, and the cosine schedule sums to 1.62
+    over 30 steps against the ``log 4 = 1.39`` to 8 (1.16 to 20 % below). Measured with keys
+    0-4: lambda 0 to +7 %, ``P_d`` -3 %, ``sigma_r`` -11 % (at 50 steps, key 0: +19 %, +2 %,
+    +4 %); after 20 steps (a sum of 1.10) lambda stops 28 % short and the test fails.
+    """
+    out = _fit(case, 30)
+    assert_recovers_pd_lambda_sigma_r(out, SENSOR)
 
 
 @pytest.mark.slow
@@ -246,9 +273,10 @@ def test_grid_is_not_needed_beyond_the_world(case):
     known2 = known_map_logodds(world, (0.0, 0.0, 0.0), g2)
     z = Scan(*[a[5] for a in scans])
     pose = jnp.asarray(res.true_poses[5], jnp.float32)
-    a = L.scan_log_likelihood(pose, jnp.asarray(known2 > 0.3), jnp.asarray(~(known2 < -0.3)), z,
-                              default_params(), _spec(g2))
+    replay = jax.jit(L.scan_log_likelihood, static_argnums=(5,))  # as the replay runs it
+    a = replay(pose, jnp.asarray(known2 > 0.3), jnp.asarray(~(known2 < -0.3)), z,
+               default_params(), _spec(g2))
     known = known_map_logodds(world, (0.0, 0.0, 0.0), world.grid_spec)
-    b = L.scan_log_likelihood(pose, jnp.asarray(known > 0.3), jnp.asarray(~(known < -0.3)), z,
-                              default_params(), _spec(world.grid_spec))
+    b = replay(pose, jnp.asarray(known > 0.3), jnp.asarray(~(known < -0.3)), z,
+               default_params(), _spec(world.grid_spec))
     assert float(a) == pytest.approx(float(b), rel=1e-6)

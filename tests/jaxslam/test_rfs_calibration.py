@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from fits import assert_recovers_pd_lambda_sigma_r
 from worlds import box_world
 
 from experiments.sim.simulate import simulate
@@ -161,17 +162,39 @@ def test_known_pose_calibration_finds_the_realised_values(case):
     assert float(p.sigma_b) == pytest.approx(SENSOR.sigma_b, rel=0.05)
 
 
-def test_particle_calibration_recovers_lambda_pd_sigma_r_within_20_percent(case):
+def _particle_calibration(case, iterations):
     _, res, grid, logodds, scans = case
     controls = jnp.asarray(np.concatenate([np.zeros((1, 2)), res.controls]), jnp.float32)
     init = default_params(**WRONG)  # default (true) motion noise
-    out = calibration.calibrate(jax.random.key(0), controls, scans, _spec(grid, 32), init, FIT,
-                                iterations=60, lr=0.1, init_logodds=logodds)
-    p = out.params
-    assert float(p.clutter_rate) == pytest.approx(SENSOR.clutter_rate, rel=0.2)
-    assert float(p.p_d) == pytest.approx(SENSOR.p_d, rel=0.2)
-    assert float(p.sigma_r) == pytest.approx(SENSOR.sigma_r, rel=0.2)
-    assert out.losses[-1] < out.losses[0]
+    return calibration.calibrate(jax.random.key(0), controls, scans, _spec(grid, 32), init, FIT,
+                                 iterations=iterations, lr=0.1, init_logodds=logodds)
+
+
+@pytest.mark.slow
+def test_particle_calibration_recovers_lambda_pd_sigma_r_within_20_percent(case):
+    """60 Adam steps (about 55 s, so ``slow``; the 30-step version below runs by default)."""
+    out = _particle_calibration(case, 60)
+    assert_recovers_pd_lambda_sigma_r(out, SENSOR)
+
+
+def test_particle_calibration_in_30_steps_recovers_lambda_pd_sigma_r_within_20_percent(case):
+    """Default-run version of the test above: the same log, particles and bound, half the Adam
+    steps.
+
+    The bound is not widened: the log's realised clutter count and detected fraction lie
+    within 2 % of ``lambda = 8`` and ``P_d = 0.8`` (the known-pose test above recovers them),
+    so 20 % leaves the particles' pose spread and the optimiser its share. 30 steps are about
+    the fewest that can get there: Adam moves each unconstrained (log) parameter by at most
+    about ``lr`` a step, and the cosine schedule (``lr = 0.1`` down to ``lr / 20``) sums to
+    1.62 over 30 steps against the ``log 4 = 1.39`` from ``lambda = 2`` to 8 (1.16 to reach
+    20 % below). Measured with keys 0-3: lambda -12 % to +1 %, ``P_d`` -3 %, ``sigma_r`` -10 %
+    to +6 %; after 20 steps (a sum of 1.10) lambda stops 30-36 % short and the test fails.
+    ``sigma_r`` is where the bound is tight, in both versions: the particles' pose spread
+    inflates it by a key-dependent amount (keys 4 and 5: +33 % and +23 % here, +13 % and +25 %
+    after 60 steps, 40 steps no better), so the key stays fixed at 0, as in the test above.
+    """
+    out = _particle_calibration(case, 30)
+    assert_recovers_pd_lambda_sigma_r(out, SENSOR)
 
 
 def test_gradients_through_the_refined_proposal_are_finite(case):

@@ -229,12 +229,13 @@ def test_beam_visibility_hand_computed():
     grid, spec, pose = _one_beam_grid()
     prior = jnp.full(grid.shape, -1.0).at[4, 6].set(3.0)  # an occupied cell at x 0.6-0.7
     params = default_params()
+    beam_visibility = jax.jit(B.beam_visibility, static_argnums=(5,))  # as the step runs it
 
     def seen(rng, returned):
         scan = Scan(jnp.array([rng if returned and rng < 1.5 else 0.0], jnp.float32),
                     jnp.zeros(1), jnp.array([returned and rng < 1.5]))
         beams = B.beams_of(jnp.array([rng]), jnp.array([returned]), 1.5)
-        v = np.asarray(B.beam_visibility(pose, prior, scan, beams, params, spec))
+        v = np.asarray(beam_visibility(pose, prior, scan, beams, params, spec))
         v = v.reshape(grid.shape)
         assert not np.any(v[np.arange(8) != 4])  # one row only
         return np.nonzero(v[4])[0].tolist()
@@ -254,12 +255,13 @@ def test_field_score_hand_computed():
     occupied = jnp.full(grid.shape, -1.0).at[4, 9].set(2.0)
     scan = Scan(jnp.array([0.93, 0.96, 0.5], jnp.float32), jnp.zeros(3),
                 jnp.array([True, True, False]))
+    field_score = jax.jit(SM.field_score, static_argnums=(3, 4))  # as the search runs it
     # End points at x = 0.95 (cell 9's centre: 1) and 0.98 (0.03 m off: exp(-0.5 * 0.09)).
-    got = float(SM.field_score(pose, occupied, scan, grid, 0.1))
+    got = float(field_score(pose, occupied, scan, grid, 0.1))
     assert got == pytest.approx(1.0 + math.exp(-0.5 * 0.09), rel=1e-5)
     # No occupied cell within the 3 x 3 neighbourhood: nothing.
     far = Scan(jnp.array([0.33], jnp.float32), jnp.zeros(1), jnp.array([True]))
-    assert float(SM.field_score(pose, occupied, far, grid, 0.1)) == 0.0
+    assert float(field_score(pose, occupied, far, grid, 0.1)) == 0.0
 
 
 def test_search_recovers_an_offset_pose():
@@ -275,18 +277,23 @@ def test_search_recovers_an_offset_pose():
     laser = np.asarray(se2.compose(jnp.asarray(truth, jnp.float32), jnp.asarray(MOUNT)))
     fs = F.FilterState(jnp.zeros(1), jnp.broadcast_to(jnp.asarray(laser), (1, 3)),
                        jnp.full((1,) + full.filter.grid.shape, PRIOR, jnp.float32))
-    fs, _, _, _ = L.full_step(jax.random.PRNGKey(0), fs, jnp.zeros(3), *scans[0], params, full)
+    # Jitted (as the filter runs them): op by op, the search's vmaps take far longer.
+    fs, _, _, _ = jax.jit(L.full_step, static_argnums=(6,))(
+        jax.random.PRNGKey(0), fs, jnp.zeros(3), *scans[0], params, full)
     off = laser + np.array([0.04, -0.03, math.radians(3)])
     sc = scans[0][0]
-    found = np.asarray(SM.search_pose(jnp.asarray(off, jnp.float32), fs.logodds[0], sc, full))
+    found = np.asarray(jax.jit(SM.search_pose, static_argnums=(3,))(
+        jnp.asarray(off, jnp.float32), fs.logodds[0], sc, full))
     # 3 deg -> within the fine stage's half degree; the position, on 12.5 cm cells seen by
     # 45 beams, closer than it started (5 cm off).
     assert abs(found[2] - laser[2]) <= math.radians(0.51)
     assert np.hypot(*(found[:2] - laser[:2])) < 0.7 * np.hypot(0.04, 0.03)
 
+    field_score = jax.jit(SM.field_score, static_argnums=(3, 4))
+
     def score(p):
-        return float(SM.field_score(jnp.asarray(p, jnp.float32), fs.logodds[0], sc,
-                                   full.filter.grid, full.search_sigma))
+        return float(field_score(jnp.asarray(p, jnp.float32), fs.logodds[0], sc,
+                                 full.filter.grid, full.search_sigma))
 
     assert score(found) > score(off)
     assert score(laser) > score(off)
@@ -350,24 +357,31 @@ def test_seen_values_equal_the_dense_update(gate):
                 jnp.asarray(BEARINGS, jnp.float32), jnp.asarray(ok))
     beams = B.beams_of(r, ok | (np.arange(N_BEAMS) % 11 != 0), R_MAX)
     params = PARAMS
-    seen = jax.vmap(B.seen_cells, in_axes=(0, 0, None, None, None, None))(
-        poses, logodds, scan, beams, params, spec)
-    got = B.apply_update(logodds, B.MapUpdate(seen, B.seen_values(
+    # Each function jitted, as the filter's step runs them (op by op, this test took 20 s).
+    seen_cells = jax.jit(jax.vmap(B.seen_cells, in_axes=(0, 0, None, None, None, None)),
+                         static_argnums=(5,))
+    seen_cells_and_prior = jax.jit(
+        jax.vmap(B.seen_cells_and_prior, in_axes=(0, 0, None, None, None, None)),
+        static_argnums=(5,))
+    seen_values = jax.jit(B.seen_values, static_argnums=(5,))
+    seen = seen_cells(poses, logodds, scan, beams, params, spec)
+    got = jax.jit(B.apply_update)(logodds, B.MapUpdate(seen, seen_values(
         logodds.reshape(4, -1), seen, poses, scan, params, spec)))
     # The prior read by the visibility test gives the same values as reading it again.
-    seen2, prior = jax.vmap(B.seen_cells_and_prior, in_axes=(0, 0, None, None, None, None))(
-        poses, logodds, scan, beams, params, spec)
+    seen2, prior = seen_cells_and_prior(poses, logodds, scan, beams, params, spec)
     np.testing.assert_array_equal(seen2, seen)
     valid = np.asarray(seen) < grid.n_cells  # the values of the others are never written
     np.testing.assert_array_equal(
-        np.asarray(B.seen_values(logodds.reshape(4, -1), seen, poses, scan, params, spec,
-                                 prior=prior))[valid],
-        np.asarray(B.seen_values(logodds.reshape(4, -1), seen, poses, scan, params,
-                                 spec))[valid])
-    ratio, _ = measurement.ratio_sums(poses, scan, params, spec)
+        np.asarray(seen_values(logodds.reshape(4, -1), seen, poses, scan, params, spec,
+                               prior=prior))[valid],
+        np.asarray(seen_values(logodds.reshape(4, -1), seen, poses, scan, params,
+                               spec))[valid])
+    ratio, _ = jax.jit(measurement.ratio_sums, static_argnums=(3,))(poses, scan, params, spec)
+    beam_visibility = jax.jit(B.beam_visibility, static_argnums=(5,))
+    update_logodds = jax.jit(grid_ops.update_logodds)
     for p in range(4):
-        visible = B.beam_visibility(poses[p], logodds[p], scan, beams, params, spec)
-        want = grid_ops.update_logodds(logodds[p], visible.reshape(grid.shape), ratio[p], params)
+        visible = beam_visibility(poses[p], logodds[p], scan, beams, params, spec)
+        want = update_logodds(logodds[p], visible.reshape(grid.shape), ratio[p], params)
         # The same cells change; their values agree to float32 rounding (two XLA programs:
         # eq. 2's multiply-add may be fused into one rounding in one and not the other).
         changed = np.asarray(got[p]) != np.asarray(logodds[p])

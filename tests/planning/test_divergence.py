@@ -67,8 +67,16 @@ def _toy_draws(rng, n):
     """Scans drawn from the predictive: a particle by weight, then each beam's outcome."""
     w, f, beams = _toy()
     i = rng.choice(3, size=n, p=w)
-    o1 = np.array([rng.choice(5, p=beams[0][k]) for k in i])
-    o2 = np.array([rng.choice(5, p=beams[1][k]) for k in i])
+
+    def outcome(table):
+        # Each beam's outcome by inverting its CDF with one uniform per draw: what
+        # rng.choice(5, p=table[k]) does draw by draw (the same draws), vectorised.
+        cdf = np.cumsum(table[i], axis=1)
+        cdf /= cdf[:, -1:]
+        return (rng.random(n)[:, None] >= cdf).sum(axis=1)
+
+    o1 = outcome(beams[0])
+    o2 = outcome(beams[1])
     return np.log(f[:, o1 * 5 + o2])  # (S, J)
 
 
@@ -80,10 +88,11 @@ def test_toy_mean_estimator_converges_and_eq6_is_biased():
     z = stats.norm.isf(P_FAIL / 2)
     rows = []
     errs = []
+    divergence = jax.jit(D.divergence, static_argnums=(3,))  # op by op: 10 s of compiling
     for n in (100, 1_000, 10_000, 100_000):
         table = _toy_draws(rng, n)
-        est_mean = float(D.divergence(jnp.asarray(table, jnp.float32), jnp.log(w), alpha, "mean"))
-        est_eq6 = float(D.divergence(jnp.asarray(table, jnp.float32), jnp.log(w), alpha, "eq6"))
+        est_mean = float(divergence(jnp.asarray(table, jnp.float32), jnp.log(w), alpha, "mean"))
+        est_eq6 = float(divergence(jnp.asarray(table, jnp.float32), jnp.log(w), alpha, "eq6"))
         se = math.sqrt(var / n)
         rows.append((n, est_mean - exact, est_eq6 - exact, se))
         errs.append(abs(est_mean - exact))

@@ -101,10 +101,12 @@ def test_joint_divergence_matches_enumeration(alpha):
     ranges, bearings, mask = _toy_scans()
     scans = Scan(jnp.asarray(ranges), jnp.asarray(bearings), jnp.asarray(mask))
     opaque = (logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
-    depth = jax.vmap(R._depth_buffer_fast, in_axes=(0, None, 0, None))(
+    # Jitted, as the reward runs them (op by op they took 5 s).
+    depth = jax.jit(jax.vmap(R._depth_buffer_fast, in_axes=(0, None, 0, None)),
+                    static_argnums=(3,))(
         poses[:, :2], opaque, jnp.arange(2, dtype=jnp.int32) * TOY_GRID.n_cells, vspec)
     assert np.all(np.asarray(depth) > 1.0)  # nothing opaque: visible = within R_max
-    tables = JR.joint_cell_tables(logodds, params, params.alpha - 1.0)
+    tables = jax.jit(JR.joint_cell_tables)(logodds, params, params.alpha - 1.0)
     d, lam = jax.jit(JR.joint_divergence_per_draw, static_argnums=(7, 8))(
         poses, log_w, logodds, depth, scans, tables, params, vspec, "particle")
     d, lam = np.asarray(d, np.float64), np.asarray(lam, np.float64)
@@ -133,9 +135,11 @@ def test_joint_shared_base_equals_particle_base_when_particles_agree():
     ranges, bearings, mask = _toy_scans()
     scans = Scan(jnp.asarray(ranges), jnp.asarray(bearings), jnp.asarray(mask))
     depth = jnp.full((2, 64), 1e6, jnp.float32)
-    tables = JR.joint_cell_tables(lo, params, params.alpha - 1.0)
+    tables = jax.jit(JR.joint_cell_tables)(lo, params, params.alpha - 1.0)
     lw = jnp.log(jnp.asarray([0.3, 0.7], jnp.float32))
-    a = JR.joint_divergence_per_draw(pose, lw, lo, depth, scans, tables, params, vspec, "particle")
-    b = JR.joint_divergence_per_draw(pose, lw, lo, depth, scans, tables, params, vspec, "shared")
+    # Jitted, as the reward runs it: op by op, the two calls took 35 s.
+    per_draw = jax.jit(JR.joint_divergence_per_draw, static_argnums=(7, 8))
+    a = per_draw(pose, lw, lo, depth, scans, tables, params, vspec, "particle")
+    b = per_draw(pose, lw, lo, depth, scans, tables, params, vspec, "shared")
     np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]), rtol=1e-6, atol=1e-6)
