@@ -47,9 +47,10 @@ def test_gaussian_target_is_fitted_exactly():
         d = e - m
         return log_c - 0.5 * d @ prec @ d - math.log(2 * math.pi) - 0.5 * log_det
 
+    # One compiled program for both starts and one for the draws (op by op: 4 s more).
+    fitted = jax.jit(lambda s, n: proposal.gaussian_proposal(target, s, 3, n))
     for start in ([0.0, 0.0], [2.0, 1.0]):
-        fit = jax.jit(lambda s, n: proposal.gaussian_proposal(target, s, 3, n))(
-            jnp.asarray(start, jnp.float32), jnp.zeros(2))
+        fit = fitted(jnp.asarray(start, jnp.float32), jnp.zeros(2))
         # The Newton steps stop where t no longer changes in float32 (t ~ 12, one ulp 1e-6:
         # |e - m| up to sqrt(2e-6 / 0.12) ~ 4e-3 along the widest direction); the fit from
         # the points around it is exact for a Gaussian target whatever the centre.
@@ -59,8 +60,8 @@ def test_gaussian_target_is_fitted_exactly():
         np.testing.assert_allclose(np.asarray(fit.cov), np.asarray(cov), rtol=1e-4, atol=2e-6)
     # the draws follow the fitted Gaussian
     normals = jax.random.normal(jax.random.key(0), (20000, 2))
-    draws = jax.vmap(lambda n: proposal.gaussian_proposal(target, jnp.zeros(2), 3, n).noise)(
-        normals)
+    draws = jax.jit(jax.vmap(
+        lambda n: proposal.gaussian_proposal(target, jnp.zeros(2), 3, n).noise))(normals)
     draws = np.asarray(draws, np.float64)
     se = np.sqrt(np.diag(np.asarray(cov)) / len(draws))
     assert np.all(np.abs(draws.mean(0) - np.asarray(m)) < Z * se)
