@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from jaxslam.spec import PROPOSALS, REFINE_METHODS
+from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
 
 
 def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins,
@@ -122,6 +122,10 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
     return lw, new_poses, new_maps, loglik
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    return tuple(float(f) for f in text.split(","))
+
+
 def _setup(n_particles: int):
     import tempfile
 
@@ -145,6 +149,11 @@ def main(argv=None) -> int:
                     help="FilterSpec.refine_stride: refine on every k-th return")
     ap.add_argument("--proposal", default="motion", choices=PROPOSALS,
                     help="FilterSpec.proposal ('gmapping': corrected weights)")
+    ap.add_argument("--proposal-backtrack", nargs="+", type=_fractions,
+                    default=[FilterSpec.proposal_backtrack], metavar="F,F,...",
+                    help="the gmapping proposal's tried step fractions "
+                         "(FilterSpec.proposal_backtrack); several: one row each, timed "
+                         "alternately in this process")
     ap.add_argument("--weight-stride", type=int, default=1,
                     help="FilterSpec.weight_stride: weights on every k-th return")
     ap.add_argument("--likelihood-temperature", type=float, default=1.0,
@@ -169,10 +178,9 @@ def main(argv=None) -> int:
                                refine_method=args.refine_method,
                                refine_stride=args.refine_stride, proposal=args.proposal,
                                weight_stride=args.weight_stride)
+    specs = [dataclasses.replace(spec, proposal_backtrack=bt) for bt in args.proposal_backtrack]
     params = log.sensor.params()._replace(
         likelihood_temperature=jnp.float32(args.likelihood_temperature))
-    init, step = F.make_filter(spec)
-    state = init()
     key = jax.random.PRNGKey(0)
     n = log.n_steps
     scans = log.scans
@@ -181,29 +189,37 @@ def main(argv=None) -> int:
     def scan_k(k):
         return Scan(*[jnp.asarray(np.asarray(a)[k]) for a in scans])
 
-    t0 = time.perf_counter()
-    state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0), params)
-    jax.block_until_ready(state)
-    compile_s = time.perf_counter() - t0
+    # Each variant compiles and warms up on the same scans; the timed steps then alternate
+    # between the variants, so they share the machine's drift.
     warm = 10
-    for k in range(1, warm):
-        state, info = step(jax.random.fold_in(key, k), state, jnp.asarray(ctrl[k]), scan_k(k),
-                           params)
-    jax.block_until_ready(state)
-    times = []
-    snapshot = None
+    steps, states, compile_s = [], [], []
+    for sp in specs:
+        init, step = F.make_filter(sp)
+        state = init()
+        t0 = time.perf_counter()
+        state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0), params)
+        jax.block_until_ready(state)
+        compile_s.append(time.perf_counter() - t0)
+        for k in range(1, warm):
+            state, info = step(jax.random.fold_in(key, k), state, jnp.asarray(ctrl[k]),
+                               scan_k(k), params)
+        jax.block_until_ready(state)
+        steps.append(step)
+        states.append(state)
+    snapshot = jax.tree_util.tree_map(np.array, states[0])
+    times = [[] for _ in specs]
     for r in range(args.repeats):
         k = warm + r % (n - warm)
         z = scan_k(k)
         u = jnp.asarray(ctrl[k])
         jax.block_until_ready(z)
-        if snapshot is None:
-            snapshot = jax.tree_util.tree_map(np.array, state)
-        t = time.perf_counter()
-        state, info = step(jax.random.fold_in(key, 1000 + r), state, u, z, params)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t)
-    jax_ms = 1000 * float(np.median(times))
+        for i, step in enumerate(steps):
+            t = time.perf_counter()
+            states[i], info = step(jax.random.fold_in(key, 1000 + r), states[i], u, z, params)
+            jax.block_until_ready(states[i])
+            times[i].append(time.perf_counter() - t)
+    jax_ms = [1000 * float(np.median(t)) for t in times]
+    compile_s = compile_s[0]
 
     p = {k: np.asarray(v, np.float64) for k, v in params._asdict().items()}
     pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
@@ -228,22 +244,30 @@ def main(argv=None) -> int:
         np_times.append(time.perf_counter() - t)
     np_ms = 1000 * float(np.median(np_times))
 
-    label = f"refine={args.refine_steps}" + (
-        f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
-    if args.proposal != "motion":
-        label = f"{args.proposal}, {args.refine_steps} steps, weight stride {args.weight_stride}"
-    rows = [(f"jaxslam step (jit, {label})", jax_ms, args.repeats),
-            ("NumPy float64 reference", np_ms, args.numpy_repeats)]
+    rows = []
+    for sp, ms in zip(specs, jax_ms):
+        label = f"refine={args.refine_steps}" + (
+            f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
+        if args.proposal != "motion":
+            trials = ",".join(f"{f:g}" for f in sp.proposal_backtrack)
+            label = (f"{args.proposal}, {args.refine_steps} steps, trials {trials}, "
+                     f"weight stride {args.weight_stride}")
+        rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))
+    rows.append(("NumPy float64 reference", np_ms, args.numpy_repeats))
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
           f"{spec.sensor.n_beams} beams, M={spec.sensor.max_returns}, "
           f"{spec.sensor.n_vis_bins} visibility bins; compile {compile_s:.2f} s; "
           f"malloc retains freed memory: {retain_freed_memory()}")
-    print(f"{'implementation':32s} {'median ms':>10s} {'repeats':>8s}")
+    width = max(32, max(len(r[0]) for r in rows))
+    print(f"{'implementation':{width}s} {'median ms':>10s} {'repeats':>8s} {'/ first':>8s}")
     for name, ms, rep in rows:
-        print(f"{name:32s} {ms:10.2f} {rep:8d}")
-    print(f"speed-up over NumPy: {np_ms / jax_ms:.1f}x")
+        print(f"{name:{width}s} {ms:10.2f} {rep:8d} {ms / jax_ms[0]:8.2f}")
+    print(f"speed-up over NumPy: {np_ms / jax_ms[0]:.1f}x")
     if args.json:
-        print(json.dumps({"median_ms": jax_ms, "numpy_median_ms": np_ms,
+        print(json.dumps({"median_ms": jax_ms[0], "numpy_median_ms": np_ms,
+                          "variants_median_ms": dict(zip(
+                              [",".join(f"{f:g}" for f in sp.proposal_backtrack)
+                               for sp in specs], jax_ms)),
                           "particles": spec.n_particles, "cells": g.n_cells,
                           "retain_memory": retain_freed_memory(),
                           "compile_s": compile_s}))

@@ -22,7 +22,8 @@ Per particle (:func:`gaussian_proposal`):
    modes; measured on the loop route, Newton from ``e = 0`` alone stopped in a wrong basin
    75 nats below the best at the third step, ``docs/decisions.md``), each the
    saddle-free direction ``V |L|^-1 V^T grad`` of the Hessian ``-H = V L V^T``, clipped to
-   :data:`MAX_STEP` per coordinate, tried with its halvings and kept only if ``t`` rises;
+   :data:`MAX_STEP` per coordinate, tried at the fractions :data:`BACKTRACK` of its length
+   (the full step and a quarter; the best is kept only if ``t`` rises);
 2. the Laplace Gaussian ``N(e*, S)``, ``S = V diag(1 / max(|L|, 1)) V^T`` (no wider than the
    prior in any direction);
 3. ``t`` at the ``2 D + 1`` unscented points ``e* ± sqrt(D + 1) columns of chol(S)`` and
@@ -49,12 +50,14 @@ import jax.numpy as jnp
 from jaxslam import measurement, motion
 from jaxslam.spec import FilterSpec, Params
 
-__all__ = ["IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal", "gmapping_proposal"]
+__all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal", "gmapping_proposal"]
 
 MAX_STEP = 3.0
 """The largest Newton step per coordinate, in standard deviations of the motion noise."""
 
-_BACKTRACK = (1.0, 0.5, 0.25, 0.125)
+BACKTRACK = FilterSpec.proposal_backtrack
+"""The fractions of a Newton step that :func:`gaussian_proposal` tries by default:
+``FilterSpec.proposal_backtrack``'s default, the full step and a quarter of it."""
 _KAPPA = 1.0  # the unscented points' spread sqrt(D + kappa); kappa > 0 keeps all weights > 0
 _JITTER = 1e-6  # added to the fitted covariance's diagonal (noise units) before the Cholesky
 
@@ -81,7 +84,7 @@ class ProposalFit(NamedTuple):
     cov: jax.Array
 
 
-def _newton_mode(log_target, start, n_steps: int):
+def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK):
     """The mode of ``log_target`` by saddle-free Newton steps from ``start`` (module docstring,
     step 1)."""
     def grad_with_value(e):
@@ -89,7 +92,7 @@ def _newton_mode(log_target, start, n_steps: int):
         return g, (val, g)
 
     hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
-    scales = jnp.asarray(_BACKTRACK, jnp.float32)
+    scales = jnp.asarray(backtrack, jnp.float32)
 
     def body(_, e):
         h, (val, g) = hess_grad_value(e)
@@ -107,7 +110,7 @@ def _newton_mode(log_target, start, n_steps: int):
 
 
 def gaussian_proposal(log_target, start, n_steps: int, normals,
-                      inflate: float = 1.0) -> ProposalFit:
+                      inflate: float = 1.0, backtrack=BACKTRACK) -> ProposalFit:
     """Fit GMapping's Gaussian proposal to ``exp(log_target)`` and draw from it.
 
     Args:
@@ -117,6 +120,7 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
             odometry).
         n_steps: Newton steps towards the mode (0: the Gaussian is fitted around ``start``).
         normals: ``(D,)`` standard normals for the draw.
+        backtrack: the fractions of each Newton step tried (the best kept if it climbs).
         inflate: the draw is from ``N(mean, inflate * cov)`` (1: the fitted Gaussian, as
             GMapping; above 1 a wider proposal, whose exact importance weights
             ``log_ratio`` have lighter tails when ``t`` is not Gaussian).
@@ -125,7 +129,7 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
         A :class:`ProposalFit` (the drawn noise, ``log eta`` and the fit).
     """
     d = start.shape[-1]
-    mode, _, h = _newton_mode(log_target, start, n_steps)
+    mode, _, h = _newton_mode(log_target, start, n_steps, backtrack)
     lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
     lam = jnp.where(jnp.isfinite(lam), jnp.maximum(jnp.abs(lam), 1.0), 1.0)
     vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, jnp.eye(d, dtype=vec.dtype))
@@ -195,10 +199,11 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
 
     if spec.proposal == "gmapping-is":
         fit = gaussian_proposal(target, start, spec.refine_steps, normals,
-                                         inflate=IS_INFLATE)
+                                inflate=IS_INFLATE, backtrack=spec.proposal_backtrack)
         log_w = fit.log_ratio
     else:
-        fit = gaussian_proposal(target, start, spec.refine_steps, normals)
+        fit = gaussian_proposal(target, start, spec.refine_steps, normals,
+                                backtrack=spec.proposal_backtrack)
         log_w = fit.log_eta
     new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
     return new_pose, log_w

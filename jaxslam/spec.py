@@ -304,6 +304,11 @@ class FilterSpec:
             correlation between neighbouring beams that eq. 4's product over returns ignores
             (GMapping's ``lskip``, *Probabilistic Robotics* section 6.3.4); the other is
             ``Params.likelihood_temperature``. The map update always uses every return.
+        proposal_backtrack: the fractions of each of the ``"gmapping"`` proposal's Newton
+            steps that are tried (the best is kept if the target rises); default the full
+            step and a quarter of it. ``(1.0, 0.5, 0.25, 0.125)``, the default until
+            2026-12-23, evaluates the target at twice as many points for the same accuracy
+            on the loop route (15 seeds, ``docs/decisions.md``).
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. ``None`` (default) drops the occlusion test from eq. 4: ``d_n = P_d`` for
@@ -334,6 +339,7 @@ class FilterSpec:
     motion_model: str = "note"
     proposal: str = "motion"
     weight_stride: int = 1
+    proposal_backtrack: tuple[float, ...] = (1.0, 0.25)
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -351,6 +357,11 @@ class FilterSpec:
         if self.refine_method not in REFINE_METHODS:
             raise ValueError(f"refine_method must be one of {', '.join(REFINE_METHODS)}, "
                              f"got {self.refine_method!r}")
+        bt = self.proposal_backtrack
+        if (not isinstance(bt, tuple) or not bt
+                or not all(isinstance(f, (int, float)) and 0.0 < f <= 4.0 for f in bt)):
+            raise ValueError(f"proposal_backtrack must be a non-empty tuple of step fractions "
+                             f"in (0, 4], got {bt!r}")
         if self.proposal not in PROPOSALS:
             raise ValueError(f"proposal must be one of {', '.join(PROPOSALS)}, "
                              f"got {self.proposal!r}")

@@ -46,6 +46,9 @@ class Setting:
         threshold: ``Params.resample_threshold`` (resample when ESS < threshold * S).
         motion_scale: the filter's motion-noise coefficients are the simulator's times this
             (the simulator keeps the true ones).
+        backtrack: ``FilterSpec.proposal_backtrack`` as ``"1:0.25"`` (the GMapping
+            proposal's tried step fractions; ``"1:0.5:0.25:0.125"`` the default until
+            2026-12-23).
     """
 
     proposal: str = "motion"
@@ -56,6 +59,7 @@ class Setting:
     temperature: float = 1.0
     threshold: float = 0.5
     motion_scale: float = 1.0
+    backtrack: str = "1:0.25"
 
     def name(self) -> str:
         base = Setting()
@@ -127,7 +131,9 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
     spec = filter_spec_for_log(log, n_particles=setting.particles,
                                refine_steps=setting.refine_steps,
                                refine_stride=setting.refine_stride,
-                               weight_stride=setting.weight_stride, proposal=setting.proposal)
+                               weight_stride=setting.weight_stride, proposal=setting.proposal,
+                               proposal_backtrack=tuple(
+                                   float(f) for f in setting.backtrack.split(":")))
     base = log.sensor.params()
     params = base._replace(
         likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,

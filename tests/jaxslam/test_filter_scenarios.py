@@ -228,7 +228,8 @@ def test_the_kept_gmapping_default_on_the_loop_five_seeds(tmp_path):
     path (``python -m experiments.study.filter_study --setting
     proposal=gmapping,temperature=15``). ``docs/decisions.md`` ("Filter") quotes the means
     0.0081 (error), 15.3 (ESS median), 0.508 (coverage) against 0.0327, 1.2 and 0.001 for the
-    missions' previous filter; this checks the goals they meet (error <= 0.025, ESS median >=
+    missions' previous filter (0.0084, 15.2, 0.480 with two trial points per Newton step, the
+    default since 2026-12-23); this checks the goals they meet (error <= 0.025, ESS median >=
     S / 3) and that the coverage, short of its goal (0.85), stays at 0.4 or more (about 7
     minutes)."""
     from experiments.study.filter_study import Setting, run_one

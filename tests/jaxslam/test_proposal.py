@@ -72,6 +72,30 @@ def test_gaussian_target_is_fitted_exactly():
 
 U = np.array([0.1, 0.2])
 NOISE = (0.3, 0.05, 0.3, 0.3)  # sigma_d = 0.04, sigma_dphi = 0.09 at U
+def test_backtracking_tries_the_given_step_fractions():
+    """Hand-computed: ``t(e) = -sqrt(1 + |e|^2)`` from ``e = (1, 0)``. The gradient is
+    ``(-1 / sqrt 2, 0)`` and the curvature along e1 ``-(1 + 1)^(-3/2) = -1 / (2 sqrt 2)``, so
+    the (damped, ``+1e-3``) Newton step is ``(-d, 0)``, ``d = 1.9944``. Of the tried points
+    ``1 - f d`` the best is kept: the full step alone lands on -0.994 (``t`` -1.410, a
+    climb from -1.414); with a quarter, 0.501 (-1.119) is better; with the halvings, half
+    the step lands next to the mode (0.003)."""
+    def target(e):
+        return -jnp.sqrt(1.0 + e @ e)
+
+    d = (1 / math.sqrt(2)) / (1 / (2 * math.sqrt(2)) + 1e-3)
+    start = jnp.asarray([1.0, 0.0], jnp.float32)
+    for backtrack, f in (((1.0,), 1.0), ((1.0, 0.25), 0.25), ((1.0, 0.5, 0.25, 0.125), 0.5)):
+        mode, _, _ = proposal._newton_mode(target, start, 1, backtrack)
+        np.testing.assert_allclose(np.asarray(mode), [1.0 - f * d, 0.0], atol=1e-5)
+    assert proposal.BACKTRACK == FilterSpec.proposal_backtrack == (1.0, 0.25)
+
+
+@pytest.mark.parametrize("bad", [(), (0.0,), (1.0, -0.5), [1.0, 0.25], (1.0, 5.0)])
+def test_bad_backtrack_is_refused(bad):
+    with pytest.raises(ValueError, match="proposal_backtrack"):
+        FilterSpec(grid=GridSpec(10, 10), proposal_backtrack=bad)
+
+
 X0 = np.array([0.45, 0.6, 0.3])
 OFFSETS = np.array([[-0.03, 0.0, 0.0], [0.0, 0.02, 0.05], [0.02, -0.01, -0.05],
                     [0.05, 0.03, 0.1]])
