@@ -20,13 +20,17 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterator
 
 import yaml
 
 from experiments.errors import UserError
 
-__all__ = ["add_cluster_options", "batch_scheduler", "parse_cluster_options", "slurm_cluster"]
+__all__ = ["JobWatch", "add_cluster_options", "batch_scheduler", "parse_cluster_options",
+           "slurm_alive", "slurm_cluster"]
 
 _SLURM_FLAGS = ("slurm_queue", "slurm_cores", "slurm_memory", "slurm_walltime", "slurm_jobs")
 
@@ -99,6 +103,82 @@ def slurm_cluster(queue=None, cores=None, memory=None, walltime=None, options=No
         raise UserError(f"--cluster slurm: {' '.join(str(exc).split())}") from None
 
 
+def slurm_alive(job_ids: list[str]) -> set[str] | None:
+    """The ids among ``job_ids`` that Slurm still holds (pending, running, or finishing), by
+    ``squeue``; None when ``squeue`` cannot say (not found, failed, timed out)."""
+    try:
+        out = subprocess.run(["squeue", "-h", "-o", "%i", "-j", ",".join(job_ids)],
+                             capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        # squeue exits 1 with "Invalid job id specified" when none of them is known any more
+        return set() if "Invalid job id" in out.stderr else None
+    return {line.strip() for line in out.stdout.splitlines() if line.strip()}
+
+
+class JobWatch:
+    """Keeps a dask-jobqueue cluster at ``jobs`` jobs: a job that ended before the batch
+    (cancelled, pre-empted, its node lost, its walltime out) is replaced by a new one.
+
+    dask-jobqueue does not notice a job that ends on its own: the cluster still counts it,
+    so neither ``scale`` nor ``adapt`` submits another, and a batch whose jobs have all gone
+    waits for workers for ever (seen with a real Slurm: ``scancel`` of the one job). Every
+    ``interval`` seconds this asks Slurm (``alive``: :func:`slurm_alive`) which of the
+    cluster's jobs it still holds, drops the others from the cluster's plan and scales back to
+    ``jobs``; the runs the lost workers held are rescheduled by Dask, as for any lost worker.
+    """
+
+    def __init__(self, cluster, jobs: int, interval: float = 10.0,
+                 alive: Callable[[list[str]], set[str] | None] = slurm_alive):
+        self.cluster, self.jobs, self.interval, self.alive = cluster, jobs, interval, alive
+        self.replaced: list[str] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def check(self) -> list[str]:
+        """One look: the names of the jobs found gone (their replacement is submitted on the
+        cluster's event loop)."""
+        ids = {name: getattr(job, "job_id", None) for name, job in list(self.cluster.workers.items())}
+        known = [j for j in ids.values() if j]
+        if not known:
+            return []
+        alive = self.alive(known)
+        if alive is None:
+            return []
+        gone = [name for name, j in ids.items() if j and j not in alive]
+        if gone:
+            self.replaced.extend(gone)
+            print(f"slurm: job(s) {', '.join(ids[n] for n in gone)} ended before the batch; "
+                  f"submitting {len(gone)} more", file=sys.stderr)
+            self.cluster.loop.add_callback(self._replace, gone)
+        return gone
+
+    def _replace(self, gone: list[str]) -> None:  # on the cluster's event loop
+        # Out of the plan and out of the started jobs both: the plan's next entry may reuse
+        # the name, and a name still among the started jobs is not started again.
+        for name in gone:
+            self.cluster.worker_spec.pop(name, None)
+            self.cluster.workers.pop(name, None)
+        self.cluster.scale(jobs=self.jobs)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            try:
+                self.check()
+            except Exception as exc:  # a watch that fails must not stop the batch
+                print(f"slurm: job watch: {exc}", file=sys.stderr)
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="slurm-job-watch", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+
 @contextlib.contextmanager
 def batch_scheduler(args) -> Iterator:
     """The ``scheduler`` argument of :func:`experiments.batch.montecarlo.run_batch` for parsed
@@ -128,10 +208,13 @@ def batch_scheduler(args) -> Iterator:
         options = parse_cluster_options(args.cluster_option)
         cluster = slurm_cluster(args.slurm_queue, args.slurm_cores, args.slurm_memory,
                                 args.slurm_walltime, options)
+        watch = JobWatch(cluster, jobs)
         try:
             cluster.scale(jobs=jobs)
+            watch.start()
             yield cluster
         finally:
+            watch.stop()
             cluster.close()
     else:
         yield args.scheduler

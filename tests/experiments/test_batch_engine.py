@@ -360,6 +360,137 @@ def test_slurm_job_options_reach_the_job_script():
         slurm_cluster(cores=0, memory="1GB")
 
 
+class _FakeJob:
+    def __init__(self, job_id):
+        self.job_id = job_id
+
+
+class _FakeJobCluster:
+    """What JobWatch uses of a dask-jobqueue cluster: its plan, its started jobs, its loop and
+    scale (which, as SpecCluster's, fills the plan up to the target and starts what is not
+    started, each new job with the next id)."""
+
+    def __init__(self, ids):
+        self.worker_spec = {f"job-{i}": {} for i in range(len(ids))}
+        self.workers = {f"job-{i}": _FakeJob(j) for i, j in enumerate(ids)}
+        self.next_id = 100
+        self.scaled = []
+        self.loop = self
+
+    def add_callback(self, fn, *args):
+        fn(*args)
+
+    def scale(self, jobs):
+        self.scaled.append(jobs)
+        i = 0
+        while len(self.worker_spec) < jobs:
+            while f"job-{i}" in self.worker_spec:
+                i += 1
+            self.worker_spec[f"job-{i}"] = {}  # the name of a lost job may come back
+        for name in set(self.worker_spec) - set(self.workers):
+            self.workers[name] = _FakeJob(str(self.next_id))
+            self.next_id += 1
+
+
+def test_job_watch_replaces_jobs_that_ended_and_only_those():
+    from experiments.batch.clusters import JobWatch
+
+    cluster = _FakeJobCluster(["11", "12", "13"])
+    asked = []
+
+    def alive(ids):
+        asked.append(sorted(ids))
+        return {"11", "13"}  # 12 was cancelled
+
+    watch = JobWatch(cluster, 3, alive=alive)
+    assert watch.check() == ["job-1"]
+    assert asked == [["11", "12", "13"]]
+    assert cluster.scaled == [3]
+    assert sorted(j.job_id for j in cluster.workers.values()) == ["100", "11", "13"]
+    assert watch.replaced == ["job-1"]
+    # squeue could not say: nothing is touched; every job still held: nothing either
+    quiet = JobWatch(cluster, 3, alive=lambda ids: None)
+    assert quiet.check() == [] and cluster.scaled == [3]
+    held = JobWatch(cluster, 3, alive=lambda ids: set(ids))
+    assert held.check() == [] and cluster.scaled == [3]
+
+
+def test_slurm_alive_reads_squeue(monkeypatch):
+    from experiments.batch import clusters
+
+    calls = []
+
+    def fake_run(cmd, **kw):
+        calls.append(cmd)
+        if cmd[-1] == "7":
+            return subprocess.CompletedProcess(
+                cmd, 1, "", "slurm_load_jobs error: Invalid job id specified\n")
+        if cmd[-1] == "8":
+            return subprocess.CompletedProcess(
+                cmd, 1, "", "slurm_load_jobs error: Unable to contact slurm controller\n")
+        return subprocess.CompletedProcess(cmd, 0, "5\n", "")
+
+    monkeypatch.setattr(clusters.subprocess, "run", fake_run)
+    assert clusters.slurm_alive(["5", "6"]) == {"5"}
+    assert calls[0] == ["squeue", "-h", "-o", "%i", "-j", "5,6"]
+    assert clusters.slurm_alive(["7"]) == set()  # none known any more: all gone
+    assert clusters.slurm_alive(["8"]) is None  # squeue failed: cannot say
+
+    def missing(cmd, **kw):
+        raise FileNotFoundError("squeue")
+
+    monkeypatch.setattr(clusters.subprocess, "run", missing)
+    assert clusters.slurm_alive(["5"]) is None
+
+
+def _slurm_usable():
+    import shutil
+
+    if shutil.which("sbatch") is None or shutil.which("squeue") is None:
+        return "no Slurm on this machine (sbatch, squeue)"
+    try:
+        import dask_jobqueue  # noqa: F401
+    except ImportError:
+        return "dask-jobqueue is not installed (the 'slurm' extra)"
+    if subprocess.run(["sinfo", "-h"], capture_output=True, timeout=20).returncode != 0:
+        return "Slurm's controller does not answer (sinfo)"
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_slurm_usable() is not None, reason=str(_slurm_usable()))
+def test_real_slurm_batch_survives_its_job_cancelled(tmp_path):
+    """On a machine with a working Slurm (a one-node slurmctld + slurmd is enough): the
+    ``--cluster slurm`` batch of ``docs/batches.md``, its one job cancelled (``scancel``) when
+    the first run is written; the watch submits another, and every run is written once, with
+    the ``summary.csv`` of the same batch on a local cluster (about 3 minutes)."""
+    common = ["--world", ROOM, "--start", "0.6,0.6,0", "--runs", "3", "--max-steps", "40",
+              "--particles", "16", "--no-figures", "--decision-figures", "0"]
+    assert cli.main(["mc", *common, "--workers", "2", "--out", str(tmp_path / "local")]) == 0
+    out = tmp_path / "slurm"
+    proc = subprocess.Popen([sys.executable, "-m", "experiments", "mc", *common, "--cluster",
+                             "slurm", "--slurm-cores", "2", "--slurm-memory", "4GB",
+                             "--slurm-walltime", "00:20:00", "--out", str(out)],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while not any(out.glob("run_*/metrics.json")):
+            assert time.time() < deadline and proc.poll() is None, "no run finished"
+            time.sleep(1)
+        ids = subprocess.run(["squeue", "-h", "-o", "%i", "-n", "dask-worker"],
+                             capture_output=True, text=True).stdout.split()
+        assert ids, "the batch's job is not in the queue"
+        subprocess.run(["scancel", *ids], check=True)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert "ended before the batch; submitting 1 more" in err
+    assert sorted(p.name for p in out.glob("run_*")) == ["run_000", "run_001", "run_002"]
+    assert (out / "summary.csv").read_text() == (tmp_path / "local" / "summary.csv").read_text()
+
+
 # ---------------------------------------------------------------- run_batch on cheap runs
 
 def _fake_metrics(config_dict, steps):
