@@ -343,9 +343,11 @@ def test_slurm_job_options_reach_the_job_script():
     pytest.importorskip("dask_jobqueue")
     from experiments.batch.clusters import parse_cluster_options, slurm_cluster
 
+    # The dashboard on a free port: on 8787 (the default) the test failed whenever another
+    # Dask process held it ("Port 8787 is already in use", a warning, an error here).
     opts = parse_cluster_options(["account=lab", "job_extra_directives=['--qos=long']",
-                                  "scheduler-options={host: 127.0.0.1}"])
-    assert opts["scheduler_options"] == {"host": "127.0.0.1"}
+                                  "scheduler-options={host: 127.0.0.1, dashboard_address: ':0'}"])
+    assert opts["scheduler_options"] == {"host": "127.0.0.1", "dashboard_address": ":0"}
     cluster = slurm_cluster(queue="short", cores=4, memory="8GB", walltime="02:00:00",
                             options=opts)
     try:
