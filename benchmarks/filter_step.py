@@ -126,6 +126,10 @@ def _fractions(text: str) -> tuple[float, ...]:
     return tuple(float(f) for f in text.split(","))
 
 
+def _trials(spec) -> str:
+    return ",".join(f"{f:g}" for f in spec.proposal_backtrack)
+
+
 def _setup(n_particles: int):
     import tempfile
 
@@ -192,14 +196,14 @@ def main(argv=None) -> int:
     # Each variant compiles and warms up on the same scans; the timed steps then alternate
     # between the variants, so they share the machine's drift.
     warm = 10
-    steps, states, compile_s = [], [], []
+    steps, states, compile_times = [], [], []
     for sp in specs:
         init, step = F.make_filter(sp)
         state = init()
         t0 = time.perf_counter()
         state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0), params)
         jax.block_until_ready(state)
-        compile_s.append(time.perf_counter() - t0)
+        compile_times.append(time.perf_counter() - t0)
         for k in range(1, warm):
             state, info = step(jax.random.fold_in(key, k), state, jnp.asarray(ctrl[k]),
                                scan_k(k), params)
@@ -219,7 +223,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(states[i])
             times[i].append(time.perf_counter() - t)
     jax_ms = [1000 * float(np.median(t)) for t in times]
-    compile_s = compile_s[0]
+    compile_s = compile_times[0]
 
     p = {k: np.asarray(v, np.float64) for k, v in params._asdict().items()}
     pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
@@ -249,8 +253,7 @@ def main(argv=None) -> int:
         label = f"refine={args.refine_steps}" + (
             f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
         if args.proposal != "motion":
-            trials = ",".join(f"{f:g}" for f in sp.proposal_backtrack)
-            label = (f"{args.proposal}, {args.refine_steps} steps, trials {trials}, "
+            label = (f"{args.proposal}, {args.refine_steps} steps, trials {_trials(sp)}, "
                      f"weight stride {args.weight_stride}")
         rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))
     rows.append(("NumPy float64 reference", np_ms, args.numpy_repeats))
@@ -265,9 +268,7 @@ def main(argv=None) -> int:
     print(f"speed-up over NumPy: {np_ms / jax_ms[0]:.1f}x")
     if args.json:
         print(json.dumps({"median_ms": jax_ms[0], "numpy_median_ms": np_ms,
-                          "variants_median_ms": dict(zip(
-                              [",".join(f"{f:g}" for f in sp.proposal_backtrack)
-                               for sp in specs], jax_ms)),
+                          "variants_median_ms": dict(zip(map(_trials, specs), jax_ms)),
                           "particles": spec.n_particles, "cells": g.n_cells,
                           "retain_memory": retain_freed_memory(),
                           "compile_s": compile_s}))

@@ -50,7 +50,8 @@ import jax.numpy as jnp
 from jaxslam import measurement, motion
 from jaxslam.spec import FilterSpec, Params
 
-__all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal", "gmapping_proposal"]
+__all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal",
+           "gmapping_proposal"]
 
 MAX_STEP = 3.0
 """The largest Newton step per coordinate, in standard deviations of the motion noise."""

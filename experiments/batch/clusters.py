@@ -139,7 +139,8 @@ class JobWatch:
     def check(self) -> list[str]:
         """One look: the names of the jobs found gone (their replacement is submitted on the
         cluster's event loop)."""
-        ids = {name: getattr(job, "job_id", None) for name, job in list(self.cluster.workers.items())}
+        started = list(self.cluster.workers.items())  # a copy: the loop thread may change it
+        ids = {name: getattr(job, "job_id", None) for name, job in started}
         known = [j for j in ids.values() if j]
         if not known:
             return []

@@ -31,6 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jaxslam.spec import FilterSpec
+
 __all__ = ["BASE", "FIELDS", "Setting", "main", "parse_setting", "run_one"]
 
 
@@ -47,8 +49,8 @@ class Setting:
         motion_scale: the filter's motion-noise coefficients are the simulator's times this
             (the simulator keeps the true ones).
         backtrack: ``FilterSpec.proposal_backtrack`` as ``"1:0.25"`` (the GMapping
-            proposal's tried step fractions; ``"1:0.5:0.25:0.125"`` the default until
-            2026-12-23).
+            proposal's tried step fractions; default the spec's; ``"1:0.5:0.25:0.125"`` the
+            default until 2026-12-23).
     """
 
     proposal: str = "motion"
@@ -59,7 +61,7 @@ class Setting:
     temperature: float = 1.0
     threshold: float = 0.5
     motion_scale: float = 1.0
-    backtrack: str = "1:0.25"
+    backtrack: str = ":".join(f"{f:g}" for f in FilterSpec.proposal_backtrack)
 
     def name(self) -> str:
         base = Setting()

@@ -459,13 +459,16 @@ def _slurm_usable():
     return None
 
 
+_NO_SLURM = _slurm_usable()  # asked once, at collection
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(_slurm_usable() is not None, reason=str(_slurm_usable()))
+@pytest.mark.skipif(_NO_SLURM is not None, reason=str(_NO_SLURM))
 def test_real_slurm_batch_survives_its_job_cancelled(tmp_path):
     """On a machine with a working Slurm (a one-node slurmctld + slurmd is enough): the
     ``--cluster slurm`` batch of ``docs/batches.md``, its one job cancelled (``scancel``) when
     the first run is written; the watch submits another, and every run is written once, with
-    the ``summary.csv`` of the same batch on a local cluster (about 3 minutes)."""
+    the ``summary.csv`` of the same batch on a local cluster (27 s on the one-node Slurm)."""
     common = ["--world", ROOM, "--start", "0.6,0.6,0", "--runs", "3", "--max-steps", "40",
               "--particles", "16", "--no-figures", "--decision-figures", "0"]
     assert cli.main(["mc", *common, "--workers", "2", "--out", str(tmp_path / "local")]) == 0
@@ -473,7 +476,8 @@ def test_real_slurm_batch_survives_its_job_cancelled(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "experiments", "mc", *common, "--cluster",
                              "slurm", "--slurm-cores", "2", "--slurm-memory", "4GB",
                              "--slurm-walltime", "00:20:00", "--out", str(out)],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)  # Slurm writes its job logs (slurm-N.out) here
     try:
         deadline = time.time() + 300
         while not any(out.glob("run_*/metrics.json")):
