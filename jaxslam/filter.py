@@ -196,8 +196,10 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
 
         def one(pose, logodds, start, n):
             terms = refine.bilinear_terms(logodds, scan, params, spec, stride=spec.weight_stride)
+            derivatives = refine.bilinear_derivatives(logodds, scan, params, spec,
+                                                      stride=spec.weight_stride)
             return gmapping_proposal(pose, start, n, control, lambda p: jnp.sum(terms(p)),
-                                     params, spec)
+                                     params, spec, loglik_derivatives=derivatives)
 
         poses, log_eta = jax.vmap(one)(state.poses, state.logodds, normals, draw)
         poses, log_eta = jax.lax.stop_gradient((poses, log_eta))

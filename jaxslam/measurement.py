@@ -262,11 +262,11 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     lg = log_g(pose, centre, scan.ranges[:, None], scan.bearings[:, None], params)
     lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]
     dr = d * r
-    # log of w * ([1 - d r] lambda c + d r g), summed over the corners in log space.
-    term = jnp.logaddexp(jnp.log1p(-dr) + lc, jnp.log(jnp.maximum(dr, 1e-30)) + lg)
-    term = jnp.where(dr > 0, term, lc) + jnp.log(jnp.maximum(wts, 1e-30))
-    term = jnp.where(wts > 0, term, -jnp.inf)
-    total = jax.scipy.special.logsumexp(term, axis=1)
+    # log sum_c w_c ([1 - d r_c] lambda c + d r_c g_c), with lambda c taken out of the sum:
+    # lambda c + log sum_c w_c (1 + d r_c (g_c / (lambda c) - 1)). The sum is at least
+    # 1 - P_d > 0 (the weights sum to 1), so no term needs the log space.
+    ratio = jnp.exp(lg - lc)
+    total = lc[:, 0] + jnp.log(jnp.sum(wts * (1.0 + dr * (ratio - 1.0)), axis=1))
     return jnp.where(scan.mask, total, 0.0)
 
 

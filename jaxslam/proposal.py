@@ -85,18 +85,30 @@ class ProposalFit(NamedTuple):
     cov: jax.Array
 
 
-def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK):
-    """The mode of ``log_target`` by saddle-free Newton steps from ``start`` (module docstring,
-    step 1)."""
+def _autodiff_derivatives(log_target):
+    """``e -> (t(e), grad t, hess t)`` by forward-over-reverse automatic differentiation."""
     def grad_with_value(e):
         val, g = jax.value_and_grad(log_target)(e)
         return g, (val, g)
 
     hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
+
+    def derivatives(e):
+        h, (val, g) = hess_grad_value(e)
+        return val, g, h
+
+    return derivatives
+
+
+def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK, derivatives=None):
+    """The mode of ``log_target`` by saddle-free Newton steps from ``start`` (module docstring,
+    step 1); ``derivatives`` as :func:`gaussian_proposal`'s."""
+    if derivatives is None:
+        derivatives = _autodiff_derivatives(log_target)
     scales = jnp.asarray(backtrack, jnp.float32)
 
     def body(_, e):
-        h, (val, g) = hess_grad_value(e)
+        val, g, h = derivatives(e)
         lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
         delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
@@ -106,12 +118,13 @@ def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK):
         return jnp.where(vals[k] > val, cand[k], e)
 
     mode = jax.lax.fori_loop(0, n_steps, body, jnp.asarray(start, jnp.float32))
-    h, (val, _) = hess_grad_value(mode)
+    val, _, h = derivatives(mode)
     return mode, val, h
 
 
 def gaussian_proposal(log_target, start, n_steps: int, normals,
-                      inflate: float = 1.0, backtrack=BACKTRACK) -> ProposalFit:
+                      inflate: float = 1.0, backtrack=BACKTRACK,
+                      derivatives=None) -> ProposalFit:
     """Fit GMapping's Gaussian proposal to ``exp(log_target)`` and draw from it.
 
     Args:
@@ -125,12 +138,14 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
         inflate: the draw is from ``N(mean, inflate * cov)`` (1: the fitted Gaussian, as
             GMapping; above 1 a wider proposal, whose exact importance weights
             ``log_ratio`` have lighter tails when ``t`` is not Gaussian).
+        derivatives: ``e -> (t(e), gradient (D,), Hessian (D, D))`` for the Newton steps and
+            the Laplace Gaussian; ``None``: automatic differentiation of ``log_target``.
 
     Returns:
         A :class:`ProposalFit` (the drawn noise, ``log eta`` and the fit).
     """
     d = start.shape[-1]
-    mode, _, h = _newton_mode(log_target, start, n_steps, backtrack)
+    mode, _, h = _newton_mode(log_target, start, n_steps, backtrack, derivatives)
     lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
     lam = jnp.where(jnp.isfinite(lam), jnp.maximum(jnp.abs(lam), 1.0), 1.0)
     vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, jnp.eye(d, dtype=vec.dtype))
@@ -169,7 +184,8 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
 IS_INFLATE = 2.0
 """``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
 
-def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec):
+def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec,
+                      loglik_derivatives=None):
     """GMapping's improved proposal for one particle (:func:`gaussian_proposal`).
 
     The target in the motion noise's coordinates ``e`` is
@@ -183,6 +199,10 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
         normals: ``(D,)`` standard normals for the draw from the fitted Gaussian.
         control: the step's control.
         loglik: ``pose (3,) -> ()``, the log-likelihood of the scan at a pose.
+        loglik_derivatives: ``pose (3,) -> (value, gradient (3,), Hessian (3, 3))`` of
+            ``loglik`` (:func:`jaxslam.refine.bilinear_derivatives`), carried to ``e`` by the
+            chain rule through the motion model; ``None``: automatic differentiation of the
+            target.
         params, spec: model (``spec.refine_steps`` Newton steps, ``spec.motion_model``,
             ``spec.proposal``: ``"gmapping"`` weights by ``eta``, ``"gmapping-is"`` draws from
             the Gaussian with :data:`IS_INFLATE` times its variance and weights by the exact
@@ -198,13 +218,25 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
         moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
         return measurement.tempered(loglik(moved), params) - 0.5 * (e @ e) + log_norm
 
-    if spec.proposal == "gmapping-is":
-        fit = gaussian_proposal(target, start, spec.refine_steps, normals,
-                                inflate=IS_INFLATE, backtrack=spec.proposal_backtrack)
-        log_w = fit.log_ratio
-    else:
-        fit = gaussian_proposal(target, start, spec.refine_steps, normals,
-                                backtrack=spec.proposal_backtrack)
-        log_w = fit.log_eta
+    derivatives = None
+    if loglik_derivatives is not None:
+        def move_e(e):
+            return motion.move(pose, control, params.motion_noise, e, spec.motion_model)
+
+        def derivatives(e):
+            # t = l(move(e)) / T - e.e / 2: grad = J^T grad l / T - e, hess = (J^T H J +
+            # sum_k (grad l)_k hess move_k) / T - I, J the motion's Jacobian in e.
+            val, g, h = loglik_derivatives(move_e(e))
+            jac = jax.jacfwd(move_e)(e)  # (3, D)
+            curv = jax.hessian(move_e)(e)  # (3, D, D)
+            hess = jac.T @ h @ jac + jnp.einsum("k,kij->ij", g, curv)
+            return (measurement.tempered(val, params) - 0.5 * (e @ e) + log_norm,
+                    measurement.tempered(jac.T @ g, params) - e,
+                    measurement.tempered(hess, params) - jnp.eye(d, dtype=hess.dtype))
+
+    inflate = IS_INFLATE if spec.proposal == "gmapping-is" else 1.0
+    fit = gaussian_proposal(target, start, spec.refine_steps, normals, inflate=inflate,
+                            backtrack=spec.proposal_backtrack, derivatives=derivatives)
+    log_w = fit.log_ratio if spec.proposal == "gmapping-is" else fit.log_eta
     new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
     return new_pose, log_w

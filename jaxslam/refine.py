@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 
 from jaxslam import measurement
+from jaxslam.se2 import atan2, wrap_angle
 from jaxslam.spec import FilterSpec, Params, Scan
 
-__all__ = ["bilinear_terms", "refine_pose", "refine_pose_bhhh"]
+__all__ = ["bilinear_derivatives", "bilinear_terms", "refine_pose", "refine_pose_bhhh"]
 
 _REFINE_MAX_STEP = (0.02, 0.02, 0.01)  # a.u., a.u., rad per Newton step
 _REFINE_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # fractions of the Newton step tried
@@ -39,6 +40,110 @@ def bilinear_terms(logodds, scan: Scan, params: Params, spec: FilterSpec,
     if k > 1:
         scan = Scan(scan.ranges[::k], scan.bearings[::k], scan.mask[::k])
     return lambda p: measurement.log_likelihood_terms(p, logodds, depth, scan, params, smooth)
+
+
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the Hessian's distinct entries
+
+
+def bilinear_derivatives(logodds, scan: Scan, params: Params, spec: FilterSpec,
+                         stride: int | None = None):
+    """The sum of :func:`bilinear_terms` with its gradient and Hessian in the pose, by hand.
+
+    ``pose -> (value (), gradient (3,), Hessian (3, 3))``, the same function as
+    ``jnp.sum(bilinear_terms(...)(pose))`` and its first two derivatives, written out per
+    return and corner instead of by automatic differentiation (forward over reverse costs
+    about four evaluations of eq. 4 with 40 particles; this about two: ``docs/decisions.md``).
+    Per return, with the end point's fractional cell coordinates ``(t_c, t_r)``, the corners'
+    bilinear weights ``w_c``, their Gaussians ``g_c`` (range and bearing residuals of the cell
+    centre ``v = c - (x, y)``: ``e_r = (rho - |v|) / sigma_r``,
+    ``e_b = (beta - atan2(v) + phi) / sigma_b``) and ``A_c = 1 + d r_c (g_c / (lambda c) - 1)``:
+
+        l = log(lambda c) + log s,   s = sum_c w_c A_c,
+        grad l = grad s / s,         hess l = hess s / s - grad l grad l^T,
+
+    with ``grad s = sum_c (A_c grad w_c + w_c grad A_c)``, ``grad A_c = d r_c (g_c / lambda c)
+    grad log g_c`` and the second derivatives of ``w_c`` (bilinear in ``(t_c, t_r)``, which
+    are affine in ``(x, y)`` and trigonometric in ``phi``) and of ``log g_c`` (through
+    ``|v|`` and ``atan2(v)``) in closed form. The cell each corner is and its ``d r_c`` are
+    piecewise constant in the pose, as for automatic differentiation. Arguments as
+    :func:`bilinear_terms`; ``tests/jaxslam/test_refine.py`` checks all three against
+    automatic differentiation and float64 finite differences.
+    """
+    grid = spec.grid
+    h, w = grid.shape
+    res = grid.resolution
+    k = spec.refine_stride if stride is None else stride
+    if k > 1:
+        scan = Scan(scan.ranges[::k], scan.bearings[::k], scan.mask[::k])
+    rho, mask = scan.ranges, scan.mask
+    sr, sb = params.sigma_r, params.sigma_b
+    lc = measurement.log_clutter(rho, params, spec.sensor)[:, None]
+    # Corner order as measurement._corners: (r0, c0), (r0, c0 + 1), (r0 + 1, c0), (r0 + 1, c0 + 1);
+    # w_c = A(t_r) B(t_c) with A = 1 - t_r or t_r (A' = -1 or +1) and B likewise.
+    a_sign = jnp.asarray([-1.0, -1.0, 1.0, 1.0], jnp.float32)
+    b_sign = jnp.asarray([-1.0, 1.0, -1.0, 1.0], jnp.float32)
+
+    def derivatives(pose):
+        ang = pose[2] + scan.bearings
+        ca, sa = jnp.cos(ang), jnp.sin(ang)
+        fc, fr = grid.world_to_cell(pose[0] + rho * ca, pose[1] + rho * sa)
+        c0f, r0f = jnp.floor(fc), jnp.floor(fr)
+        tc, tr = (fc - c0f)[:, None], (fr - r0f)[:, None]
+        c0, r0 = c0f.astype(jnp.int32)[:, None], r0f.astype(jnp.int32)[:, None]
+        rows = jnp.concatenate([r0, r0, r0 + 1, r0 + 1], axis=1)
+        cols = jnp.concatenate([c0, c0 + 1, c0, c0 + 1], axis=1)
+        wa = jnp.concatenate([1 - tr, 1 - tr, tr, tr], axis=1)
+        wb = jnp.concatenate([1 - tc, tc, 1 - tc, tc], axis=1)
+        wts = wa * wb
+        # d t_c / d pose = (1, 0, -rho sin) / res, d t_r / d pose = (0, 1, rho cos) / res.
+        rc, rs = (rho * ca)[:, None] / res, (rho * sa)[:, None] / res
+        da_b, a_db, da_db = a_sign * wb, wa * b_sign, a_sign * b_sign
+        dw = (a_db / res, da_b / res, da_b * rc - a_db * rs)
+        hw = {(0, 1): da_db / res ** 2, (0, 2): da_db * rc / res, (1, 2): -da_db * rs / res,
+              (2, 2): -2.0 * da_db * rc * rs - da_b * rs - a_db * rc}
+        vx, vy = grid.cell_offset(rows, cols, pose[0], pose[1])
+        n2 = vx * vx + vy * vy
+        n = jnp.sqrt(n2)
+        inv_n = 1.0 / n
+        inv_n2 = inv_n * inv_n
+        ux, uy = vx * inv_n, vy * inv_n
+        inside = grid.contains(rows, cols) & (n2 <= spec.sensor.r_max ** 2)
+        occ = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
+        dr = jnp.where(inside, params.p_d, 0.0) * occ
+        er = (rho[:, None] - n) / sr
+        eb = wrap_angle(scan.bearings[:, None] - (atan2(vy, vx) - pose[2])) / sb
+        ratio = jnp.exp(measurement.log_gauss(er, eb, params) - lc)
+        big_a = 1.0 + dr * (ratio - 1.0)
+        # log g's derivatives through e_r and e_b, then A_c's.
+        der = (ux / sr, uy / sr, 0.0)
+        deb = (-vy * inv_n2 / sb, vx * inv_n2 / sb, 1.0 / sb)
+        q = inv_n2 * inv_n2 / sb
+        her = {(0, 0): -(1 - ux * ux) * inv_n / sr, (0, 1): ux * uy * inv_n / sr,
+               (1, 1): -(1 - uy * uy) * inv_n / sr}
+        heb = {(0, 0): -2.0 * vx * vy * q, (0, 1): (vx * vx - vy * vy) * q,
+               (1, 1): 2.0 * vx * vy * q}
+        dlg = tuple(-(er * der[i] + eb * deb[i]) for i in range(3))
+        kk = dr * ratio
+        da = tuple(kk * dlg[i] for i in range(3))
+        s = jnp.sum(wts * big_a, axis=1)
+        inv_s = 1.0 / s
+        value = jnp.sum(jnp.where(mask, lc[:, 0] + jnp.log(s), 0.0))
+        g = [jnp.sum(big_a * dw[i] + wts * da[i], axis=1) * inv_s for i in range(3)]
+        grad = jnp.stack([jnp.sum(jnp.where(mask, gi, 0.0)) for gi in g])
+        entries = {}
+        for i, j in _PAIRS:
+            hlg = -(der[i] * der[j] + deb[i] * deb[j])
+            if (i, j) in her:
+                hlg = hlg - er * her[(i, j)] - eb * heb[(i, j)]
+            hs = dw[i] * da[j] + da[i] * dw[j] + wts * kk * (dlg[i] * dlg[j] + hlg)
+            if (i, j) in hw:
+                hs = hs + big_a * hw[(i, j)]
+            hl = jnp.sum(hs, axis=1) * inv_s - g[i] * g[j]
+            entries[(i, j)] = entries[(j, i)] = jnp.sum(jnp.where(mask, hl, 0.0))
+        hess = jnp.stack([jnp.stack([entries[(i, j)] for j in range(3)]) for i in range(3)])
+        return value, grad, hess
+
+    return derivatives
 
 
 def _best_step(f, p, val, delta, scales, cap, clip_first: bool):
@@ -77,22 +182,16 @@ def refine_pose(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
         The refined ``(3,)`` pose.
     """
     terms = bilinear_terms(logodds, scan, params, spec)
+    derivatives = bilinear_derivatives(logodds, scan, params, spec)
 
     def f(p):
         return jnp.sum(terms(p))
 
-    def grad_with_value(p):
-        val, g = jax.value_and_grad(f)(p)
-        return g, (val, g)
-
-    # Forward-over-reverse: one pass gives the Hessian, the gradient and the value.
-    hess_grad_value = jax.jacfwd(grad_with_value, has_aux=True)
     cap = jnp.asarray(_REFINE_MAX_STEP, jnp.float32)
-
     scales = jnp.asarray(_REFINE_BACKTRACK, jnp.float32)
 
     def body(_, p):
-        h, (val, g) = hess_grad_value(p)
+        val, g, h = derivatives(p)
         # Saddle-free Newton: the curvature's magnitude in each eigendirection of -H, so the
         # step climbs also where eq. 4 is not concave (away from the peak's basin).
         lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))

@@ -178,6 +178,37 @@ def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p,
     return total
 
 
+def bilinear_log_likelihood(pose, logodds, ranges, bearings, mask, res, ox, oy, p):
+    """Eq. 4 with the bracket interpolated bilinearly over the four cells around each end
+    point (cell centres at integer cell coordinates), no occlusion test, summed over the
+    returns: ``sum_z log sum_c w_c ([1 - d r_c] lambda c + d r_c g_c)``."""
+    h, w = logodds.shape
+    x, y, phi = pose
+    total = 0.0
+    for rho, b, m in zip(ranges, bearings, mask):
+        if not m:
+            continue
+        fc = (x + rho * math.cos(phi + b) - ox) / res - 0.5
+        fr = (y + rho * math.sin(phi + b) - oy) / res - 0.5
+        c0, r0 = math.floor(fc), math.floor(fr)
+        tc, tr = fc - c0, fr - r0
+        lam_c = clutter_density(rho, p)
+        bracket = 0.0
+        for i, j, wt in ((r0, c0, (1 - tr) * (1 - tc)), (r0, c0 + 1, (1 - tr) * tc),
+                         (r0 + 1, c0, tr * (1 - tc)), (r0 + 1, c0 + 1, tr * tc)):
+            cx = ox + (j + 0.5) * res - x
+            cy = oy + (i + 0.5) * res - y
+            rn = math.hypot(cx, cy)
+            inside = 0 <= i < h and 0 <= j < w
+            d = p["p_d"] if inside and rn <= p["r_max"] else 0.0
+            r = 1.0 / (1.0 + math.exp(-logodds[i, j])) if inside else 0.0
+            g = math.exp(log_gauss2(rho, b, rn, math.atan2(cy, cx) - phi, p["sigma_r"],
+                                    p["sigma_b"]))
+            bracket += wt * ((1 - d * r) * lam_c + d * r * g)
+        total += math.log(bracket)
+    return total
+
+
 def systematic(u, weights, n):
     """Systematic resampling with offset u in [0, 1): loop over the pointers."""
     cdf = np.cumsum(weights) / np.sum(weights)

@@ -353,3 +353,86 @@ def test_no_recompile_for_new_params_or_new_log():
         run(jax.random.PRNGKey(seed), init(), jnp.zeros((3, 2)), scan, default_params(), spec)
         sizes.append(run._cache_size())
     assert sizes[1] == sizes[0]
+
+
+def _bilinear_case(seed, n_returns=None):
+    """A pose in the box room whose returns all end at least 1 % of a cell from a cell edge
+    (so float64 finite differences of the reference do not straddle a kink) and a map;
+    ``n_returns``: keep only that many of the returns."""
+    rng = np.random.default_rng(seed)
+    logodds = rng.normal(0, 2, GRID.shape)
+    for _ in range(500):
+        pose = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05),
+                         rng.uniform(-3, 3)])
+        ranges, bearings, mask = box_scan(rng, pose)
+        if n_returns is not None:
+            mask = mask & (np.cumsum(mask) <= n_returns)
+        a = pose[2] + bearings.astype(np.float64)
+        fc = (pose[0] + ranges * np.cos(a) - GRID.origin_x) / GRID.resolution - 0.5
+        fr = (pose[1] + ranges * np.sin(a) - GRID.origin_y) / GRID.resolution - 0.5
+        frac = np.concatenate([fc - np.floor(fc), fr - np.floor(fr)])[np.tile(mask, 2)]
+        if np.all((frac > 0.01) & (frac < 0.99)):
+            # float64 copies for the reference (NumPy 2 keeps float32 scalars in float32)
+            return pose, logodds, (ranges.astype(np.float64), bearings.astype(np.float64), mask)
+    raise AssertionError("no pose clear of the cell edges")
+
+
+def _scan32(ranges, bearings, mask):
+    return Scan(jnp.asarray(ranges, jnp.float32), jnp.asarray(bearings, jnp.float32),
+                jnp.asarray(mask))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bilinear_likelihood_matches_reference(seed):
+    """Eq. 4 with the bilinear bracket (the smooth objective of the refined and GMapping
+    proposals) against the float64 loop of npref.bilinear_log_likelihood."""
+    params = default_params()
+    pose, logodds, z = _bilinear_case(seed)
+    want = npref.bilinear_log_likelihood(pose, logodds, *z, GRID.resolution, GRID.origin_x,
+                                         GRID.origin_y, ref_params(params))
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, likelihood="bilinear")
+    got = float(measurement.log_likelihood(jnp.asarray(pose, jnp.float32),
+                                           jnp.asarray(logodds, jnp.float32), None,
+                                           _scan32(*z), params, spec))
+    assert abs(got - want) <= 1e-5 * abs(want) + 1e-3
+
+
+@pytest.mark.parametrize("seed, n_returns", [(0, None), (1, None), (2, None), (3, 1), (4, 1),
+                                             (5, 3)])
+def test_bilinear_derivatives_match_float64_finite_differences(seed, n_returns):
+    """refine.bilinear_derivatives (the hand-written gradient and Hessian the proposals' Newton
+    steps use) against central finite differences of the float64 reference, and against
+    automatic differentiation of the JAX likelihood."""
+    from jaxslam import refine
+
+    params = default_params()
+    pose, logodds, z = _bilinear_case(seed, n_returns)
+    rp = ref_params(params)
+
+    def f(q):
+        return npref.bilinear_log_likelihood(q, logodds, *z, GRID.resolution, GRID.origin_x,
+                                             GRID.origin_y, rp)
+
+    eye = np.eye(3)
+    h1, h2 = 1e-6, 1e-5
+    grad_fd = np.array([(f(pose + h1 * eye[i]) - f(pose - h1 * eye[i])) / (2 * h1)
+                        for i in range(3)])
+    hess_fd = np.array([[(f(pose + h2 * (eye[i] + eye[j])) - f(pose + h2 * (eye[i] - eye[j]))
+                          - f(pose - h2 * (eye[i] - eye[j])) + f(pose - h2 * (eye[i] + eye[j])))
+                         / (4 * h2 * h2) for j in range(3)] for i in range(3)])
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, refine_stride=1)
+    lo32 = jnp.asarray(logodds, jnp.float32)
+    scan = _scan32(*z)
+    p32 = jnp.asarray(pose, jnp.float32)
+    val, grad, hess = jax.jit(refine.bilinear_derivatives(lo32, scan, params, spec))(p32)
+    assert abs(float(val) - f(pose)) <= 1e-5 * abs(f(pose)) + 1e-3
+    assert np.abs(hess_fd).max() > 1e3  # a case with curvature to get wrong
+    # each entry to 2e-4 of its own scale (float32 sums of ~100 returns: ~1e-5 measured)
+    curv = np.sqrt(np.abs(np.diag(hess_fd)))
+    scale = np.outer(curv, curv)
+    assert np.all(np.abs(np.asarray(grad) - grad_fd) <= 2e-4 * curv), (grad, grad_fd)
+    assert np.all(np.abs(np.asarray(hess) - hess_fd) <= 2e-4 * scale), (hess, hess_fd)
+    # the same function differentiated automatically
+    terms = refine.bilinear_terms(lo32, scan, params, spec)
+    auto = np.asarray(jax.jit(jax.hessian(lambda q: jnp.sum(terms(q))))(p32))
+    assert np.all(np.abs(np.asarray(hess) - auto) <= 2e-4 * scale), (hess, auto)
