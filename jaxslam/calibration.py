@@ -36,9 +36,10 @@ What is differentiated, and what is not (and why):
   ``lw[a] - stop_gradient(lw[a]) - log S``, equal to ``-log S`` in value (forward pass
   unchanged) while their gradient carries the score of the ancestors, so the gradient of the
   summed log normalisers is an unbiased-in-the-limit estimate of the score.
-* No ``log(0)``: eq. 4 is evaluated in log space with ``logaddexp`` and the filter guards its
-  logs with ``maximum(., 1e-30)`` inside ``where``; :func:`value_and_grad` checks finiteness
-  in the tests.
+* No ``log(0)``: eq. 4's bracket is ``lambda c`` times a sum of at least ``1 - P_d > 0``
+  (:func:`jaxslam.measurement.log_likelihood_terms`), and the filter guards its other logs
+  with ``maximum(., 1e-30)`` inside ``where``; :func:`value_and_grad` checks finiteness in the
+  tests.
 
 Caution on what the objective can identify. Eq. 4 is the note's likelihood *up to a
 proportionality constant* (it is the particle weight); its normaliser omits the Poisson
