@@ -51,7 +51,7 @@ from jaxslam import measurement, motion
 from jaxslam.spec import FilterSpec, Params
 
 __all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal",
-           "gmapping_proposal"]
+           "gmapping_proposal", "noise_derivatives"]
 
 MAX_STEP = 3.0
 """The largest Newton step per coordinate, in standard deviations of the motion noise."""
@@ -181,6 +181,36 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
                        cov=cov)
 
 
+def noise_derivatives(pose, control, loglik_derivatives, params: Params, spec: FilterSpec):
+    """The proposal's target ``t(e)`` with its gradient and Hessian in the motion noise ``e``.
+
+    ``t(e) = l(move(pose, u, e)) / T + log N(e; 0, I)`` (:func:`gmapping_proposal`), from
+    ``loglik_derivatives: pose -> (l, grad l (3,), hess l (3, 3))`` by the chain rule:
+    ``grad t = J^T grad l / T - e``, ``hess t = (J^T (hess l) J + sum_k (grad l)_k hess
+    move_k) / T - I``, with ``J`` the motion's ``(3, D)`` Jacobian in ``e`` (it and the
+    motion's Hessian by automatic differentiation: a handful of operations per particle).
+
+    Returns:
+        ``e (D,) -> (t, gradient (D,), Hessian (D, D))``.
+    """
+    d = motion.noise_dim(spec.motion_model)
+    log_norm = -0.5 * d * math.log(2.0 * math.pi)
+
+    def move_e(e):
+        return motion.move(pose, control, params.motion_noise, e, spec.motion_model)
+
+    def derivatives(e):
+        val, g, h = loglik_derivatives(move_e(e))
+        jac = jax.jacfwd(move_e)(e)
+        curv = jax.hessian(move_e)(e)  # (3, D, D)
+        hess = jac.T @ h @ jac + jnp.einsum("k,kij->ij", g, curv)
+        return (measurement.tempered(val, params) - 0.5 * (e @ e) + log_norm,
+                measurement.tempered(jac.T @ g, params) - e,
+                measurement.tempered(hess, params) - jnp.eye(d, dtype=hess.dtype))
+
+    return derivatives
+
+
 IS_INFLATE = 2.0
 """``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
 
@@ -218,22 +248,8 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
         moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
         return measurement.tempered(loglik(moved), params) - 0.5 * (e @ e) + log_norm
 
-    derivatives = None
-    if loglik_derivatives is not None:
-        def move_e(e):
-            return motion.move(pose, control, params.motion_noise, e, spec.motion_model)
-
-        def derivatives(e):
-            # t = l(move(e)) / T - e.e / 2: grad = J^T grad l / T - e, hess = (J^T H J +
-            # sum_k (grad l)_k hess move_k) / T - I, J the motion's Jacobian in e.
-            val, g, h = loglik_derivatives(move_e(e))
-            jac = jax.jacfwd(move_e)(e)  # (3, D)
-            curv = jax.hessian(move_e)(e)  # (3, D, D)
-            hess = jac.T @ h @ jac + jnp.einsum("k,kij->ij", g, curv)
-            return (measurement.tempered(val, params) - 0.5 * (e @ e) + log_norm,
-                    measurement.tempered(jac.T @ g, params) - e,
-                    measurement.tempered(hess, params) - jnp.eye(d, dtype=hess.dtype))
-
+    derivatives = (None if loglik_derivatives is None else
+                   noise_derivatives(pose, control, loglik_derivatives, params, spec))
     inflate = IS_INFLATE if spec.proposal == "gmapping-is" else 1.0
     fit = gaussian_proposal(target, start, spec.refine_steps, normals, inflate=inflate,
                             backtrack=spec.proposal_backtrack, derivatives=derivatives)

@@ -282,3 +282,39 @@ def test_gmapping_with_the_odometry_model_uses_three_noise_coordinates():
     h = ax[1] - ax[0]
     exact = np.log(np.sum(np.exp(t - t.max())) * h ** 3) + t.max()
     assert abs(float(log_eta) - exact) < 0.05, (float(log_eta), exact)
+
+
+@pytest.mark.parametrize("model, control, noise", [
+    ("note", (0.1, 0.3), (0.05, 0.01, 0.02, 0.05)),
+    ("odometry", (0.1, 0.01, 0.2), (0.05, 0.02, 0.1, 0.01)),
+])
+def test_noise_derivatives_chain_rule_matches_autodiff(model, control, noise):
+    """proposal.noise_derivatives (the pose-space derivatives carried to the motion noise by
+    hand, as the filter's GMapping proposal uses them) against automatic differentiation of
+    the target t(e) = l(move(e)) / T + log N(e; 0, I) written out directly."""
+    spec = FilterSpec(grid=GridSpec(10, 10), n_particles=1, proposal="gmapping",
+                      motion_model=model)
+    params = default_params(motion_noise=noise, likelihood_temperature=15.0)
+    prior = jnp.asarray([0.45, 0.6, 0.3], jnp.float32)
+    u = jnp.asarray(control, jnp.float32)
+
+    def loglik(x):  # smooth, with cross terms and curvature in every coordinate
+        return (-((x[0] - 0.5) / 0.002) ** 2 - 300.0 * jnp.sin(4.0 * x[2]) * x[1]
+                + 4000.0 * x[0] * x[1] - (x[2] / 0.01) ** 2)
+
+    def pose_derivatives(x):
+        return loglik(x), jax.grad(loglik)(x), jax.hessian(loglik)(x)
+
+    d = motion.noise_dim(model)
+
+    def target(e):
+        moved = motion.move(prior, u, params.motion_noise, e, model)
+        return (loglik(moved) / params.likelihood_temperature - 0.5 * (e @ e)
+                - 0.5 * d * math.log(2 * math.pi))
+
+    e = jnp.asarray([0.7, -1.2, 0.4][:d], jnp.float32)
+    got = jax.jit(proposal.noise_derivatives(prior, u, pose_derivatives, params, spec))(e)
+    want = (target(e), jax.grad(target)(e), jax.hessian(target)(e))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-4)
+    assert np.abs(np.asarray(want[2]) + np.eye(d)).max() > 0.1  # the likelihood's part counts
