@@ -31,6 +31,7 @@ from jaxslam.se2 import atan2, wrap_angle
 from jaxslam.spec import FilterSpec, GridSpec, Params, Scan, SensorSpec
 
 __all__ = [
+    "bilinear_corners",
     "endpoints",
     "log_clutter",
     "log_g",
@@ -204,17 +205,15 @@ def ratio_sums(poses, scan: Scan, params: Params, spec: FilterSpec):
     return ratio.reshape((s,) + spec.grid.shape), nearest
 
 
-def _corners(xy, grid: GridSpec, how: str):
-    """Cells that carry a return's likelihood and their weights.
+def bilinear_corners(xy, grid: GridSpec):
+    """The four cells around each end point and their bilinear weights' two factors.
 
-    ``nearest``: the cell nearest the end point, weight 1 (the note). ``bilinear``: the four
-    cells around it with bilinear weights, which makes eq. 4 continuous in the pose.
-
-    Returns ``(rows, cols, weights)``, each ``(M, C)`` with C = 1 or 4.
+    Returns ``(rows, cols, w_row, w_col)``, each ``(M, 4)``, corners in the order ``(r0, c0),
+    (r0, c0 + 1), (r0 + 1, c0), (r0 + 1, c0 + 1)``; a corner's weight is ``w_row * w_col``,
+    ``w_row`` being ``1 - t_r`` or ``t_r`` and ``w_col`` ``1 - t_c`` or ``t_c`` with ``(t_c,
+    t_r)`` the end point's fractional cell coordinates (eq. 4's bilinear form, and
+    :func:`jaxslam.refine.bilinear_derivatives`, which differentiates the factors).
     """
-    if how == "nearest":
-        row, col = grid.cell_of(xy[..., 0], xy[..., 1])
-        return row[:, None], col[:, None], jnp.ones(row.shape + (1,), jnp.float32)
     fc, fr = grid.world_to_cell(xy[..., 0], xy[..., 1])
     c0 = jnp.floor(fc)
     r0 = jnp.floor(fr)
@@ -224,8 +223,25 @@ def _corners(xy, grid: GridSpec, how: str):
     r0 = r0.astype(jnp.int32)[:, None]
     rows = jnp.concatenate([r0, r0, r0 + 1, r0 + 1], axis=1)
     cols = jnp.concatenate([c0, c0 + 1, c0, c0 + 1], axis=1)
-    w = jnp.concatenate([(1 - tr) * (1 - tc), (1 - tr) * tc, tr * (1 - tc), tr * tc], axis=1)
-    return rows, cols, w
+    w_row = jnp.concatenate([1 - tr, 1 - tr, tr, tr], axis=1)
+    w_col = jnp.concatenate([1 - tc, tc, 1 - tc, tc], axis=1)
+    return rows, cols, w_row, w_col
+
+
+def _corners(xy, grid: GridSpec, how: str):
+    """Cells that carry a return's likelihood and their weights.
+
+    ``nearest``: the cell nearest the end point, weight 1 (the note). ``bilinear``: the four
+    cells around it with bilinear weights (:func:`bilinear_corners`), which makes eq. 4
+    continuous in the pose.
+
+    Returns ``(rows, cols, weights)``, each ``(M, C)`` with C = 1 or 4.
+    """
+    if how == "nearest":
+        row, col = grid.cell_of(xy[..., 0], xy[..., 1])
+        return row[:, None], col[:, None], jnp.ones(row.shape + (1,), jnp.float32)
+    rows, cols, w_row, w_col = bilinear_corners(xy, grid)
+    return rows, cols, w_row * w_col
 
 
 def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec: FilterSpec):

@@ -66,8 +66,8 @@ def bilinear_derivatives(logodds, scan: Scan, params: Params, spec: FilterSpec,
     are affine in ``(x, y)`` and trigonometric in ``phi``) and of ``log g_c`` (through
     ``|v|`` and ``atan2(v)``) in closed form. The cell each corner is and its ``d r_c`` are
     piecewise constant in the pose, as for automatic differentiation. Arguments as
-    :func:`bilinear_terms`; ``tests/jaxslam/test_refine.py`` checks all three against
-    automatic differentiation and float64 finite differences.
+    :func:`bilinear_terms`; ``tests/jaxslam/test_filter_reference.py`` checks all three
+    against float64 finite differences of a NumPy reference and automatic differentiation.
     """
     grid = spec.grid
     h, w = grid.shape
@@ -78,25 +78,18 @@ def bilinear_derivatives(logodds, scan: Scan, params: Params, spec: FilterSpec,
     rho, mask = scan.ranges, scan.mask
     sr, sb = params.sigma_r, params.sigma_b
     lc = measurement.log_clutter(rho, params, spec.sensor)[:, None]
-    # Corner order as measurement._corners: (r0, c0), (r0, c0 + 1), (r0 + 1, c0), (r0 + 1, c0 + 1);
-    # w_c = A(t_r) B(t_c) with A = 1 - t_r or t_r (A' = -1 or +1) and B likewise.
+    smooth = dataclasses.replace(spec, likelihood="bilinear", likelihood_vis_sigmas=None)
+    # The factors of a corner's weight w_c = A(t_r) B(t_c) (measurement.bilinear_corners):
+    # A = 1 - t_r or t_r, so A' = -1 or +1, and B likewise, corner by corner.
     a_sign = jnp.asarray([-1.0, -1.0, 1.0, 1.0], jnp.float32)
     b_sign = jnp.asarray([-1.0, 1.0, -1.0, 1.0], jnp.float32)
 
     def derivatives(pose):
-        ang = pose[2] + scan.bearings
-        ca, sa = jnp.cos(ang), jnp.sin(ang)
-        fc, fr = grid.world_to_cell(pose[0] + rho * ca, pose[1] + rho * sa)
-        c0f, r0f = jnp.floor(fc), jnp.floor(fr)
-        tc, tr = (fc - c0f)[:, None], (fr - r0f)[:, None]
-        c0, r0 = c0f.astype(jnp.int32)[:, None], r0f.astype(jnp.int32)[:, None]
-        rows = jnp.concatenate([r0, r0, r0 + 1, r0 + 1], axis=1)
-        cols = jnp.concatenate([c0, c0 + 1, c0, c0 + 1], axis=1)
-        wa = jnp.concatenate([1 - tr, 1 - tr, tr, tr], axis=1)
-        wb = jnp.concatenate([1 - tc, tc, 1 - tc, tc], axis=1)
+        rows, cols, wa, wb = measurement.bilinear_corners(measurement.endpoints(pose, scan), grid)
         wts = wa * wb
         # d t_c / d pose = (1, 0, -rho sin) / res, d t_r / d pose = (0, 1, rho cos) / res.
-        rc, rs = (rho * ca)[:, None] / res, (rho * sa)[:, None] / res
+        ang = pose[2] + scan.bearings
+        rc, rs = (rho * jnp.cos(ang))[:, None] / res, (rho * jnp.sin(ang))[:, None] / res
         da_b, a_db, da_db = a_sign * wb, wa * b_sign, a_sign * b_sign
         dw = (a_db / res, da_b / res, da_b * rc - a_db * rs)
         hw = {(0, 1): da_db / res ** 2, (0, 2): da_db * rc / res, (1, 2): -da_db * rs / res,
@@ -107,7 +100,8 @@ def bilinear_derivatives(logodds, scan: Scan, params: Params, spec: FilterSpec,
         inv_n = 1.0 / n
         inv_n2 = inv_n * inv_n
         ux, uy = vx * inv_n, vy * inv_n
-        inside = grid.contains(rows, cols) & (n2 <= spec.sensor.r_max ** 2)
+        inside = grid.contains(rows, cols) & measurement.likelihood_visibility(
+            vx, vy, None, params, smooth)
         occ = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
         dr = jnp.where(inside, params.p_d, 0.0) * occ
         er = (rho[:, None] - n) / sr

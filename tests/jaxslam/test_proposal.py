@@ -68,10 +68,6 @@ def test_gaussian_target_is_fitted_exactly():
     np.testing.assert_allclose(np.cov(draws.T), np.asarray(cov), rtol=0.05)
 
 
-# ------------------------------------------------------------------ one step, enumerated
-
-U = np.array([0.1, 0.2])
-NOISE = (0.3, 0.05, 0.3, 0.3)  # sigma_d = 0.04, sigma_dphi = 0.09 at U
 def test_backtracking_tries_the_given_step_fractions():
     """Hand-computed: ``t(e) = -sqrt(1 + |e|^2)`` from ``e = (1, 0)``. The gradient is
     ``(-1 / sqrt 2, 0)`` and the curvature along e1 ``-(1 + 1)^(-3/2) = -1 / (2 sqrt 2)``, so
@@ -96,6 +92,10 @@ def test_bad_backtrack_is_refused(bad):
         FilterSpec(grid=GridSpec(10, 10), proposal_backtrack=bad)
 
 
+# ------------------------------------------------------------------ one step, enumerated
+
+U = np.array([0.1, 0.2])
+NOISE = (0.3, 0.05, 0.3, 0.3)  # sigma_d = 0.04, sigma_dphi = 0.09 at U
 X0 = np.array([0.45, 0.6, 0.3])
 OFFSETS = np.array([[-0.03, 0.0, 0.0], [0.0, 0.02, 0.05], [0.02, -0.01, -0.05],
                     [0.05, 0.03, 0.1]])
