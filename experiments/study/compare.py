@@ -179,7 +179,10 @@ def first_run_paths(out: Path, runs: Sequence[RunSpec]) -> dict:
     return paths
 
 
-def _ci(diff: np.ndarray) -> tuple[float | None, float | None, float | None]:
+def mean_interval(diff) -> tuple[float | None, float | None, float | None]:
+    """``(mean, low, high)``: the mean of ``diff`` and its 95 % Student-t interval (``None``
+    where there are too few values)."""
+    diff = np.asarray(diff, dtype=np.float64)
     if diff.size == 0:
         return None, None, None
     mean = float(diff.mean())
@@ -210,7 +213,7 @@ def paired_table(runs: Sequence[RunSpec], metrics: Sequence[dict],
             pairs = [(float(m[k]), float(base[s][k])) for s, m in ms.items()
                      if s in base and m.get(k) is not None and base[s].get(k) is not None]
             d = np.array([a - b for a, b in pairs])
-            mean, lo, hi = _ci(d)
+            mean, lo, hi = mean_interval(d)
             row[f"{k}_diff"], row[f"{k}_ci_low"], row[f"{k}_ci_high"] = mean, lo, hi
             row[f"{k}_pairs"] = len(pairs)
         rows.append(row)

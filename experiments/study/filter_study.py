@@ -12,8 +12,11 @@ It prints per setting the means over the seeds of the mean position error (a.u.,
 the ESS median, the median number of distinct ancestors, the fraction of steps whose true pose
 lies in the particles' 95 % region (``pose_coverage_95``, chi-square(3) over ``(x, y, phi)``;
 ``pose_coverage_95_xy`` the same over the position, chi-square(2)), the map accuracy and the
-milliseconds per filter step (the chunks after the first, i.e. without compilation), and with
-``--json`` writes every run's metrics. ``--save DIR`` writes each run's estimates and the
+milliseconds per filter step (the chunks after the first, i.e. without compilation), then
+each later setting's mean difference to the first, paired by seed, with its 95 % Student-t
+interval; with ``--json`` it writes every run's metrics, and ``--tables FILE ...`` prints the
+tables of such files together (runs made by several processes, or by two commits, one in a
+worktree) without running anything. ``--save DIR`` writes each run's estimates and the
 filter's per-step diagnostics (``DIR/<setting>-seed<k>.npz``), which is how a refactor is
 checked bit for bit.
 """
@@ -33,7 +36,8 @@ import numpy as np
 
 from jaxslam.spec import FilterSpec
 
-__all__ = ["BASE", "FIELDS", "Setting", "main", "parse_setting", "run_one"]
+__all__ = ["BASE", "FIELDS", "Setting", "TABLE_KEYS", "main", "paired_rows", "parse_setting",
+           "print_tables", "run_one"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +169,72 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
     return m, result
 
 
+TABLE_KEYS = ("mean_position_error", "ess_median", "unique_ancestors_median",
+              "pose_coverage_95", "pose_coverage_95_xy", "error_over_spread_median",
+              "map_accuracy", "ms_per_step")
+"""The study's columns, in the order of its tables."""
+
+
+def paired_rows(runs: list[dict], keys=TABLE_KEYS) -> list[dict]:
+    """Per setting after the first (the reference), each key's mean difference to the
+    reference over the seeds both ran, with its 95 % Student-t interval.
+
+    Args:
+        runs: run metrics with ``setting`` and ``seed`` (as ``--json`` writes them).
+
+    Returns:
+        ``[{"setting", "pairs", key: (mean, low, high), ...}]``, the settings in the order
+        they first appear.
+    """
+    from experiments.study.compare import mean_interval
+
+    names = list(dict.fromkeys(r["setting"] for r in runs))
+    by = {(r["setting"], r["seed"]): r for r in runs}
+    rows = []
+    for name in names[1:]:
+        seeds = [s for (n, s) in by if n == name and (names[0], s) in by]
+        row = {"setting": name, "pairs": len(seeds)}
+        for k in keys:
+            row[k] = mean_interval([by[name, s][k] - by[names[0], s][k] for s in seeds])
+        rows.append(row)
+    return rows
+
+
+def print_tables(runs: list[dict], title: str) -> None:
+    """The means per setting, then the paired differences to the first setting."""
+    names = list(dict.fromkeys(r["setting"] for r in runs))
+    print(f"\n{title}: means over the seeds")
+    print("| setting | seeds | mean position error | ESS median | unique ancestors | coverage 95 % "
+          "| coverage 95 % (x, y) | error / spread | map accuracy | ms per step |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in names:
+        per = [r for r in runs if r["setting"] == name]
+        m = {k: float(np.mean([r[k] for r in per])) for k in TABLE_KEYS}
+        print(f"| {name} | {len(per)} | {m['mean_position_error']:.4f} | {m['ess_median']:.1f} | "
+              f"{m['unique_ancestors_median']:.1f} | {m['pose_coverage_95']:.3f} | "
+              f"{m['pose_coverage_95_xy']:.3f} | {m['error_over_spread_median']:.2f} | "
+              f"{m['map_accuracy']:.3f} | {m['ms_per_step']:.0f} |")
+    if len(names) < 2:
+        return
+
+    def cell(v, digits):
+        mean, lo, hi = v
+        if mean is None:
+            return "-"
+        if lo is None:
+            return f"{mean:+.{digits}f}"
+        return f"{mean:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+    print(f"\nminus {names[0]}, paired by seed (mean and 95 % t interval)")
+    print("| setting | pairs | mean position error | ESS median | pose coverage 95 % "
+          "| map accuracy | ms per step |")
+    print("|---|---|---|---|---|---|---|")
+    for row in paired_rows(runs):
+        print(f"| {row['setting']} | {row['pairs']} | {cell(row['mean_position_error'], 4)} | "
+              f"{cell(row['ess_median'], 2)} | {cell(row['pose_coverage_95'], 3)} | "
+              f"{cell(row['map_accuracy'], 3)} | {cell(row['ms_per_step'], 1)} |")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="loop")
@@ -173,8 +243,15 @@ def main(argv=None) -> int:
     p.add_argument("--setting", action="append", default=None,
                    help=f"name=value,... of {', '.join(FIELDS)} (repeatable; default: base)")
     p.add_argument("--json", metavar="FILE", help="write every run's metrics here")
+    p.add_argument("--tables", metavar="FILE", nargs="+",
+                   help="print the tables of earlier --json files (runs of several processes "
+                        "or commits together) and run nothing")
     p.add_argument("--save", metavar="DIR", help="write each run's estimates and diagnostics")
     args = p.parse_args(argv)
+    if args.tables:
+        runs = [r for f in args.tables for r in json.loads(Path(f).read_text())]
+        print_tables(runs, ", ".join(args.tables))
+        return 0
     try:
         settings = [parse_setting(s) for s in (args.setting or ["base"])]
         seeds = _seeds(args.seeds)
@@ -183,17 +260,17 @@ def main(argv=None) -> int:
         return 2
     from experiments.mapping import simulate_log
 
-    rows, runs = [], []
+    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         logs = {s: simulate_log(Path(tmp) / f"log{s}.npz", args.scenario, seed=s,
                                 steps=args.steps) for s in seeds}
         for st in settings:
-            per = []
             for s in seeds:
                 m, result = run_one(logs[s], st, s, steps=args.steps)
                 m.update(setting=st.name(), seed=s)
-                per.append(m)
                 runs.append(m)
+                if args.json:  # as it goes: an interrupted study keeps its finished runs
+                    Path(args.json).write_text(json.dumps(runs, indent=1))
                 print(f"  {st.name()} seed {s}: err {m['mean_position_error']:.4f} ess "
                       f"{m['ess_median']:.1f} anc {m['unique_ancestors_median']:.1f} cov "
                       f"{m['pose_coverage_95']:.3f} (xy {m['pose_coverage_95_xy']:.3f}) err/spread "
@@ -208,21 +285,7 @@ def main(argv=None) -> int:
                              unique_ancestors=result.unique_ancestors,
                              pose_covered=result.pose_covered, pose_mean=result.pose_mean,
                              pose_cov=result.pose_cov, true_map=result.true_map)
-            keys = ["mean_position_error", "ess_median", "unique_ancestors_median",
-                    "pose_coverage_95", "pose_coverage_95_xy", "error_over_spread_median",
-                    "map_accuracy", "ms_per_step"]
-            rows.append((st.name(), {k: float(np.mean([r[k] for r in per])) for k in keys}))
-    print(f"\n{args.scenario}, seeds {args.seeds}, means over the seeds")
-    print("| setting | mean position error | ESS median | unique ancestors | coverage 95 % "
-          "| coverage 95 % (x, y) | error / spread | map accuracy | ms per step |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for name, r in rows:
-        print(f"| {name} | {r['mean_position_error']:.4f} | {r['ess_median']:.1f} | "
-              f"{r['unique_ancestors_median']:.1f} | {r['pose_coverage_95']:.3f} | "
-              f"{r['pose_coverage_95_xy']:.3f} | {r['error_over_spread_median']:.2f} | "
-              f"{r['map_accuracy']:.3f} | {r['ms_per_step']:.0f} |")
-    if args.json:
-        Path(args.json).write_text(json.dumps(runs, indent=1))
+    print_tables(runs, f"{args.scenario}, seeds {args.seeds}")
     return 0
 
 

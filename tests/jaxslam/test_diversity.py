@@ -176,3 +176,39 @@ def test_ideal_coverage_of_a_finite_cloud_against_monte_carlo():
     assert ideal_coverage(40, dims=2) > ideal_coverage(40)
     with pytest.raises(ValueError, match="more than 3"):
         ideal_coverage(3)
+
+
+def _study_run(setting, seed, err, ess):
+    from experiments.study.filter_study import TABLE_KEYS
+
+    run = {k: 0.5 for k in TABLE_KEYS}
+    run.update(setting=setting, seed=seed, mean_position_error=err, ess_median=ess)
+    return run
+
+
+def test_study_pairs_settings_by_seed_with_a_t_interval_by_hand(tmp_path, capsys):
+    """The study's paired table: differences to the first setting over the seeds both ran
+    (seed 3 of the second setting has no partner and is left out), mean 2 and sd 1 over three
+    pairs, so the interval is 2 -+ t(0.975, 2) / sqrt(3) (t = 4.3027, by hand). ``--tables``
+    prints the same from the runs of two files."""
+    from experiments.study.filter_study import main, paired_rows
+
+    ref = [_study_run("base", s, 0.01 * s, 10.0) for s in range(3)]
+    other = [_study_run("temperature=15.0", s, 0.01 * s + d, 10.0 + d)
+             for s, d in ((0, 1.0), (1, 2.0), (2, 3.0), (3, 50.0))]
+    (row,) = paired_rows(ref + other)
+    assert row["setting"] == "temperature=15.0" and row["pairs"] == 3
+    half = 4.302652729911275 / math.sqrt(3)
+    for key in ("mean_position_error", "ess_median"):
+        mean, lo, hi = row[key]
+        assert mean == pytest.approx(2.0)
+        assert (lo, hi) == (pytest.approx(2.0 - half), pytest.approx(2.0 + half))
+    assert row["map_accuracy"] == (0.0, 0.0, 0.0)
+
+    import json
+    (tmp_path / "a.json").write_text(json.dumps(ref))
+    (tmp_path / "b.json").write_text(json.dumps(other))
+    assert main(["--tables", str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
+    out = capsys.readouterr().out
+    assert f"| temperature=15.0 | 3 | +2.0000 [{2 - half:+.4f}, {2 + half:+.4f}]" in out
+    assert "| temperature=15.0 | 4 | 14.0150 |" in out  # the means keep all four: 56.06 / 4
