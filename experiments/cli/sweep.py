@@ -58,7 +58,7 @@ def run(args) -> int:
     out = Path(args.out)
     with batch_scheduler(args) as scheduler:
         try:
-            table = run_sweep(base, args.alpha, args.planner, args.runs, out,
+            table, effect = run_sweep(base, args.alpha, args.planner, args.runs, out,
                               workers=args.workers, scheduler=scheduler)
         except BatchFailed as exc:
             return report_failures(exc, out, "jaxslam sweep")
@@ -70,5 +70,10 @@ def run(args) -> int:
               f"{g['steps']['mean']:8.1f} {g['final_entropy']['mean']:8.4f} "
               f"{100 * g['coverage']['mean']:8.1f}% {g['mean_position_error']['mean']:8.3f} "
               f"{g['mean_heading_error_deg']['mean']:8.2f}")
+    if effect is not None and effect["runs"]:
+        print(f"alpha changed the mission in {effect['runs_any_different']} of {effect['runs']} "
+              f"runs; all {len(effect['alphas'])} alphas made different missions in "
+              f"{effect['runs_all_distinct']} (distinct missions per run: "
+              f"{' '.join(map(str, effect['distinct_missions']))})")
     print(f"wrote {out}/sweep_table.csv, sweep_runs.csv, sweep_summary.json and sweep.png")
     return 0

@@ -154,6 +154,11 @@ def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
         assert m["terminated"]
     assert json.loads((out / "renyi/alpha_2/run_000/metrics.json").read_text())["alpha"] == 2.0
     assert (out / "sweep.png").is_file()
+    effect = json.loads((out / "sweep_summary.json").read_text())["alpha_effect"]
+    assert effect["alphas"] == [0.5, 2.0] and effect["runs"] == 1
+    same = ((out / "renyi/alpha_0.5/run_000/trajectory_true.tum").read_bytes()
+            == (out / "renyi/alpha_2/run_000/trajectory_true.tum").read_bytes())
+    assert effect["distinct_missions"] == [1 if same else 2]
     # Both alphas went through one trace of the reward (alpha is a traced parameter).
     cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=16, draws=2, eval_steps=2)
     spec = Mission(cfg).spec
@@ -169,6 +174,28 @@ def test_sweep_shares_one_compiled_reward_and_resumes(tmp_path):
 
 
 @pytest.mark.skipif(not procs.HAS_PROC, reason="needs Linux /proc")
+def test_alpha_effect_counts_distinct_missions_by_hand(tmp_path):
+    """``alpha_effect`` on hand-made run folders: three alphas, three run indices whose true
+    trajectories are all equal (1 mission), two equal and one different (2), all different
+    (3); the nearest planner's runs do not count."""
+    from experiments.batch.sweep import alpha_effect, sweep_runs
+
+    groups = sweep_runs(MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0)), [0.5, 1.0, 2.0],
+                        ["renyi", "nearest"], 3)
+    texts = {0: ("a", "a", "a"), 1: ("a", "a", "b"), 2: ("a", "b", "c")}
+    for (planner, _, rs), k in zip(groups, range(4)):
+        for i, r in enumerate(rs):
+            f = tmp_path / r.name / "trajectory_true.tum"
+            f.parent.mkdir(parents=True)
+            f.write_text("0 0 0 0 0 0 0 1\n" + (texts[i][k] if planner == "renyi" else "z"))
+    effect = alpha_effect(groups, tmp_path)
+    assert effect == dict(alphas=[0.5, 1.0, 2.0], runs=3, distinct_missions=[1, 2, 3],
+                          runs_all_distinct=1, runs_any_different=2)
+    (tmp_path / groups[1][2][0].name / "trajectory_true.tum").unlink()  # run 0 of alpha 1
+    assert alpha_effect(groups, tmp_path)["distinct_missions"] == [2, 3]
+    assert alpha_effect(groups[:1] + groups[3:], tmp_path) is None  # one alpha: no effect
+
+
 def test_workers_die_with_a_killed_mc(tmp_path):
     """SIGKILL the command mid-batch: the local cluster's worker processes must not run on.
 
