@@ -122,6 +122,18 @@ def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, g
     return lw, new_poses, new_maps, loglik
 
 
+def numpy_inputs(params, spec):
+    """``(p, grid)``: the model parameters and the grid geometry as :func:`numpy_step` takes
+    them (float64 values), from a ``Params`` and a ``FilterSpec``."""
+    p = {k: np.asarray(v, np.float64) for k, v in params._asdict().items()}
+    pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
+              sigma_r=float(p["sigma_r"]), sigma_b=float(p["sigma_b"]),
+              motion_noise=p["motion_noise"], clamp=float(p["logodds_clamp"]),
+              resample_threshold=float(p["resample_threshold"]), r_max=spec.sensor.r_max)
+    g = spec.grid
+    return pd, dict(res=g.resolution, ox=g.origin_x, oy=g.origin_y)
+
+
 def _fractions(text: str) -> tuple[float, ...]:
     return tuple(float(f) for f in text.split(","))
 
@@ -225,13 +237,8 @@ def main(argv=None) -> int:
     jax_ms = [1000 * float(np.median(t)) for t in times]
     compile_s = compile_times[0]
 
-    p = {k: np.asarray(v, np.float64) for k, v in params._asdict().items()}
-    pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
-              sigma_r=float(p["sigma_r"]), sigma_b=float(p["sigma_b"]),
-              motion_noise=p["motion_noise"], clamp=float(p["logodds_clamp"]),
-              resample_threshold=float(p["resample_threshold"]), r_max=spec.sensor.r_max)
+    pd, grid = numpy_inputs(params, spec)
     g = spec.grid
-    grid = dict(res=g.resolution, ox=g.origin_x, oy=g.origin_y)
     lw, poses, maps = (np.asarray(snapshot.log_weights, np.float64),
                        np.asarray(snapshot.poses, np.float64),
                        np.asarray(snapshot.logodds, np.float64))

@@ -97,16 +97,11 @@ def child(missions: int, repeats: int, particles: int = 40) -> dict:
 def numpy_child(repeats: int) -> dict:
     """The NumPy reference step of ``benchmarks/filter_step.py`` (one mission), median ms."""
     sys.path.insert(0, HERE)
-    from filter_step import _setup, numpy_step
+    from filter_step import _setup, numpy_inputs, numpy_step
 
     log, spec = _setup(40)
-    p = {k: np.asarray(v, np.float64) for k, v in log.sensor.params()._asdict().items()}
-    pd = dict(p_d=float(p["p_d"]), clutter_rate=float(p["clutter_rate"]),
-              sigma_r=float(p["sigma_r"]), sigma_b=float(p["sigma_b"]),
-              motion_noise=p["motion_noise"], clamp=float(p["logodds_clamp"]),
-              resample_threshold=float(p["resample_threshold"]), r_max=spec.sensor.r_max)
+    pd, grid = numpy_inputs(log.sensor.params(), spec)
     g = spec.grid
-    grid = dict(res=g.resolution, ox=g.origin_x, oy=g.origin_y)
     s = spec.n_particles
     lw = np.full(s, -np.log(s))
     poses = np.zeros((s, 3))
