@@ -59,7 +59,7 @@ def run(args) -> int:
     with batch_scheduler(args) as scheduler:
         try:
             table, effect = run_sweep(base, args.alpha, args.planner, args.runs, out,
-                              workers=args.workers, scheduler=scheduler)
+                                      workers=args.workers, scheduler=scheduler)
         except BatchFailed as exc:
             return report_failures(exc, out, "jaxslam sweep")
     print(f"{'planner':>12} {'alpha':>6} {'ended':>6} {'steps':>8} {'entropy':>8} "

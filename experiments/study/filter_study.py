@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import tempfile
 import time
@@ -235,6 +236,28 @@ def print_tables(runs: list[dict], title: str) -> None:
               f"{cell(row['map_accuracy'], 3)} | {cell(row['ms_per_step'], 1)} |")
 
 
+def _write_runs(path: Path, runs: list[dict]) -> None:
+    """``--json``'s file, replaced whole (a temporary file and ``os.replace``), so an
+    interrupted study leaves the runs written before, never half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(runs, indent=1))
+    os.replace(tmp, path)
+
+
+def _read_runs(path: Path) -> list[dict]:
+    """The runs of a ``--json`` file; ValueError naming the file when it is not one."""
+    try:
+        runs = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a study's --json file ({e})") from None
+    need = {"setting", "seed", *TABLE_KEYS}
+    if not isinstance(runs, list) or not all(isinstance(r, dict) and need <= r.keys()
+                                             for r in runs):
+        raise ValueError(f"{path}: not a study's --json file (a list of runs with "
+                         f"{', '.join(sorted(need))})")
+    return runs
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="loop")
@@ -249,7 +272,11 @@ def main(argv=None) -> int:
     p.add_argument("--save", metavar="DIR", help="write each run's estimates and diagnostics")
     args = p.parse_args(argv)
     if args.tables:
-        runs = [r for f in args.tables for r in json.loads(Path(f).read_text())]
+        try:
+            runs = [r for f in args.tables for r in _read_runs(Path(f))]
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         print_tables(runs, ", ".join(args.tables))
         return 0
     try:
@@ -270,7 +297,7 @@ def main(argv=None) -> int:
                 m.update(setting=st.name(), seed=s)
                 runs.append(m)
                 if args.json:  # as it goes: an interrupted study keeps its finished runs
-                    Path(args.json).write_text(json.dumps(runs, indent=1))
+                    _write_runs(Path(args.json), runs)
                 print(f"  {st.name()} seed {s}: err {m['mean_position_error']:.4f} ess "
                       f"{m['ess_median']:.1f} anc {m['unique_ancestors_median']:.1f} cov "
                       f"{m['pose_coverage_95']:.3f} (xy {m['pose_coverage_95_xy']:.3f}) err/spread "

@@ -212,3 +212,31 @@ def test_study_pairs_settings_by_seed_with_a_t_interval_by_hand(tmp_path, capsys
     out = capsys.readouterr().out
     assert f"| temperature=15.0 | 3 | +2.0000 [{2 - half:+.4f}, {2 + half:+.4f}]" in out
     assert "| temperature=15.0 | 4 | 14.0150 |" in out  # the means keep all four: 56.06 / 4
+    # A file that is not a study's runs is named in a clear error, not a traceback.
+    (tmp_path / "bad.json").write_text('{"runs": 3}')
+    (tmp_path / "cut.json").write_text(json.dumps(ref)[:40])
+    for bad in ("bad.json", "cut.json", "missing.json"):
+        assert main(["--tables", str(tmp_path / bad)]) == 2
+        assert f"{tmp_path / bad}: not a study's --json file" in capsys.readouterr().err
+
+
+def test_study_command_writes_its_runs_and_tables(tmp_path, capsys):
+    """The study end to end on 4 moves of the loop, one seed and two settings: ``--json``
+    holds both runs (written whole after each), the tables pair them (1 pair: no interval),
+    and ``--tables`` on that file prints the same paired row."""
+    import json
+
+    from experiments.study.filter_study import main
+
+    out = tmp_path / "runs.json"
+    argv = ["--scenario", "loop", "--seeds", "0", "--steps", "4", "--setting", "base",
+            "--setting", "temperature=15", "--json", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    runs = json.loads(out.read_text())
+    assert [(r["setting"], r["seed"]) for r in runs] == [("base", 0), ("temperature=15.0", 0)]
+    assert not list(tmp_path.glob(".*.tmp"))
+    paired = [line for line in printed.splitlines() if line.startswith("| temperature=15.0 | 1 |")]
+    assert len(paired) == 2  # the means row (1 seed) and the paired row (1 pair)
+    assert main(["--tables", str(out)]) == 0
+    assert paired[1] in capsys.readouterr().out
