@@ -1,8 +1,8 @@
 """Missions in lockstep: is one process stepping M missions' filters as one vmapped call faster
 than M processes stepping one each (issue 17, item 5)?
 
-The missions' filter (GMapping's proposal, 3 Newton steps, eq. 4 tempered by 15, S = 40) on
-the paper-office route of ``benchmarks/filter_step.py``. Each configuration runs in its own
+The missions' filter (``MissionConfig``'s defaults: GMapping's proposal, 3 Newton steps, eq. 4
+tempered by 15, S = 40) on the paper-office route of ``benchmarks/filter_step.py``. Each configuration runs in its own
 child process(es), warms up and compiles, then times ``--repeats`` steps (median):
 
 * ``separate, 1 core``: one process, one mission, pinned to one core;
@@ -46,14 +46,16 @@ def child(missions: int, repeats: int, particles: int = 40) -> dict:
     sys.path.insert(0, HERE)
     from filter_step import _setup
 
+    from experiments.mission import MissionConfig
     from jaxslam import filter as F
     from jaxslam.runtime import retain_freed_memory
     from jaxslam.spec import Scan
 
     retain_freed_memory()
     log, spec = _setup(particles)
-    spec = dataclasses.replace(spec, proposal="gmapping", refine_steps=3)
-    params = log.sensor.params()._replace(likelihood_temperature=jnp.float32(15.0))
+    # The missions' filter, from their configuration (the mission defaults, on the route's grid).
+    cfg = dataclasses.replace(MissionConfig(), particles=particles)
+    spec, params = cfg.filter_spec(spec.grid), cfg.params()
     ctrl = np.concatenate([np.zeros((1, 2)), log.controls]).astype(np.float32)
     scans = [np.asarray(a) for a in log.scans]
 

@@ -250,10 +250,8 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, inc
         idx = resampling.systematic(key_resample, jnp.exp(lw), s)
         a = lw[idx]
         n_unique = jnp.sum(jnp.zeros((s,), jnp.int32).at[idx].set(1), dtype=jnp.int32)
-        # The maps one at a time (a loop of dynamic slices): the same copy as ``m[idx]``, whose
-        # gather took 3x as long on the CPU (5.0 against 1.5 ms for the (40, 419, 338) stack).
-        maps = jax.lax.map(lambda i: jax.lax.dynamic_index_in_dim(m, i, keepdims=False), idx)
-        return a - jax.lax.stop_gradient(a) - math.log(s), p[idx], maps, n_unique
+        return (a - jax.lax.stop_gradient(a) - math.log(s), p[idx],
+                resampling.take_particles(m, idx), n_unique)
 
     log_w, poses, logodds, n_unique = jax.lax.cond(
         do_resample, resample, lambda args: args, (log_w, poses, logodds, jnp.int32(s)))

@@ -427,7 +427,8 @@ def _step(key, state: ReplayState, control, scan: Scan, params: Params, known, s
         lw, p, m = args
         idx = resampling.systematic(k2, jnp.exp(jax.lax.stop_gradient(lw)), s)
         a = lw[idx]
-        return a - jax.lax.stop_gradient(a) - math.log(s), p[idx], m[idx]
+        return (a - jax.lax.stop_gradient(a) - math.log(s), p[idx],
+                resampling.take_particles(m, idx))
 
     log_w, poses, logodds = jax.lax.cond(ess < params.resample_threshold * s, resample,
                                          lambda args: args, (log_w, poses, logodds))

@@ -189,4 +189,5 @@ def full_step(key, state: F.FilterState, inc, scan: Scan, beams: B.Beams, params
         ``(state, info, ancestors, poses_before)`` with the maps resampled.
     """
     lw, poses, update, info, idx, before = core_step(key, state, inc, scan, beams, params, spec)
-    return F.FilterState(lw, poses, B.apply_update(state.logodds, update)[idx]), info, idx, before
+    maps = resampling.take_particles(B.apply_update(state.logodds, update), idx)
+    return F.FilterState(lw, poses, maps), info, idx, before

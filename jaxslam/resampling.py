@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["systematic", "effective_sample_size", "normalise"]
+__all__ = ["systematic", "effective_sample_size", "normalise", "take_particles"]
 
 
 def normalise(log_weights):
@@ -39,3 +39,19 @@ def systematic(key, weights, num_samples: int):
     cdf = cdf / cdf[-1]
     idx = jnp.searchsorted(cdf, pointers, side="right")
     return jnp.clip(idx, 0, weights.shape[0] - 1).astype(jnp.int32)
+
+
+def take_particles(stack, idx):
+    """``stack[idx]`` for a stack of per-particle arrays (the maps: ``(S, H, W)``), as a loop of
+    dynamic slices: the same copy, which as one XLA gather took 3x as long on the CPU (5.0
+    against 1.5 ms for the ``(40, 419, 338)`` stack; ``docs/decisions.md``). Small arrays
+    (weights, poses) index directly.
+
+    Args:
+        stack: ``(S, ...)``.
+        idx: ``(N,)`` int indices into the leading axis (from :func:`systematic`).
+
+    Returns:
+        ``(N, ...)``.
+    """
+    return jax.lax.map(lambda i: jax.lax.dynamic_index_in_dim(stack, i, keepdims=False), idx)

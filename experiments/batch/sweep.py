@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import os
 from pathlib import Path
 
@@ -80,7 +79,7 @@ def alpha_effect(groups, out_root) -> dict | None:
         paths = [Path(out_root) / rs[i].name / "trajectory_true.tum" for _, rs in renyi]
         if not all(f.is_file() for f in paths):
             continue
-        counts.append(len({hashlib.sha256(f.read_bytes()).hexdigest() for f in paths}))
+        counts.append(len({f.read_bytes() for f in paths}))
     return dict(alphas=[a for a, _ in renyi], runs=len(counts), distinct_missions=counts,
                 runs_all_distinct=sum(c == len(renyi) for c in counts),
                 runs_any_different=sum(c > 1 for c in counts))

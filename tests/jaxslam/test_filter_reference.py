@@ -213,6 +213,24 @@ def test_vmapped_step_equals_single_particle_steps():
         np.testing.assert_allclose(float(info.log_likelihoods[i]), float(ll), rtol=1e-5)
 
 
+def test_take_particles_is_numpy_indexing_and_its_gradient_a_scatter_add():
+    """``resampling.take_particles`` (the maps' resampling copy) against NumPy fancy indexing,
+    with repeated and missing indices, and its gradient against ``np.add.at`` of the
+    cotangent (what the calibration's gradients through resampling rely on)."""
+    rng = np.random.default_rng(3)
+    stack = rng.standard_normal((5, 4, 3)).astype(np.float32)
+    idx = np.array([4, 0, 0, 2, 4, 4], np.int32)
+    got = np.asarray(resampling.take_particles(jnp.asarray(stack), jnp.asarray(idx)))
+    np.testing.assert_array_equal(got, stack[idx])
+    cot = rng.standard_normal((6, 4, 3)).astype(np.float32)
+    _, vjp = jax.vjp(lambda m: resampling.take_particles(m, jnp.asarray(idx)),
+                     jnp.asarray(stack))
+    want = np.zeros_like(stack)
+    np.add.at(want, idx, cot)
+    np.testing.assert_allclose(np.asarray(vjp(jnp.asarray(cot))[0]), want, rtol=1e-6,
+                               atol=1e-6)
+
+
 def test_systematic_matches_reference_and_is_unbiased():
     rng = np.random.default_rng(0)
     w = rng.dirichlet(np.ones(10))
