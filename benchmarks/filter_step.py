@@ -138,8 +138,21 @@ def _fractions(text: str) -> tuple[float, ...]:
     return tuple(float(f) for f in text.split(","))
 
 
+def _offsets(text: str) -> tuple[float, ...]:
+    """``none``, ``N@H`` (N offsets evenly from -H to H) or ``F,F,...``."""
+    if text == "none":
+        return ()
+    if "@" in text:
+        n, h = text.split("@")
+        return tuple(float(v) for v in np.linspace(-float(h), float(h), int(n)))
+    return tuple(float(f) for f in text.split(","))
+
+
 def _trials(spec) -> str:
-    return ",".join(f"{f:g}" for f in spec.proposal_backtrack)
+    text = ",".join(f"{f:g}" for f in spec.proposal_backtrack)
+    if spec.proposal_starts:
+        text += " starts " + ",".join(f"{f:g}" for f in spec.proposal_starts)
+    return text
 
 
 def _setup(n_particles: int):
@@ -170,6 +183,13 @@ def main(argv=None) -> int:
                     help="the gmapping proposal's tried step fractions "
                          "(FilterSpec.proposal_backtrack); several: one row each, timed "
                          "alternately in this process")
+    ap.add_argument("--proposal-starts", nargs="+", type=_offsets, default=None,
+                    metavar="N@H",
+                    help="extra starts of the gmapping proposal's search "
+                         "(FilterSpec.proposal_starts, heading-noise offsets: N@H is N "
+                         "offsets evenly from -H to H, or F,F,...); several: one row each "
+                         "('none' for no extra start), timed alternately with the "
+                         "--proposal-backtrack rows")
     ap.add_argument("--weight-stride", type=int, default=1,
                     help="FilterSpec.weight_stride: weights on every k-th return")
     ap.add_argument("--likelihood-temperature", type=float, default=1.0,
@@ -195,6 +215,9 @@ def main(argv=None) -> int:
                                refine_stride=args.refine_stride, proposal=args.proposal,
                                weight_stride=args.weight_stride)
     specs = [dataclasses.replace(spec, proposal_backtrack=bt) for bt in args.proposal_backtrack]
+    if args.proposal_starts is not None:
+        specs = [dataclasses.replace(sp, proposal_starts=st) for sp in specs
+                 for st in args.proposal_starts]
     params = log.sensor.params()._replace(
         likelihood_temperature=jnp.float32(args.likelihood_temperature))
     key = jax.random.PRNGKey(0)

@@ -22,8 +22,8 @@ import jax.numpy as jnp
 
 from jaxslam import se2
 
-__all__ = ["check_control", "control_dim", "log_density", "move", "noise_dim", "noise_std",
-           "sample", "sample_from_normals"]
+__all__ = ["check_control", "control_dim", "heading_noise_index", "log_density", "move",
+           "noise_dim", "noise_std", "sample", "sample_from_normals"]
 
 _DIMS = {"note": (2, 2), "odometry": (3, 3)}  # (control, noise) dimensions per model
 
@@ -42,6 +42,13 @@ def control_dim(model: str) -> int:
 def noise_dim(model: str) -> int:
     """Standard normals per move under a motion model: 2 for ``"note"``, 3 for ``"odometry"``."""
     return _dims(model)[1]
+
+
+def heading_noise_index(model: str) -> int:
+    """Which standard normal of a move turns the heading without moving the position's mean:
+    ``dphi'``'s (1) for ``"note"``, the second rotation's (2) for ``"odometry"``."""
+    _dims(model)
+    return 1 if model == "note" else 2
 
 
 def check_control(control, model: str) -> None:

@@ -50,8 +50,8 @@ import jax.numpy as jnp
 from jaxslam import measurement, motion
 from jaxslam.spec import FilterSpec, Params
 
-__all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "gaussian_proposal",
-           "gmapping_proposal", "noise_derivatives"]
+__all__ = ["BACKTRACK", "IS_INFLATE", "MAX_STEP", "ProposalFit", "best_start",
+           "gaussian_proposal", "gmapping_proposal", "noise_derivatives"]
 
 MAX_STEP = 3.0
 """The largest Newton step per coordinate, in standard deviations of the motion noise."""
@@ -211,6 +211,19 @@ def noise_derivatives(pose, control, loglik_derivatives, params: Params, spec: F
     return derivatives
 
 
+def best_start(log_target, start, offsets, heading: int):
+    """The best of ``start`` and the points ``offsets`` (in the heading noise's standard
+    deviations, the other coordinates at the motion's mean 0) by ``log_target``
+    (``FilterSpec.proposal_starts``). ``(D,) -> (D,)``."""
+    d = start.shape[-1]
+    grid = jnp.zeros((len(offsets), d), jnp.float32).at[:, heading].set(
+        jnp.asarray(offsets, jnp.float32))
+    cands = jnp.concatenate([jnp.asarray(start, jnp.float32)[None, :], grid], axis=0)
+    vals = jax.vmap(log_target)(cands)
+    vals = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
+    return cands[jnp.argmax(vals)]
+
+
 IS_INFLATE = 2.0
 """``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
 
@@ -250,6 +263,9 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
 
     derivatives = (None if loglik_derivatives is None else
                    noise_derivatives(pose, control, loglik_derivatives, params, spec))
+    if spec.proposal_starts:
+        start = best_start(target, start, spec.proposal_starts,
+                           motion.heading_noise_index(spec.motion_model))
     inflate = IS_INFLATE if spec.proposal == "gmapping-is" else 1.0
     fit = gaussian_proposal(target, start, spec.refine_steps, normals, inflate=inflate,
                             backtrack=spec.proposal_backtrack, derivatives=derivatives)

@@ -309,6 +309,13 @@ class FilterSpec:
             step and a quarter of it. ``(1.0, 0.5, 0.25, 0.125)``, the default until
             2026-12-23, evaluates the target at twice as many points for the same accuracy
             on the loop route (15 seeds, ``docs/decisions.md``).
+        proposal_starts: extra starting points of the ``"gmapping"`` proposal's Newton search,
+            as offsets of the heading noise from the motion model's mean, in its standard
+            deviations (``()``, default: the search starts from the particle's motion-model
+            draw only). The target is evaluated at the draw and at every offset, and the
+            search starts from the best: eq. 4 in the heading is rugged at the scale of a cell
+            seen from the robot (about 2 degrees at 0.6 a.u.), and a local search from one draw
+            stays in the nearest of its modes.
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. ``None`` (default) drops the occlusion test from eq. 4: ``d_n = P_d`` for
@@ -340,6 +347,7 @@ class FilterSpec:
     proposal: str = "motion"
     weight_stride: int = 1
     proposal_backtrack: tuple[float, ...] = (1.0, 0.25)
+    proposal_starts: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -362,6 +370,11 @@ class FilterSpec:
                 or not all(isinstance(f, (int, float)) and 0.0 < f <= 4.0 for f in bt)):
             raise ValueError(f"proposal_backtrack must be a non-empty tuple of step fractions "
                              f"in (0, 4], got {bt!r}")
+        st = self.proposal_starts
+        if (not isinstance(st, tuple)
+                or not all(isinstance(f, (int, float)) and math.isfinite(f) for f in st)):
+            raise ValueError(f"proposal_starts must be a tuple of finite offsets (standard "
+                             f"deviations of the heading noise), got {st!r}")
         if self.proposal not in PROPOSALS:
             raise ValueError(f"proposal must be one of {', '.join(PROPOSALS)}, "
                              f"got {self.proposal!r}")

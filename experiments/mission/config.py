@@ -43,6 +43,21 @@ __all__ = [
 ]
 
 REWARD_VARIANTS = ("eq7", "joint")
+
+
+def parse_starts(text: str) -> tuple[float, ...]:
+    """``"-2,-1,0,1,2"`` -> ``(-2.0, -1.0, 0.0, 1.0, 2.0)`` (``FilterSpec.proposal_starts``)."""
+    return tuple(float(f) for f in str(text).replace(":", ",").split(",") if f.strip())
+
+
+def _check_starts(text) -> str | None:
+    if not isinstance(text, str):
+        return "a comma-separated list of numbers"
+    try:
+        values = parse_starts(text)
+    except ValueError:
+        return "a comma-separated list of numbers"
+    return None if all(math.isfinite(v) for v in values) else "finite numbers"
 ESTIMATORS = ("mean", "eq6")
 RETURN_MODELS = ("cell_centre", "exact")
 
@@ -112,6 +127,10 @@ class MissionConfig:
                            "refine_steps > 0, weights uncorrected) or gmapping / gmapping-is "
                            "(GMapping's improved proposal with its importance weights)",
                            choices=PROPOSALS)
+    proposal_starts: str = option("", "extra starts of the gmapping proposal's search, as "
+                                  "heading-noise offsets in standard deviations, comma "
+                                  "separated (e.g. -2,-1,0,1,2); empty: from the motion "
+                                  "draw only", check=lambda v: _check_starts(v))
     weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
                                 "correlated beams); the map update uses all", int_at_least(1))
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
@@ -199,7 +218,8 @@ class MissionConfig:
                           refine_method=self.refine_method,
                           refine_stride=int(self.refine_stride),
                           gate_cells=int(self.gate_cells), proposal=self.proposal,
-                          weight_stride=int(self.weight_stride))
+                          weight_stride=int(self.weight_stride),
+                          proposal_starts=parse_starts(self.proposal_starts))
 
     def params(self):
         """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""

@@ -56,6 +56,9 @@ class Setting:
         backtrack: ``FilterSpec.proposal_backtrack`` as ``"1:0.25"`` (the GMapping
             proposal's tried step fractions; default the spec's; ``"1:0.5:0.25:0.125"`` the
             default until 2026-12-23).
+        starts: ``FilterSpec.proposal_starts`` as ``"-2:-1:0:1:2"`` (extra starts of the
+            GMapping proposal's search, in standard deviations of the heading noise; empty:
+            none).
     """
 
     proposal: str = "motion"
@@ -67,6 +70,7 @@ class Setting:
     threshold: float = 0.5
     motion_scale: float = 1.0
     backtrack: str = ":".join(f"{f:g}" for f in FilterSpec.proposal_backtrack)
+    starts: str = ""
 
     def name(self) -> str:
         base = Setting()
@@ -140,7 +144,9 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
                                refine_stride=setting.refine_stride,
                                weight_stride=setting.weight_stride, proposal=setting.proposal,
                                proposal_backtrack=tuple(
-                                   float(f) for f in setting.backtrack.split(":")))
+                                   float(f) for f in setting.backtrack.split(":")),
+                               proposal_starts=tuple(
+                                   float(f) for f in setting.starts.split(":") if f))
     base = log.sensor.params()
     params = base._replace(
         likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,

@@ -330,3 +330,18 @@ def test_follow_rejects_bad_waypoints():
         m.follow([[np.nan, 0.0]])
     with pytest.raises(ValueError, match="kind"):
         m.follow([[0.5, 0.0]], kind="wander")
+
+
+def test_proposal_starts_option_reaches_the_filter_spec_and_bad_ones_are_named():
+    """``--proposal-starts=-2,0,2`` is ``FilterSpec.proposal_starts == (-2, 0, 2)``; the
+    default is no extra start; a list that does not parse is refused by name."""
+    from experiments.errors import UserError
+
+    grid = GridSpec(20, 20)
+    assert MissionConfig().filter_spec(grid).proposal_starts == ()
+    cfg = MissionConfig(proposal_starts="-2,0,2")
+    cfg.validate()
+    assert cfg.filter_spec(grid).proposal_starts == (-2.0, 0.0, 2.0)
+    for bad in ("abc", "1,nan", "1,,x"):
+        with pytest.raises(UserError, match="proposal_starts|proposal-starts"):
+            MissionConfig(proposal_starts=bad).validate()

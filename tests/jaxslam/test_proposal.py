@@ -318,3 +318,67 @@ def test_noise_derivatives_chain_rule_matches_autodiff(model, control, noise):
     for g, w in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-4)
     assert np.abs(np.asarray(want[2]) + np.eye(d)).max() > 0.1  # the likelihood's part counts
+
+
+# ------------------------------------------------------------------ extra starts of the search
+
+def _rugged(e):
+    """A target with a narrow mode at e_phi = 0 next to a broad prior basin: the bowl of a
+    standard normal plus a well of depth 6 and width 0.25 around e_phi = 1.6 (in standard
+    deviations): eq. 4's rugged heading in miniature."""
+    well = 6.0 * jnp.exp(-0.5 * ((e[1] - 1.6) / 0.25) ** 2)
+    return -0.5 * (e @ e) + well
+
+
+def test_extra_starts_find_the_mode_a_local_search_misses():
+    """From the prior mean the Newton steps stay in the bowl (the well is invisible there);
+    with starts every 0.5 from -2.5 to 2.5 the search starts at 1.5, inside the well, and
+    ends at its mode, which enumeration on a fine grid (float64) puts at the global maximum."""
+    start = jnp.zeros(2, jnp.float32)
+    grid = np.linspace(-4.0, 4.0, 80001)
+    vals = -0.5 * grid ** 2 + 6.0 * np.exp(-0.5 * ((grid - 1.6) / 0.25) ** 2)
+    best = grid[np.argmax(vals)]
+    assert 1.5 < best < 1.6
+    offsets = tuple(float(v) for v in np.arange(-2.5, 2.51, 0.5))
+    chosen = proposal.best_start(_rugged, start, offsets, heading=1)
+    np.testing.assert_allclose(np.asarray(chosen), [0.0, 1.5], atol=1e-6)
+    mode_plain, _, _ = proposal._newton_mode(_rugged, start, 6)
+    mode_multi, _, _ = proposal._newton_mode(_rugged, chosen, 6)
+    assert abs(float(mode_plain[1])) < 0.05
+    np.testing.assert_allclose(float(mode_multi[1]), best, atol=2e-3)
+    assert float(_rugged(mode_multi)) > float(_rugged(mode_plain)) + 3.0
+
+
+def test_extra_starts_keep_the_draw_when_it_is_best():
+    """The draw itself is a candidate: where it scores above every grid point it is kept."""
+    draw = jnp.asarray([0.2, 1.58], jnp.float32)
+    chosen = proposal.best_start(_rugged, draw, (-1.0, 0.0, 1.0), heading=1)
+    np.testing.assert_array_equal(np.asarray(chosen), np.asarray(draw))
+    assert motion.heading_noise_index("note") == 1
+    assert motion.heading_noise_index("odometry") == 2
+
+
+def test_filter_step_runs_with_extra_starts():
+    """``proposal_starts=()`` is the default spec; with starts the filter step compiles and
+    gives finite poses and weights (the search itself: the two tests above)."""
+    grid = GridSpec(40, 40, resolution=0.05, origin_x=-1.0, origin_y=-1.0)
+    base = FilterSpec(grid=grid, n_particles=8, proposal="gmapping", refine_steps=2)
+    assert base.proposal_starts == ()
+    multi = dataclasses.replace(base, proposal_starts=(-1.0, 0.0, 1.0))
+    params = default_params()
+    m = 16
+    ranges = jnp.full((m,), 0.6, jnp.float32)
+    bearings = jnp.linspace(-math.pi, math.pi, m, endpoint=False).astype(jnp.float32)
+    scan = Scan(ranges=ranges, bearings=bearings, mask=jnp.ones((m,), bool))
+    init, step = F.make_filter(multi, donate=False)
+    state = init()
+    state, _ = step(jax.random.key(1), state, jnp.zeros(2), scan, params)
+    state, info = step(jax.random.key(2), state, jnp.asarray([0.0, 0.5]), scan, params)
+    assert np.all(np.isfinite(np.asarray(state.poses)))
+    assert np.all(np.isfinite(np.asarray(info.log_likelihoods)))
+
+
+@pytest.mark.parametrize("bad", [[1.0], (float("nan"),), (1.0, float("inf")), ("a",)])
+def test_bad_starts_are_refused(bad):
+    with pytest.raises(ValueError, match="proposal_starts"):
+        FilterSpec(grid=GridSpec(10, 10), proposal_starts=bad)
