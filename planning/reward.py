@@ -166,7 +166,7 @@ def _scan_terms(scan, params: Params, spec: FilterSpec):
             measurement.log_clutter(scan.ranges, params, spec.sensor))
 
 
-def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Params,
+def _log_likelihood_fast(pose, trig, logodds_flat, base, depth, scan, pre, params: Params,
                          vspec: FilterSpec):
     """Eq. 4 (nearest cell): :func:`jaxslam.measurement.log_likelihood` up to float32 rounding.
 
@@ -184,12 +184,13 @@ def _log_likelihood_fast(pose, logodds_flat, base, depth, scan, pre, params: Par
     more per evaluation.
 
     Args:
-        pose: ``(3,)``; logodds_flat: ``(S*H*W,)`` stacked maps, this one at ``base``;
+        pose: ``(3,)``; trig: ``(cos, sin)`` of its heading; logodds_flat: ``(S*H*W,)``
+        stacked maps, this one at ``base``;
         depth: ``(N,)``; scan: ``(M,)``; pre: :func:`_scan_terms` of the scan.
     """
     grid = vspec.grid
     cb, sb, lc = pre
-    cp, sp = jnp.cos(pose[2]), jnp.sin(pose[2])
+    cp, sp = trig
     ux = cp * cb - sp * sb
     uy = sp * cb + cp * sb
     ex = pose[0] + scan.ranges * ux
@@ -267,14 +268,18 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         d, lam1 = joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, params,
                                             vspec, settings.joint_base)
         return step_reward_from_draws(d, lam1, settings.estimator)  # eq. 6
-    pre = jax.vmap(_scan_terms, in_axes=(0, None, None))(scans, params, spec)
     # Eq. 4 of every draw under every particle, (S, J).
     lo_flat = logodds.reshape(-1)
     if spec.likelihood == "nearest":
+        # Loops, so that their outputs are materialised: fused into eq. 4's per-return loop,
+        # XLA computed these sines and cosines again for every (particle, draw, return)
+        # (docs/jax-cpu-notes.md).
+        trig = jax.lax.map(lambda h: (jnp.cos(h), jnp.sin(h)), poses[:, 2])
+        pre = jax.lax.map(lambda sc: _scan_terms(sc, params, spec), scans)
         per_draw = jax.vmap(_log_likelihood_fast,
-                            in_axes=(None, None, None, None, 0, 0, None, None))
-        log_lik = jax.vmap(per_draw, in_axes=(0, None, 0, 0, None, None, None, None))(
-            poses, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
+                            in_axes=(None, None, None, None, None, 0, 0, None, None))
+        log_lik = jax.vmap(per_draw, in_axes=(0, 0, None, 0, 0, None, None, None, None))(
+            poses, trig, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
     else:  # the library's eq. 4 (bilinear), vmapped
         depth_l = depth if depth.shape[-1] == vspec.sensor.n_vis_bins else jnp.full(
             (spec.n_particles, vspec.sensor.n_vis_bins), 1e6, jnp.float32)
