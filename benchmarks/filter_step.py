@@ -145,7 +145,9 @@ def _offsets(text: str) -> tuple[float, ...]:
     if "@" in text:
         n, h = text.split("@")
         return tuple(float(v) for v in np.linspace(-float(h), float(h), int(n)))
-    return tuple(float(f) for f in text.split(","))
+    from experiments.mission.config import parse_starts
+
+    return parse_starts(text)
 
 
 def _trials(spec) -> str:

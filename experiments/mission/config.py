@@ -43,6 +43,8 @@ __all__ = [
 ]
 
 REWARD_VARIANTS = ("eq7", "joint")
+ESTIMATORS = ("mean", "eq6")
+RETURN_MODELS = ("cell_centre", "exact")
 
 
 def parse_starts(text: str) -> tuple[float, ...]:
@@ -58,8 +60,7 @@ def _check_starts(text) -> str | None:
     except ValueError:
         return "a comma-separated list of numbers"
     return None if all(math.isfinite(v) for v in values) else "finite numbers"
-ESTIMATORS = ("mean", "eq6")
-RETURN_MODELS = ("cell_centre", "exact")
+
 
 @dataclasses.dataclass(frozen=True)
 class MissionConfig:
@@ -130,7 +131,7 @@ class MissionConfig:
     proposal_starts: str = option("", "extra starts of the gmapping proposal's search, as "
                                   "heading-noise offsets in standard deviations, comma "
                                   "separated (e.g. -2,-1,0,1,2); empty: from the motion "
-                                  "draw only", check=lambda v: _check_starts(v))
+                                  "draw only", check=_check_starts)
     weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
                                 "correlated beams); the map update uses all", int_at_least(1))
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "

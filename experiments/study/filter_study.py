@@ -137,6 +137,7 @@ def _seeds(text: str) -> list[int]:
 def run_one(log, setting: Setting, seed: int, steps: int | None = None):
     """Run the filter over ``log`` with one setting; ``(metrics dict, MappingResult)``."""
     from experiments.mapping import filter_spec_for_log, map_log, score
+    from experiments.mission.config import parse_starts
     from jaxslam import filter as F
 
     spec = filter_spec_for_log(log, n_particles=setting.particles,
@@ -145,8 +146,7 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
                                weight_stride=setting.weight_stride, proposal=setting.proposal,
                                proposal_backtrack=tuple(
                                    float(f) for f in setting.backtrack.split(":")),
-                               proposal_starts=tuple(
-                                   float(f) for f in setting.starts.split(":") if f))
+                               proposal_starts=parse_starts(setting.starts))
     base = log.sensor.params()
     params = base._replace(
         likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,

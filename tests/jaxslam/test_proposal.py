@@ -358,9 +358,11 @@ def test_extra_starts_keep_the_draw_when_it_is_best():
     assert motion.heading_noise_index("odometry") == 2
 
 
-def test_filter_step_runs_with_extra_starts():
-    """``proposal_starts=()`` is the default spec; with starts the filter step compiles and
-    gives finite poses and weights (the search itself: the two tests above)."""
+def test_filter_step_searches_from_the_extra_starts():
+    """The filter step takes ``FilterSpec.proposal_starts`` into its search: on a ring of equal
+    ranges turned in place, the prior's mean (offset 0, the position at the ring's centre)
+    scores above the particles' draws, so the same keys give other poses than without
+    starts; both runs give finite poses and weights."""
     grid = GridSpec(40, 40, resolution=0.05, origin_x=-1.0, origin_y=-1.0)
     base = FilterSpec(grid=grid, n_particles=8, proposal="gmapping", refine_steps=2)
     assert base.proposal_starts == ()
@@ -370,12 +372,16 @@ def test_filter_step_runs_with_extra_starts():
     ranges = jnp.full((m,), 0.6, jnp.float32)
     bearings = jnp.linspace(-math.pi, math.pi, m, endpoint=False).astype(jnp.float32)
     scan = Scan(ranges=ranges, bearings=bearings, mask=jnp.ones((m,), bool))
-    init, step = F.make_filter(multi, donate=False)
-    state = init()
-    state, _ = step(jax.random.key(1), state, jnp.zeros(2), scan, params)
-    state, info = step(jax.random.key(2), state, jnp.asarray([0.0, 0.5]), scan, params)
-    assert np.all(np.isfinite(np.asarray(state.poses)))
-    assert np.all(np.isfinite(np.asarray(info.log_likelihoods)))
+    poses = []
+    for spec in (base, multi):
+        init, step = F.make_filter(spec, donate=False)
+        state = init()
+        state, _ = step(jax.random.key(1), state, jnp.zeros(2), scan, params)
+        state, info = step(jax.random.key(2), state, jnp.asarray([0.0, 0.5]), scan, params)
+        assert np.all(np.isfinite(np.asarray(state.poses)))
+        assert np.all(np.isfinite(np.asarray(info.log_likelihoods)))
+        poses.append(np.asarray(state.poses))
+    assert not np.array_equal(poses[0], poses[1])
 
 
 @pytest.mark.parametrize("bad", [[1.0], (float("nan"),), (1.0, float("inf")), ("a",)])
