@@ -39,6 +39,7 @@ __all__ = [
     "divergence",
     "divergence_from_terms",
     "divergence_per_draw",
+    "draw_terms",
     "path_reward",
     "step_reward_from_draws",
 ]
@@ -140,6 +141,29 @@ def step_reward_from_draws(d, log_gamma1, estimator: str = "mean"):
         return jnp.mean(d)
     v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
     return jnp.sum(v * d)
+
+
+def draw_terms(d, log_gamma1, estimator: str = "mean"):
+    """Eq. 6's terms, one per draw, whose mean over the draws is :func:`step_reward_from_draws`.
+
+    ``"mean"``: ``D_alpha(Z^j)`` itself; ``"eq6"``: ``J v_j D_alpha(Z^j)``. With common random
+    numbers, draw ``j`` of two candidates shares its random inputs, so the spread over ``j`` of
+    the difference of two candidates' terms is the Monte Carlo error of their reward
+    difference (the Renyi planner's tie test, ``RewardSettings.tie_se``).
+
+    Args:
+        d, log_gamma1: ``(J,)``, as for :func:`step_reward_from_draws`.
+        estimator: ``"mean"`` or ``"eq6"``.
+
+    Returns:
+        ``(J,)``.
+    """
+    if estimator not in ("mean", "eq6"):
+        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
+    if estimator == "mean":
+        return d
+    v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
+    return d.shape[-1] * v * d
 
 
 def path_reward(step_rewards, weights):

@@ -107,11 +107,14 @@ class Choice(NamedTuple):
             shape=(K,), float64
         eligible: the slots it could pick.                           shape=(K,), bool
         index: the chosen slot.
+        tied: the Renyi planner's tie set (:func:`tied_slots`); None for the others.
+            shape=(K,), bool
     """
 
     scores: np.ndarray
     eligible: np.ndarray
     index: int
+    tied: np.ndarray | None = None
 
 
 def _explore_slots(c: Candidates) -> np.ndarray:
@@ -135,18 +138,53 @@ def _choose(scores, eligible) -> Choice:
     return Choice(scores=s, eligible=np.asarray(eligible, bool), index=select(s, eligible))
 
 
-def tied_slots(scores, valid, tolerance: float) -> np.ndarray:
-    """The valid slots whose score is within ``tolerance`` of the best (relative to the best's
-    magnitude, at least 1): the Renyi planner's tie set. ``(K,), (K,) -> (K,)`` bool."""
+def tied_slots(scores, valid, tolerance: float, draws=None, tie_se: float = 0.0,
+               paired: bool = True) -> np.ndarray:
+    """The Renyi planner's tie set: the valid slots whose score is within ``tolerance`` of the
+    best (relative to the best's magnitude, at least 1) or, with ``draws`` and ``tie_se > 0``,
+    below it by at most ``tie_se`` standard errors of the Monte Carlo difference.
+
+    The rewards are means over ``J`` draws (``draws[k, j]``, :class:`planning.reward.Reward`
+    ``evaluate_draws``). With common random numbers (``paired``) draw ``j`` shares its random
+    inputs across the candidates, so the standard error of ``best - k`` is that of the mean of
+    the paired differences ``draws[best, j] - draws[k, j]``; otherwise it is
+    ``sqrt(var_best / J + var_k / J)``. A candidate tied this way is one the estimator cannot
+    tell from the best: preferring the best would act on sampling noise.
+
+    Args:
+        scores: ``(K,)``; valid: ``(K,)`` bool; tolerance: ``RewardSettings.tie_tolerance``;
+        draws: ``(K, J)`` or None; tie_se: ``RewardSettings.tie_se``;
+        paired: ``RewardSettings.common_random_numbers``.
+
+    Returns:
+        ``(K,)`` bool.
+    """
     scores = np.asarray(scores, dtype=np.float64)
-    best = np.max(np.where(valid, scores, -np.inf))
-    return np.asarray(valid, dtype=bool) & (scores >= best - tolerance * max(abs(best), 1.0))
+    valid = np.asarray(valid, dtype=bool)
+    masked = np.where(valid, scores, -np.inf)
+    b = int(np.argmax(masked))
+    best = masked[b]
+    tied = valid & (scores >= best - tolerance * max(abs(best), 1.0))
+    if draws is not None and tie_se > 0.0:
+        x = np.asarray(draws, dtype=np.float64)
+        j = x.shape[1]
+        if j < 2:
+            raise ValueError(f"the tie test needs at least 2 draws, got {j}")
+        if paired:
+            se = np.std(x[b][None, :] - x, axis=1, ddof=1) / np.sqrt(j)
+        else:
+            var = np.var(x, axis=1, ddof=1)
+            se = np.sqrt((var[b] + var) / j)
+        tied |= valid & (best - scores <= tie_se * se)
+    return tied
 
 
-def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float) -> Choice:
-    """The Renyi planner's rule: the best reward; ties (within ``tolerance``,
-    :func:`tied_slots`) go to the shortest exploration path (a re-visit only if no
-    exploration path ties), not to whichever slot comes first.
+def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float, draws=None,
+                 tie_se: float = 0.0, paired: bool = True) -> Choice:
+    """The Renyi planner's rule: the best reward; ties (:func:`tied_slots`: within
+    ``tolerance``, or within ``tie_se`` Monte Carlo standard errors given the per-draw
+    ``draws``) go to the shortest exploration path (a re-visit only if no exploration path
+    ties), not to whichever slot comes first.
 
     Args:
         rewards: ``(K,)`` the reward of each slot.
@@ -154,10 +192,12 @@ def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float) -> Choic
         kinds: ``'explore'``/``'revisit'`` of the first ``n`` slots.
         path_lengths: ``(n,)`` a.u.
         tolerance: ``RewardSettings.tie_tolerance``.
+        draws: ``(K, J)`` per-draw path rewards, or None.
+        tie_se, paired: ``RewardSettings.tie_se`` and ``common_random_numbers``.
     """
     valid = np.asarray(valid, dtype=bool)
     choice = _choose(rewards, valid)
-    tied = tied_slots(choice.scores, valid, tolerance)
+    tied = tied_slots(choice.scores, valid, tolerance, draws, tie_se, paired)
     if tied.sum() > 1:
         n = len(kinds)
         explore = np.zeros(valid.shape[0], dtype=bool)
@@ -167,7 +207,7 @@ def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float) -> Choic
         lengths = np.zeros(valid.shape[0], dtype=np.float64)
         lengths[:n] = np.asarray(path_lengths, dtype=np.float64)[:n]
         choice = choice._replace(index=int(np.argmin(np.where(pool, lengths, np.inf))))
-    return choice
+    return choice._replace(tied=tied)
 
 
 def view_points(c: Candidates, n_points: int) -> tuple[np.ndarray, np.ndarray]:
@@ -303,10 +343,20 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
     if name == "renyi":
         fn = reward_fn if reward_fn is not None else make_reward(spec, reward_settings)
 
+        rs = reward_settings
+        if rs.tie_se > 0.0 and getattr(fn, "evaluate_draws", None) is None:
+            raise ValueError("RewardSettings.tie_se > 0 needs a reward_fn with evaluate_draws "
+                             "(planning.reward.make_reward builds one)")
+
         def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
-            rewards = np.asarray(fn(key, state, c.controls, c.mask, params), dtype=np.float64)
-            return renyi_choice(rewards, c.valid, c.kinds, c.path_lengths,
-                                reward_settings.tie_tolerance)
+            if rs.tie_se > 0.0:
+                rewards, draws = fn.evaluate_draws(key, state, c.controls, c.mask, params)
+                draws = np.asarray(draws, dtype=np.float64)
+            else:
+                rewards, draws = fn(key, state, c.controls, c.mask, params), None
+            return renyi_choice(np.asarray(rewards, dtype=np.float64), c.valid, c.kinds,
+                                c.path_lengths, rs.tie_tolerance, draws, rs.tie_se,
+                                rs.common_random_numbers)
 
         return renyi
 

@@ -79,7 +79,13 @@ from jaxslam.filter import FilterState
 from jaxslam.se2 import atan2
 from jaxslam.spec import FilterSpec, Params, validate_params
 from planning import hypothetical
-from planning.divergence import divergence, path_reward, step_reward_from_draws
+from planning.divergence import (
+    divergence,
+    divergence_per_draw,
+    draw_terms,
+    path_reward,
+    step_reward_from_draws,
+)
 from planning.joint_reward import joint_cell_tables, joint_divergence_per_draw
 from planning.reward_settings import RewardSettings, eval_schedule, footprint_bins, reward_spec
 
@@ -243,8 +249,10 @@ def _predict_eval_steps(poses0, controls, mask, steps, normals, motion_noise, pr
 
 
 def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
-                 spec: FilterSpec, settings: RewardSettings, tables=None):
+                 spec: FilterSpec, settings: RewardSettings, tables=None, with_draws=False):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
+    With ``with_draws`` (static), ``(reward, terms (J,))``: eq. 6's per-draw terms
+    (:func:`planning.divergence.draw_terms`), whose mean is the reward.
 
     Args:
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
@@ -267,7 +275,7 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
     if settings.likelihood == "joint":
         d, lam1 = joint_divergence_per_draw(poses, log_w, logodds, depth, scans, tables, params,
                                             vspec, settings.joint_base)
-        return step_reward_from_draws(d, lam1, settings.estimator)  # eq. 6
+        return _step_output(d, lam1, settings.estimator, with_draws)  # eq. 6
     # Eq. 4 of every draw under every particle, (S, J).
     lo_flat = logodds.reshape(-1)
     if spec.likelihood == "nearest":
@@ -288,12 +296,24 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
             poses, logodds, depth_l, scans, params, vspec)
     # The posterior of eq. 7 is the filter's: its weights take eq. 4 tempered, so these do too.
     log_lik = measurement.tempered(log_lik, params)
-    return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
+    if not with_draws:
+        return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
+    d, lam = divergence_per_draw(log_lik, log_w, params.alpha)  # eq. 7
+    return _step_output(d, lam, settings.estimator, True)
+
+
+def _step_output(d, log_gamma1, estimator: str, with_draws: bool):
+    """Eq. 6 from the draws' divergences: the step reward, and with ``with_draws`` its
+    per-draw terms too."""
+    reward = step_reward_from_draws(d, log_gamma1, estimator)
+    return (reward, draw_terms(d, log_gamma1, estimator)) if with_draws else reward
 
 
 def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, params: Params,
-                           spec: FilterSpec, settings: RewardSettings):
-    """Rewards ``(K,)`` of the candidates for given random inputs (the traced core).
+                           spec: FilterSpec, settings: RewardSettings, with_draws: bool = False):
+    """Rewards ``(K,)`` of the candidates for given random inputs (the traced core); with
+    ``with_draws`` (static), ``(rewards (K,), draws (K, J))``, ``draws[k, j]`` candidate
+    ``k``'s path reward from draw ``j``'s terms alone (their mean over ``j`` is the reward).
 
     Args:
         rnd: from :func:`draw_randomness` (leading K).
@@ -324,10 +344,11 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
                                              params.motion_noise, settings.prediction)
             chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
             if settings.likelihood == "eq7":
-                per_step = jax.vmap(_step_reward, in_axes=(0, None, None, None, None, 0, 0, None,
-                                                           None, None))(
-                    poses_eval, log_w, state.logodds, thr_flat, opaque_flat, chosen, noise,
-                    params, spec, settings)  # (E,)
+                def step(pe, ch, nz):
+                    return _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat, ch, nz,
+                                        params, spec, settings, with_draws=with_draws)
+
+                per_step = jax.vmap(step)(poses_eval, chosen, noise)  # (E,)
             else:
                 # One evaluated step at a time (the joint form's loop carries a grid-sized
                 # buffer, which a vmap over steps would multiply), skipping unused slots.
@@ -336,15 +357,23 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
                     return jax.lax.cond(
                         w > 0,
                         lambda _: _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat,
-                                               ch, nz, params, spec, settings, tables),
-                        lambda _: jnp.zeros((), jnp.float32), None)
+                                               ch, nz, params, spec, settings, tables,
+                                               with_draws),
+                        lambda _: _zeros(with_draws), None)
 
                 per_step = jax.lax.map(one_step, (poses_eval, chosen, noise, wt))  # (E,)
-            return path_reward(per_step, wt)
+            if not with_draws:
+                return path_reward(per_step, wt)
+            rewards, terms = per_step  # (E,), (E, J)
+            return path_reward(rewards, wt), jnp.sum(wt[:, None] * terms, axis=0)
+
+        def _zeros(draws):
+            z = jnp.zeros((), jnp.float32)
+            return (z, jnp.zeros((settings.n_draws,), jnp.float32)) if draws else z
 
         # A padding slot (no control) has no evaluated step and reward 0; with candidates
         # evaluated one at a time the cond skips its work (batched, it becomes a select).
-        return jax.lax.cond(jnp.any(m), evaluate, lambda _: jnp.zeros((), jnp.float32), None)
+        return jax.lax.cond(jnp.any(m), evaluate, lambda _: _zeros(with_draws), None)
 
     return jax.lax.map(one_candidate,
                        (controls, mask, steps, weights, rnd.motion_normals, rnd.pick, rnd.noise),
@@ -398,6 +427,11 @@ class Reward(NamedTuple):
         trace_count: ``() -> int``, how many times the core was traced.
         spec: the filter spec it was built for.
         settings: its :class:`RewardSettings`.
+        evaluate_draws: the same arguments and checks ``-> (rewards (K,), draws (K, J))``:
+            also each candidate's path reward from each draw's terms alone (their mean over
+            the draws is the reward; :func:`reward_from_randomness`), for the planner's
+            Monte Carlo tie test (``RewardSettings.tie_se``). Its own compiled core; its
+            rewards equal ``evaluate``'s up to float32 rounding.
     """
 
     evaluate: Callable
@@ -405,6 +439,7 @@ class Reward(NamedTuple):
     trace_count: Callable
     spec: FilterSpec
     settings: RewardSettings
+    evaluate_draws: Callable | None = None
 
     def __call__(self, key, state, controls, mask, params):
         return self.evaluate(key, state, controls, mask, params)
@@ -426,25 +461,29 @@ def make_reward(spec: FilterSpec, settings: RewardSettings = RewardSettings()) -
         raise TypeError(f"settings must be RewardSettings, got {type(settings).__name__}")
     traces = [0]
 
-    def core(key, state, controls, mask, params):
+    def core(key, state, controls, mask, params, with_draws=False):
         traces[0] += 1
         k, n_len = controls.shape[0], controls.shape[1]
         rnd = draw_randomness(runtime.as_raw_key(key), spec, settings, params, k, n_len)
         return reward_from_randomness(rnd, state, controls.astype(jnp.float32),
-                                      mask.astype(bool), params, spec, settings)
+                                      mask.astype(bool), params, spec, settings, with_draws)
 
     jitted = jax.jit(core)
+    jitted_draws = jax.jit(lambda *a: core(*a, with_draws=True))
 
-    def evaluate(key, state, controls, mask, params):
-        state = FilterState(*state)
-        controls = jnp.asarray(controls, jnp.float32) if not isinstance(
-            controls, jax.core.Tracer) else controls
-        mask = jnp.asarray(mask, bool) if not isinstance(mask, jax.core.Tracer) else mask
-        _check_inputs(state, controls, mask, params, spec)
-        return jitted(key, state, controls, mask, params)
+    def checked(fn):
+        def evaluate(key, state, controls, mask, params):
+            state = FilterState(*state)
+            controls = jnp.asarray(controls, jnp.float32) if not isinstance(
+                controls, jax.core.Tracer) else controls
+            mask = jnp.asarray(mask, bool) if not isinstance(mask, jax.core.Tracer) else mask
+            _check_inputs(state, controls, mask, params, spec)
+            return fn(key, state, controls, mask, params)
 
-    return Reward(evaluate=evaluate, jitted=jitted, trace_count=lambda: traces[0], spec=spec,
-                  settings=settings)
+        return evaluate
+
+    return Reward(evaluate=checked(jitted), jitted=jitted, trace_count=lambda: traces[0],
+                  spec=spec, settings=settings, evaluate_draws=checked(jitted_draws))
 
 
 def select(rewards, valid) -> int:

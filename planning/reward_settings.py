@@ -47,6 +47,10 @@ class RewardSettings:
         tie_tolerance: the Renyi planner (:func:`planning.planners.make_planner`) counts
             candidates within this fraction of the best reward (of at least 1) as tied and
             takes the shortest exploration path among them.
+        tie_se: the Renyi planner also counts as tied the candidates whose reward is below
+            the best's by at most this many standard errors of the Monte Carlo estimate of
+            the difference (over the ``J`` draws, paired when the draws are common to the
+            candidates; :func:`planning.planners.tied_slots`); 0 (default) turns the test off.
         estimator: ``"mean"`` (default, the plain mean over draws) or ``"eq6"`` (the note's
             printed eq. 6 with ``gamma_1`` normalised over the draws).
         likelihood: ``"eq7"`` (default, as printed) or ``"joint"`` (pose-and-map divergence).
@@ -77,6 +81,7 @@ class RewardSettings:
     eval_every: int = 1
     step_weights: str = "stride"  # one of STEP_WEIGHTS
     tie_tolerance: float = 1e-4
+    tie_se: float = 0.0
     estimator: str = "mean"
     likelihood: str = "eq7"
     prediction: str = "open_loop"  # one of PREDICTIONS
@@ -99,6 +104,12 @@ class RewardSettings:
             bad("step_weights", f"one of {', '.join(STEP_WEIGHTS)}")
         if not (math.isfinite(self.tie_tolerance) and 0.0 <= self.tie_tolerance < 1.0):
             bad("tie_tolerance", "in [0, 1)")
+        if not (isinstance(self.tie_se, (int, float)) and math.isfinite(self.tie_se)
+                and self.tie_se >= 0.0):
+            bad("tie_se", "a finite number >= 0")
+        if self.tie_se > 0.0 and self.n_draws < 2:
+            raise ValueError(f"RewardSettings.tie_se = {self.tie_se} needs n_draws >= 2 (a "
+                             f"standard error from the draws), got n_draws = {self.n_draws}")
         if self.estimator not in ("mean", "eq6"):
             bad("estimator", "'mean' or 'eq6'")
         if self.likelihood not in ("eq7", "joint"):

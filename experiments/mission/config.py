@@ -162,6 +162,9 @@ class MissionConfig:
     tie_tolerance: float = option(0.01, "Renyi rewards within this fraction of the best tie; "
                                   "the shortest exploration path among them wins",
                                   number(0.0, 1.0, hi_open=True))
+    tie_se: float = option(0.0, "Renyi rewards below the best by at most this many Monte "
+                           "Carlo standard errors (over the draws) also tie; 0 = off",
+                           number(0.0))
     candidate_batch: int = option(1, "candidates the reward evaluates together",
                                   int_at_least(1))
     save_decisions: int = option(0, "save the filter state and candidates of the first N "
@@ -207,6 +210,7 @@ class MissionConfig:
                               prediction=self.reward_prediction,
                               step_weights=self.step_weights,
                               tie_tolerance=float(self.tie_tolerance),
+                              tie_se=float(self.tie_se),
                               candidate_batch=int(self.candidate_batch))
 
     def sensor(self) -> SensorConfig:

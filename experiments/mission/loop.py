@@ -106,15 +106,17 @@ class Decision:
 
 
 def decision_record(step: int, trigger: str, cands: Candidates, scores, chosen: int,
-                    tie_tolerance: float) -> dict:
+                    tie_tolerance: float, tied=None) -> dict:
     """What ``metrics.json`` keeps of a decision: each candidate's kind and score, the chosen
-    one, and the planner's tie set (the candidates within ``tie_tolerance`` of the best).
+    one, and the planner's tie set (``tied``, the Renyi planner's own, ``Choice.tied``; when
+    None, the candidates within ``tie_tolerance`` of the best).
 
     Non-finite scores (ineligible slots) become None.
     """
     n = cands.n
     s = np.asarray(scores, dtype=np.float64)[:n]
-    tied = tied_slots(scores, cands.valid, tie_tolerance)[:n]
+    tied = (tied_slots(scores, cands.valid, tie_tolerance) if tied is None
+            else np.asarray(tied, dtype=bool))[:n]
     return dict(step=int(step), trigger=trigger, kinds=list(cands.kinds[:n]),
                 scores=[float(v) if np.isfinite(v) else None for v in s], chosen=int(chosen),
                 chosen_kind=cands.kinds[chosen], n_tied=int(tied.sum()),
@@ -325,7 +327,8 @@ class Mission:
             tol = self.config.tie_tolerance if self.config.planner == "renyi" else 0.0
             d = Decision(self.t, index, trigger, self.pose.copy(), cands, choice.scores, k,
                          cands.termination, time.perf_counter() - t0,
-                         record=decision_record(self.t, trigger, cands, choice.scores, k, tol))
+                         record=decision_record(self.t, trigger, cands, choice.scores, k, tol,
+                                                choice.tied))
             if index < self.config.save_decisions:
                 d.saved = dict(
                     poses=np.asarray(self.state.poses), log_weights=np.asarray(

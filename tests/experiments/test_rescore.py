@@ -54,6 +54,24 @@ def test_rescoring_at_the_missions_settings_reproduces_its_choices(mission_dir):
     assert all(0.0 <= s["changed"] <= 1.0 and s["decisions"] == len(decisions) for s in summary)
 
 
+def test_a_mission_with_the_monte_carlo_tie_test_is_reproduced_by_rescore(tmp_path):
+    """``tie_se``: the mission's choices and tie flags come back when its saved decisions are
+    re-scored (the per-draw rewards of the same key), and its tie sets hold every candidate
+    the tolerance alone would tie."""
+    cfg = dataclasses.replace(CFG, tie_se=3.0, draws=3, max_steps=40)
+    run_mission(cfg, tmp_path / "run_000")
+    log = json.loads((tmp_path / "run_000" / "metrics.json").read_text())["decision_log"]
+    rows = rescore(load_decisions([tmp_path / "run_000"]), [cfg.alpha], ["eq7"],
+                   progress=False)
+    assert rows
+    for r in rows:
+        rec = log[r["decision"]]
+        assert (r["chosen"], r["tie"]) == (rec["chosen"], rec["tie"])
+        scores = np.asarray(rec["scores"], dtype=np.float64)
+        by_tolerance = scores >= scores.max() - cfg.tie_tolerance * max(abs(scores.max()), 1.0)
+        assert rec["n_tied"] >= by_tolerance.sum()
+
+
 def test_rescore_command_writes_its_files(mission_dir, tmp_path, capsys):
     out = tmp_path / "r"
     assert cli.main(["rescore", str(mission_dir.parent), "--alphas", "0.5,1", "--variants",

@@ -278,6 +278,72 @@ def test_renyi_ties_go_to_the_shortest_exploration_path():
         RewardSettings(tie_tolerance=-0.1)
 
 
+def test_renyi_ties_within_the_monte_carlo_error():
+    """``tie_se``: a candidate below the best by no more than ``z`` standard errors of the
+    paired per-draw differences ties (and the shortest exploration path among the tied wins);
+    hand-computed standard errors."""
+    import dataclasses
+
+    from jaxslam.spec import FilterSpec, SensorSpec
+    from planning.planners import make_planner, tied_slots
+    from planning.reward_settings import RewardSettings
+
+    # Slot 0 is best (mean 10). Slot 1: differences to slot 0 are (0, 1, 0, 1) -> mean 0.5,
+    # sd 0.57735, SE 0.288675; slot 2: differences (2, 2, 2, 2) -> mean 2, SE 0 (a sure gap).
+    draws = np.array([[10.0, 11.0, 9.0, 10.0],
+                      [10.0, 10.0, 9.0, 9.0],
+                      [8.0, 9.0, 7.0, 8.0],
+                      [0.0, 0.0, 0.0, 0.0]])
+    rewards = draws.mean(axis=1)
+    valid = np.array([True, True, True, False])
+    se1 = np.std([0.0, 1.0, 0.0, 1.0], ddof=1) / 2.0
+    assert se1 == pytest.approx(0.288675, rel=1e-5)
+    z_in, z_out = 0.5 / se1 + 1e-6, 0.5 / se1 - 1e-6
+    np.testing.assert_array_equal(tied_slots(rewards, valid, 0.0, draws, z_in),
+                                  [True, True, False, False])
+    np.testing.assert_array_equal(tied_slots(rewards, valid, 0.0, draws, z_out),
+                                  [True, False, False, False])
+    np.testing.assert_array_equal(tied_slots(rewards, valid, 0.0, draws, 0.0),
+                                  [True, False, False, False])  # off: the tolerance alone
+    np.testing.assert_array_equal(tied_slots(rewards, valid, 0.0, None, 50.0),
+                                  [True, False, False, False])  # no draws: the tolerance alone
+    # unpaired draws: SE = sqrt((var_0 + var_1) / J) = sqrt((2/3 + 1/3) / 4) = 0.5
+    np.testing.assert_array_equal(
+        tied_slots(rewards, valid, 0.0, draws, 1.0 + 1e-6, paired=False), [True, True, False,
+                                                                           False])
+    np.testing.assert_array_equal(
+        tied_slots(rewards, valid, 0.0, draws, 1.0 - 1e-6, paired=False), [True, False, False,
+                                                                           False])
+
+    base = plan_candidates(cluster_map(), UNIT, np.array([12.5, 12.5, 0.0]), None, HAND)
+    c = dataclasses.replace(base, kinds=["explore", "explore", "explore", "explore"],
+                            path_lengths=np.array([3.0, 1.0, 0.5, 2.0]), valid=valid)
+    spec = FilterSpec(grid=UNIT, sensor=SensorSpec(n_beams=8), n_particles=2)
+
+    class Fake:
+        def __call__(self, *a):
+            return rewards
+
+        def evaluate_draws(self, *a):
+            return rewards, draws
+
+    def choose(z):
+        planner = make_planner("renyi", spec, RewardSettings(tie_tolerance=0.0, tie_se=z,
+                                                             n_draws=4), reward_fn=Fake())
+        return planner(None, None, c, None, None)
+
+    ch = choose(z_in)
+    assert ch.index == 1 and ch.tied.tolist() == [True, True, False, False]  # shortest tied
+    assert choose(z_out).index == 0
+    assert choose(0.0).index == 0
+    with pytest.raises(ValueError, match="evaluate_draws"):
+        make_planner("renyi", spec, RewardSettings(tie_se=2.0), reward_fn=lambda *a: rewards)
+    with pytest.raises(ValueError, match="tie_se"):
+        RewardSettings(tie_se=-1.0)
+    with pytest.raises(ValueError, match="n_draws >= 2"):
+        RewardSettings(tie_se=2.0, n_draws=1)
+
+
 def test_fallback_plans_through_a_door_only_the_tight_radius_passes():
     # Two free rooms split by a wall at columns 60-62 with a door of 18 cells (0.36 a.u.),
     # unknown space beyond the right room's far wall gap: a frontier the robot can only

@@ -202,6 +202,12 @@ def test_step_and_path_reward_hand_computed():
         0.25 + 0.5 + 3.0, rel=1e-6)
     assert float(D.path_reward(jnp.asarray([1.5, 2.0, 9.0]), jnp.asarray([2.0, 1.0, 0.0]))) \
         == pytest.approx(5.0)
+    # the per-draw terms: D itself, or J v_j D_j (3 * (1/4, 1/4, 1/2) * d); their mean is eq. 6
+    np.testing.assert_allclose(np.asarray(D.draw_terms(d, lg, "mean")), [1.0, 2.0, 6.0])
+    np.testing.assert_allclose(np.asarray(D.draw_terms(d, lg + 7.0, "eq6")),
+                               [0.75, 1.5, 9.0], rtol=1e-6)
+    with pytest.raises(ValueError, match="estimator"):
+        D.draw_terms(d, lg, "median")
     # divergence() is the composition of the two named pieces
     rng = np.random.default_rng(1)
     tab = jnp.asarray(rng.normal(0, 3, (5, 4)), jnp.float32)

@@ -295,6 +295,9 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
     rnd = R.draw_randomness(key, spec, settings, params, K, L)
     batched = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
         rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, spec, settings))
+    with_draws, draws = map(np.asarray, jax.jit(
+        R.reward_from_randomness, static_argnums=(5, 6, 7))(
+        rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, spec, settings, True))
 
     vspec = RS.reward_spec(spec, settings)
     order = np.asarray(R.canonical_order(st_))
@@ -311,6 +314,7 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
     for k in range(K):
         path = _loop_path(st_, ctrl[k], mask[k], rnd.motion_normals[k], rank, params, prediction)
         total = 0.0
+        per_draw = np.zeros(settings.n_draws)
         for e in range(settings.max_eval_steps):
             if weights[k, e] == 0:
                 continue
@@ -326,10 +330,14 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
                 for i in range(S):
                     table[i, j] = float(lik_fn(jnp.asarray(pe[i]), st_.logodds[i], depth[i], scan,
                                                params, vspec))
-            total += weights[k, e] * np.mean(npref.divergence_per_draw(table / temperature,
-                                                                       lw, 0.7))
+            d = npref.divergence_per_draw(table / temperature, lw, 0.7)
+            total += weights[k, e] * np.mean(d)
+            per_draw += weights[k, e] * d
         np.testing.assert_allclose(batched[k], total, rtol=2e-4, atol=1e-5)
-    assert batched[3] == 0.0
+        # each draw's path reward alone (the planner's Monte Carlo tie test)
+        np.testing.assert_allclose(draws[k], per_draw, rtol=2e-4, atol=1e-5)
+    assert batched[3] == 0.0 and np.all(draws[3] == 0.0)
+    np.testing.assert_array_equal(with_draws, batched)
 
 
 def test_joint_batched_equals_loop():
@@ -349,6 +357,9 @@ def test_joint_batched_equals_loop():
     rnd = R.draw_randomness(jax.random.key(14), SPEC, settings, params, K, L)
     batched = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
         rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, SPEC, settings))
+    with_draws, draws = map(np.asarray, jax.jit(
+        R.reward_from_randomness, static_argnums=(5, 6, 7))(
+        rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params, SPEC, settings, True))
 
     vspec = RS.reward_spec(SPEC, settings)
     order = np.asarray(R.canonical_order(st_))
@@ -367,6 +378,7 @@ def test_joint_batched_equals_loop():
         path = _loop_path(st_, ctrl[k], mask[k], rnd.motion_normals[k], rank, params,
                           "open_loop")
         total = 0.0
+        per_draw = np.zeros(settings.n_draws)
         for e in range(settings.max_eval_steps):
             if weights[k, e] == 0:
                 continue
@@ -383,7 +395,10 @@ def test_joint_batched_equals_loop():
             d, _ = joint_fn(jnp.asarray(pe), jnp.asarray(lw), st_.logodds, depth, scans,
                             tables, params, vspec)
             total += weights[k, e] * float(np.mean(np.asarray(d, np.float64)))
+            per_draw += weights[k, e] * np.asarray(d, np.float64)
         if mask[k].any():  # half the map unknown: far from the all-known limit of 0
             assert total > 1.0
         np.testing.assert_allclose(batched[k], total, rtol=2e-4, atol=1e-5)
-    assert batched[3] == 0.0
+        np.testing.assert_allclose(draws[k], per_draw, rtol=2e-4, atol=1e-4)
+    assert batched[3] == 0.0 and np.all(draws[3] == 0.0)
+    np.testing.assert_allclose(with_draws, batched, rtol=1e-6)
