@@ -6,7 +6,9 @@ the filter step, the map estimate and entropy, the frontiers after each step, th
 scan, and per decision the candidates (frontiers, A*, re-visits) and the planner (for the
 Rényi planner, its reward). The first scan is processed, and the filter step compiled, while
 the mission is built, so it falls in "the rest"; the first decision compiles the reward and
-is counted in the planner's part. The table says how many calls each part had.
+is counted in the planner's part. The table says how many calls each part had and the
+minor page faults each part took (``getrusage``; memory faulted in afresh, which
+``jaxslam.runtime.retain_freed_memory`` exists to avoid).
 There is no NumPy reference of a whole mission; ``benchmarks/filter_step.py`` has the
 filter step's.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import resource
 import sys
 import time
 
@@ -41,14 +44,19 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     total = collections.defaultdict(float)
     calls = collections.Counter()
+    faults = collections.Counter()
+
+    def minor_faults():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
     def timed(name, fn, block=False):
         def wrapper(*a, **k):
-            t = time.perf_counter()
+            f, t = minor_faults(), time.perf_counter()
             out = fn(*a, **k)
             if block:
                 jax.block_until_ready(out)
             total[name] += time.perf_counter() - t
+            faults[name] += minor_faults() - f
             calls[name] += 1
             return out
         return wrapper
@@ -59,7 +67,7 @@ def main(argv=None) -> int:
                                             mission_loop.plan_with_fallback)
     cfg = MissionConfig(scenario=args.scenario, seed=args.seed, max_steps=args.max_steps,
                         planner=args.planner, decision_figures=0)
-    t0 = time.perf_counter()
+    f0, t0 = minor_faults(), time.perf_counter()
     mission = mission_loop.Mission(cfg)
     mission.world.simulate_scan = timed("simulated scan", mission.world.simulate_scan)
     mission._step = timed("filter step", mission._step, block=True)
@@ -67,21 +75,25 @@ def main(argv=None) -> int:
     mission.planner = timed("decision: planner (reward)", mission.planner)
     mission.run()
     wall = time.perf_counter() - t0
+    all_faults = minor_faults() - f0
     rows = [dict(part=k, seconds=total[k], calls=calls[k], ms_per_call=1e3 * total[k] / calls[k],
-                 share=total[k] / wall) for k in sorted(total, key=total.get, reverse=True)]
+                 share=total[k] / wall, faults_per_call=faults[k] / calls[k])
+            for k in sorted(total, key=total.get, reverse=True)]
     rest = wall - sum(total.values())
     print(f"{args.scenario} seed {args.seed}, {args.planner}: {mission.t} steps, "
           f"{len(mission.decisions)} decisions, {wall:.1f} s (building the mission, with the "
-          f"first scan and its compilation, included)")
-    print(f"{'part':30s} {'seconds':>8s} {'calls':>6s} {'ms per call':>12s} {'share':>6s}")
+          f"first scan and its compilation, included); {all_faults} minor page faults")
+    print(f"{'part':30s} {'seconds':>8s} {'calls':>6s} {'ms per call':>12s} {'share':>6s} "
+          f"{'faults per call':>16s}")
     for r in rows:
         print(f"{r['part']:30s} {r['seconds']:8.2f} {r['calls']:6d} {r['ms_per_call']:12.2f} "
-              f"{100 * r['share']:5.1f}%")
+              f"{100 * r['share']:5.1f}% {r['faults_per_call']:16.0f}")
     print(f"{'the rest (bookkeeping, set-up)':30s} {rest:8.2f} {'':6s} {'':12s} "
           f"{100 * rest / wall:5.1f}%")
     if args.json:
         print(json.dumps(dict(scenario=args.scenario, seed=args.seed, steps=mission.t,
-                              decisions=len(mission.decisions), wall_s=wall, rows=rows)))
+                              decisions=len(mission.decisions), wall_s=wall,
+                              minor_faults=all_faults, rows=rows)))
     return 0
 
 

@@ -8,6 +8,13 @@ step (``python benchmarks/filter_step.py`` with and without this setting,
 ``--no-retain-memory``). :func:`retain_freed_memory` tells ``malloc`` to serve them from its
 heap and keep freed memory for reuse instead.
 
+XLA allocates from its worker threads, and glibc gives those threads their own arenas, each a
+chain of 64 MiB heaps. An arena's secondary heap is deleted (unmapped) as soon as it is empty
+unless ``M_TOP_PAD`` is at least a heap's size (glibc's ``heap_trim``; the trim threshold does
+not enter that test), so a mission's step, whose temporaries overflow a thread's first heap,
+mapped a fresh heap and faulted some 42 MB into it on every step (10,830 minor faults per
+step, paper-office). With ``M_TOP_PAD`` at 64 MiB the heaps stay and a step faults nothing.
+
 The cost is that the process keeps its peak heap (for a mission a few hundred MB) rather than
 returning freed memory to the system. The setting is process-wide; :func:`make_filter
 <jaxslam.filter.make_filter>` and the ``jaxslam`` command line apply it unless the environment
@@ -24,9 +31,14 @@ __all__ = ["as_raw_key", "retain_freed_memory"]
 
 # mallopt(3) parameters (glibc <malloc.h>).
 _M_TRIM_THRESHOLD = -1
+_M_TOP_PAD = -2
 _M_MMAP_THRESHOLD = -3
 _MMAP_THRESHOLD = 1 << 30  # serve allocations below 1 GiB from the heap
 _TRIM_THRESHOLD = (1 << 31) - 1  # never trim the heap's top back to the kernel
+# Keep a thread arena's emptied heaps: glibc deletes a secondary heap of a thread's arena
+# (64 MiB each) as soon as it is empty unless M_TOP_PAD covers a whole heap; the trim
+# threshold does not apply to that test.
+_TOP_PAD = 64 << 20
 
 _applied: bool | None = None
 
@@ -59,6 +71,7 @@ def retain_freed_memory(force: bool = False) -> bool:
     mallopt.restype = ctypes.c_int
     ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) == 1
     ok = (mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1) and ok
+    ok = (mallopt(_M_TOP_PAD, _TOP_PAD) == 1) and ok
     _applied = ok
     return ok
 

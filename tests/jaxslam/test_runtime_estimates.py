@@ -36,6 +36,66 @@ def test_retain_freed_memory_applies_on_glibc_and_can_be_turned_off():
     assert _probe("0") is False
 
 
+THREAD_CHURN = r"""
+import ctypes, resource, sys, threading
+from jaxslam import runtime
+libc = ctypes.CDLL("libc.so.6")
+if sys.argv[1] == "retain":
+    print(runtime.retain_freed_memory())
+else:  # the setting before M_TOP_PAD: the mmap and trim thresholds only
+    print(libc.mallopt(runtime._M_MMAP_THRESHOLD, runtime._MMAP_THRESHOLD) == 1
+          and libc.mallopt(runtime._M_TRIM_THRESHOLD, runtime._TRIM_THRESHOLD) == 1)
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+faults = []
+
+def work():
+    # Three 24 MiB blocks overflow one 64 MiB heap of this thread's arena, as a mission's
+    # filter step does: a second heap is made, emptied and (unless kept) unmapped again.
+    for _ in range(6):
+        f = resource.getrusage(1).ru_minflt  # RUSAGE_THREAD
+        blocks = [libc.malloc(24 << 20) for _ in range(3)]
+        for b in blocks:
+            ctypes.memset(b, 1, 24 << 20)
+        for b in blocks:
+            libc.free(b)
+        faults.append(resource.getrusage(1).ru_minflt - f)
+
+t = threading.Thread(target=work)
+t.start()
+t.join()
+print(" ".join(map(str, faults)))
+"""
+
+
+def _thread_faults(mode):
+    env = dict(os.environ)
+    env.pop("JAXSLAM_RETAIN_MEMORY", None)
+    out = subprocess.run([sys.executable, "-c", THREAD_CHURN, mode], capture_output=True,
+                         text=True, env=env, timeout=120, check=True).stdout.split("\n")
+    return out[0] == "True", [int(v) for v in out[1].split()]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt only")
+def test_retained_memory_is_not_faulted_in_again_in_a_thread():
+    """The churn that cost a mission's step 10,830 page faults: a thread's 72 MiB of blocks,
+    touched, freed, allocated again. With the setting the memory is faulted in once (the
+    first round: 72 MiB is 18,432 pages); with the thresholds alone (the setting before
+    ``M_TOP_PAD``) the thread arena's second heap is unmapped when it empties, and its
+    24 MiB (6,144 pages) are faulted in again in every round."""
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("not glibc")
+    pages = 3 * (24 << 20) // 4096
+    applied, faults = _thread_faults("retain")
+    assert applied and faults[0] >= 0.9 * pages
+    assert max(faults[1:]) < 0.05 * pages, faults
+    applied, faults = _thread_faults("thresholds")
+    assert applied and min(faults[1:]) >= 0.9 * pages / 3, faults
+
+
 @pytest.mark.parametrize("weighted", [False, True])
 def test_map_estimate_equals_the_float64_average(weighted):
     rng = np.random.default_rng(3)
