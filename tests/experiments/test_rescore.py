@@ -57,7 +57,9 @@ def test_rescoring_at_the_missions_settings_reproduces_its_choices(mission_dir):
 def test_a_mission_with_the_monte_carlo_tie_test_is_reproduced_by_rescore(tmp_path):
     """``tie_se``: the mission's choices and tie flags come back when its saved decisions are
     re-scored (the per-draw rewards of the same key), and its tie sets hold every candidate
-    the tolerance alone would tie."""
+    the tolerance alone would tie. The plumbing only: this small room offers few candidates
+    per decision; the test itself, on hand-computed standard errors, is
+    ``tests/planning/test_candidates.py::test_renyi_ties_within_the_monte_carlo_error``."""
     cfg = dataclasses.replace(CFG, tie_se=3.0, draws=3, max_steps=40)
     run_mission(cfg, tmp_path / "run_000")
     log = json.loads((tmp_path / "run_000" / "metrics.json").read_text())["decision_log"]
