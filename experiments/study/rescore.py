@@ -83,7 +83,7 @@ def rescore(decisions: Sequence[SavedDecision], alphas: Sequence[float],
 
     Returns:
         One row per decision and ``(variant, alpha)``: ``run``, ``decision``, ``variant``,
-        ``alpha``, ``chosen``, ``chosen_kind``, ``tie``, ``rewards`` (valid slots).
+        ``alpha``, ``chosen``, ``chosen_kind``, ``tie``, ``n_tied``, ``rewards`` (valid slots).
 
     Raises:
         UserError: an unknown variant or a negative alpha.
@@ -128,7 +128,7 @@ def rescore(decisions: Sequence[SavedDecision], alphas: Sequence[float],
                 rows.append(dict(run=d.run, decision=d.index, variant=variant,
                                  alpha=float(alpha), chosen=int(choice.index),
                                  chosen_kind=d.kinds[choice.index],
-                                 tie=bool(tied.sum() > 1),
+                                 tie=bool(tied.sum() > 1), n_tied=int(tied.sum()),
                                  rewards=[float(r) for r in rewards[:n]]))
             if bar is not None:
                 bar.update(1)

@@ -57,18 +57,22 @@ def test_rescoring_at_the_missions_settings_reproduces_its_choices(mission_dir):
 def test_a_mission_with_the_monte_carlo_tie_test_is_reproduced_by_rescore(tmp_path):
     """``tie_se``: the mission's choices and tie flags come back when its saved decisions are
     re-scored (the per-draw rewards of the same key), and its tie sets hold every candidate
-    the tolerance alone would tie. The plumbing only: this small room offers few candidates
-    per decision; the test itself, on hand-computed standard errors, is
+    the tolerance alone would tie. Pillar-hall's first decisions offer five to seven
+    candidates, so the tie sets are real; the test on hand-computed standard errors is
     ``tests/planning/test_candidates.py::test_renyi_ties_within_the_monte_carlo_error``."""
-    cfg = dataclasses.replace(CFG, tie_se=3.0, draws=3, max_steps=40)
+    cfg = MissionConfig(scenario="pillar-hall", particles=8, draws=3, eval_steps=2,
+                        max_steps=20, replan_every=5, decision_figures=0, figures=False,
+                        save_decisions=4, seed=2, tie_se=3.0)
     run_mission(cfg, tmp_path / "run_000")
     log = json.loads((tmp_path / "run_000" / "metrics.json").read_text())["decision_log"]
     rows = rescore(load_decisions([tmp_path / "run_000"]), [cfg.alpha], ["eq7"],
                    progress=False)
-    assert rows
+    assert len(rows) == 4
+    assert max(len(log[r["decision"]]["kinds"]) for r in rows) >= 3
     for r in rows:
         rec = log[r["decision"]]
-        assert (r["chosen"], r["tie"]) == (rec["chosen"], rec["tie"])
+        assert (r["chosen"], r["tie"], r["n_tied"]) == (rec["chosen"], rec["tie"],
+                                                        rec["n_tied"])
         scores = np.asarray(rec["scores"], dtype=np.float64)
         by_tolerance = scores >= scores.max() - cfg.tie_tolerance * max(abs(scores.max()), 1.0)
         assert rec["n_tied"] >= by_tolerance.sum()
