@@ -55,6 +55,8 @@ __all__ = [
     "Choice",
     "gains_at_points",
     "make_planner",
+    "renyi_choice",
+    "renyi_decide",
     "shannon_gains",
     "view_points",
 ]
@@ -210,6 +212,22 @@ def renyi_choice(rewards, valid, kinds, path_lengths, tolerance: float, draws=No
     return choice._replace(tied=tied)
 
 
+def renyi_decide(reward_fn, settings: RewardSettings, key, state, controls, mask, params,
+                 valid, kinds, path_lengths) -> Choice:
+    """Score candidates with ``reward_fn`` and apply :func:`renyi_choice` under ``settings``
+    (with ``tie_se > 0`` the per-draw rewards of ``reward_fn.evaluate_draws`` feed the tie
+    test): the Renyi planner's decision, shared by the planner and by the decision study
+    (:mod:`experiments.study.rescore`)."""
+    if settings.tie_se > 0.0:
+        rewards, draws = reward_fn.evaluate_draws(key, state, controls, mask, params)
+        draws = np.asarray(draws, dtype=np.float64)
+    else:
+        rewards, draws = reward_fn(key, state, controls, mask, params), None
+    return renyi_choice(np.asarray(rewards, dtype=np.float64), valid, kinds, path_lengths,
+                        settings.tie_tolerance, draws, settings.tie_se,
+                        settings.common_random_numbers)
+
+
 def view_points(c: Candidates, n_points: int) -> tuple[np.ndarray, np.ndarray]:
     """Points whose views count for the Shannon gain, per slot.
 
@@ -349,14 +367,8 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
                              "(planning.reward.make_reward builds one)")
 
         def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
-            if rs.tie_se > 0.0:
-                rewards, draws = fn.evaluate_draws(key, state, c.controls, c.mask, params)
-                draws = np.asarray(draws, dtype=np.float64)
-            else:
-                rewards, draws = fn(key, state, c.controls, c.mask, params), None
-            return renyi_choice(np.asarray(rewards, dtype=np.float64), c.valid, c.kinds,
-                                c.path_lengths, rs.tie_tolerance, draws, rs.tie_se,
-                                rs.common_random_numbers)
+            return renyi_decide(fn, rs, key, state, c.controls, c.mask, params, c.valid,
+                                c.kinds, c.path_lengths)
 
         return renyi
 

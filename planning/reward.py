@@ -80,7 +80,6 @@ from jaxslam.se2 import atan2
 from jaxslam.spec import FilterSpec, Params, validate_params
 from planning import hypothetical
 from planning.divergence import (
-    divergence,
     divergence_per_draw,
     draw_terms,
     path_reward,
@@ -296,10 +295,8 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
             poses, logodds, depth_l, scans, params, vspec)
     # The posterior of eq. 7 is the filter's: its weights take eq. 4 tempered, so these do too.
     log_lik = measurement.tempered(log_lik, params)
-    if not with_draws:
-        return divergence(log_lik, log_w, params.alpha, settings.estimator)  # eq. 6-7
     d, lam = divergence_per_draw(log_lik, log_w, params.alpha)  # eq. 7
-    return _step_output(d, lam, settings.estimator, True)
+    return _step_output(d, lam, settings.estimator, with_draws)  # eq. 6
 
 
 def _step_output(d, log_gamma1, estimator: str, with_draws: bool):
@@ -336,6 +333,10 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     tables = (joint_cell_tables(state.logodds, params, params.alpha - 1.0)
               if settings.likelihood == "joint" else None)
 
+    def zeros(_=None):  # the output of a skipped step or candidate
+        z = jnp.zeros((), jnp.float32)
+        return (z, jnp.zeros((settings.n_draws,), jnp.float32)) if with_draws else z
+
     def one_candidate(xs):
         u, m, st, wt, normals, pick, noise = xs
 
@@ -359,7 +360,7 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
                         lambda _: _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat,
                                                ch, nz, params, spec, settings, tables,
                                                with_draws),
-                        lambda _: _zeros(with_draws), None)
+                        zeros, None)
 
                 per_step = jax.lax.map(one_step, (poses_eval, chosen, noise, wt))  # (E,)
             if not with_draws:
@@ -367,13 +368,9 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
             rewards, terms = per_step  # (E,), (E, J)
             return path_reward(rewards, wt), jnp.sum(wt[:, None] * terms, axis=0)
 
-        def _zeros(draws):
-            z = jnp.zeros((), jnp.float32)
-            return (z, jnp.zeros((settings.n_draws,), jnp.float32)) if draws else z
-
         # A padding slot (no control) has no evaluated step and reward 0; with candidates
         # evaluated one at a time the cond skips its work (batched, it becomes a select).
-        return jax.lax.cond(jnp.any(m), evaluate, lambda _: _zeros(with_draws), None)
+        return jax.lax.cond(jnp.any(m), evaluate, zeros, None)
 
     return jax.lax.map(one_candidate,
                        (controls, mask, steps, weights, rnd.motion_normals, rnd.pick, rnd.noise),

@@ -180,6 +180,9 @@ class MissionConfig:
         check_fields(self)
         if self.world is not None and self.start is None:
             raise UserError(f"{self.world}: --world needs --start x,y,heading_deg")
+        if self.tie_se > 0 and self.draws < 2:
+            raise UserError(f"--tie-se {self.tie_se:g} needs --draws >= 2 (a standard error "
+                            f"from the draws), got --draws {self.draws}")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -24,7 +24,7 @@ from experiments.errors import UserError
 from experiments.mission.config import REWARD_VARIANTS, MissionConfig, resolve_world
 from experiments.sim.world import filter_grid_spec
 from jaxslam.filter import FilterState
-from planning.planners import renyi_choice
+from planning.planners import renyi_decide
 from planning.reward import make_reward
 
 __all__ = ["SavedDecision", "load_decisions", "rescore", "summarise"]
@@ -114,16 +114,9 @@ def rescore(decisions: Sequence[SavedDecision], alphas: Sequence[float],
             fn = engines[(spec, settings)]
             for alpha in alphas:
                 params = dataclasses.replace(cfg, alpha=float(alpha)).params()
-                args = (jnp.asarray(d.key), d.state, d.controls, d.mask, params)
-                if settings.tie_se > 0.0:  # the mission's Monte Carlo tie test, as it ran
-                    rewards, draws = fn.evaluate_draws(*args)
-                    draws = np.asarray(draws, dtype=np.float64)
-                else:
-                    rewards, draws = fn(*args), None
-                choice = renyi_choice(np.asarray(rewards, dtype=np.float64), d.valid, d.kinds,
-                                      d.path_lengths, settings.tie_tolerance, draws,
-                                      settings.tie_se, settings.common_random_numbers)
-                tied = choice.tied
+                choice = renyi_decide(fn, settings, jnp.asarray(d.key), d.state, d.controls,
+                                      d.mask, params, d.valid, d.kinds, d.path_lengths)
+                rewards, tied = choice.scores, choice.tied
                 n = len(d.kinds)
                 rows.append(dict(run=d.run, decision=d.index, variant=variant,
                                  alpha=float(alpha), chosen=int(choice.index),

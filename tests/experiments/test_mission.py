@@ -185,6 +185,8 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--path-check", "-0.5"], "--path-check must be a finite number >= 0"),
     (["explore", "--safety-margin", "inf"], "--safety-margin must be a finite number >= 0"),
     (["explore", "--refine-stride", "0"], "--refine-stride must be an integer >= 1"),
+    (["explore", "--tie-se", "-1"], "--tie-se must be"),
+    (["explore", "--tie-se", "2", "--draws", "1"], "--tie-se 2 needs --draws >= 2"),
     (["map", "--refine-stride", "0"], "--refine-stride must be an integer >= 1, got 0"),
     (["map", "--gate-cells", "-1"], "--gate-cells must be an integer >= 0, got -1"),
     (["mc", "--runs", "0"], "--runs must be >= 1"),
