@@ -154,6 +154,8 @@ def _trials(spec) -> str:
     text = ",".join(f"{f:g}" for f in spec.proposal_backtrack)
     if spec.proposal_starts:
         text += " starts " + ",".join(f"{f:g}" for f in spec.proposal_starts)
+    if spec.proposal_search_stride > 1:
+        text += f", search stride {spec.proposal_search_stride}"
     return text
 
 
@@ -192,6 +194,10 @@ def main(argv=None) -> int:
                          "offsets evenly from -H to H, or F,F,...); several: one row each "
                          "('none' for no extra start), timed alternately with the "
                          "--proposal-backtrack rows")
+    ap.add_argument("--proposal-search-stride", nargs="+", type=int, default=[1], metavar="K",
+                    help="the gmapping proposal's Newton search on every K-th of the fit's "
+                         "returns (FilterSpec.proposal_search_stride); several: one row each, "
+                         "timed alternately with the other rows")
     ap.add_argument("--weight-stride", type=int, default=1,
                     help="FilterSpec.weight_stride: weights on every k-th return")
     ap.add_argument("--likelihood-temperature", type=float, default=1.0,
@@ -220,6 +226,8 @@ def main(argv=None) -> int:
     if args.proposal_starts is not None:
         specs = [dataclasses.replace(sp, proposal_starts=st) for sp in specs
                  for st in args.proposal_starts]
+    specs = [dataclasses.replace(sp, proposal_search_stride=k) for sp in specs
+             for k in args.proposal_search_stride]
     params = log.sensor.params()._replace(
         likelihood_temperature=jnp.float32(args.likelihood_temperature))
     key = jax.random.PRNGKey(0)

@@ -148,6 +148,21 @@ def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
     return measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
 
 
+def _bilinear_loglik(logodds, scan: Scan, params: Params, spec: FilterSpec, stride: int,
+                     scale: float):
+    """The GMapping proposal's eq. 4 on every ``stride``-th return, times ``scale``:
+    ``(pose -> value, pose -> (value, gradient, Hessian))``."""
+    terms = refine.bilinear_terms(logodds, scan, params, spec, stride=stride)
+    derivatives = refine.bilinear_derivatives(logodds, scan, params, spec, stride=stride)
+    if scale == 1.0:
+        return (lambda p: jnp.sum(terms(p))), derivatives
+
+    def scaled(p):
+        return tuple(scale * x for x in derivatives(p))
+
+    return (lambda p: scale * jnp.sum(terms(p))), scaled
+
+
 def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,
                   spec: FilterSpec):
     """One particle's move, weight and map update (the single-item form; tests use it).
@@ -195,11 +210,16 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         draw = jax.random.normal(jax.random.fold_in(key_motion, 1), normals.shape, jnp.float32)
 
         def one(pose, logodds, start, n):
-            terms = refine.bilinear_terms(logodds, scan, params, spec, stride=spec.weight_stride)
-            derivatives = refine.bilinear_derivatives(logodds, scan, params, spec,
-                                                      stride=spec.weight_stride)
-            return gmapping_proposal(pose, start, n, control, lambda p: jnp.sum(terms(p)),
-                                     params, spec, loglik_derivatives=derivatives)
+            loglik, derivatives = _bilinear_loglik(logodds, scan, params, spec,
+                                                   spec.weight_stride, 1.0)
+            search = search_derivatives = None
+            k = spec.proposal_search_stride
+            if k > 1:  # the Newton search on every k-th of the fit's returns
+                search, search_derivatives = _bilinear_loglik(
+                    logodds, scan, params, spec, k * spec.weight_stride, float(k))
+            return gmapping_proposal(pose, start, n, control, loglik, params, spec,
+                                     loglik_derivatives=derivatives, search_loglik=search,
+                                     search_loglik_derivatives=search_derivatives)
 
         poses, log_eta = jax.vmap(one)(state.poses, state.logodds, normals, draw)
         poses, log_eta = jax.lax.stop_gradient((poses, log_eta))

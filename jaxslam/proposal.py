@@ -23,9 +23,12 @@ Per particle (:func:`gaussian_proposal`):
    75 nats below the best at the third step, ``docs/decisions.md``), each the
    saddle-free direction ``V |L|^-1 V^T grad`` of the Hessian ``-H = V L V^T``, clipped to
    :data:`MAX_STEP` per coordinate, tried at the fractions :data:`BACKTRACK` of its length
-   (the full step and a quarter; the best is kept only if ``t`` rises);
+   (the full step and a quarter; the best is kept only if ``t`` rises). With a search
+   target (``FilterSpec.proposal_search_stride``: eq. 4 on a subset of the returns, scaled)
+   the steps climb that cheaper approximation, and one saddle-free Newton step on ``t``
+   itself, from its gradient and Hessian at the search's end, gives ``e*``;
 2. the Laplace Gaussian ``N(e*, S)``, ``S = V diag(1 / max(|L|, 1)) V^T`` (no wider than the
-   prior in any direction);
+   prior in any direction; with a search target, ``H`` is that Hessian at the search's end);
 3. ``t`` at the ``2 D + 1`` unscented points ``e* ± sqrt(D + 1) columns of chol(S)`` and
    ``e*`` itself (weights ``1 / (2 (D + 1))`` and ``1 / (D + 1)``); with
    ``rho_j = exp(t(e_j)) / N(e_j; e*, S)`` the normaliser is ``eta = sum_j w_j rho_j`` and the
@@ -124,7 +127,8 @@ def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK, derivativ
 
 def gaussian_proposal(log_target, start, n_steps: int, normals,
                       inflate: float = 1.0, backtrack=BACKTRACK,
-                      derivatives=None) -> ProposalFit:
+                      derivatives=None, search_target=None,
+                      search_derivatives=None) -> ProposalFit:
     """Fit GMapping's Gaussian proposal to ``exp(log_target)`` and draw from it.
 
     Args:
@@ -140,12 +144,31 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
             ``log_ratio`` have lighter tails when ``t`` is not Gaussian).
         derivatives: ``e -> (t(e), gradient (D,), Hessian (D, D))`` for the Newton steps and
             the Laplace Gaussian; ``None``: automatic differentiation of ``log_target``.
+        search_target, search_derivatives: an approximation of ``log_target`` (and its
+            derivatives) that only the Newton steps climb (``None``: ``log_target`` itself);
+            the Laplace Gaussian at the mode found, the fitting points and ``eta`` use
+            ``log_target`` (``FilterSpec.proposal_search_stride``: the search on a subset of
+            the returns).
 
     Returns:
         A :class:`ProposalFit` (the drawn noise, ``log eta`` and the fit).
     """
     d = start.shape[-1]
-    mode, _, h = _newton_mode(log_target, start, n_steps, backtrack, derivatives)
+    if search_target is None:
+        mode, _, h = _newton_mode(log_target, start, n_steps, backtrack, derivatives)
+    else:
+        # The search's mode is near the target's, not at it (by about one standard deviation
+        # of the target's Gaussian for a subset of half the returns), and an unscented fit
+        # off-centre is biased (tests/jaxslam/test_proposal.py). One Newton step on the
+        # target itself, with the gradient and Hessian the fit needs anyway, moves it to the
+        # target's mode where the target is near quadratic; the fit then uses that Hessian.
+        searched, _, _ = _newton_mode(search_target, start, n_steps, backtrack,
+                                      search_derivatives)
+        _, g, h = (derivatives or _autodiff_derivatives(log_target))(searched)
+        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
+        delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
+        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+        mode = searched + jnp.clip(delta, -MAX_STEP, MAX_STEP)
     lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
     lam = jnp.where(jnp.isfinite(lam), jnp.maximum(jnp.abs(lam), 1.0), 1.0)
     vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, jnp.eye(d, dtype=vec.dtype))
@@ -228,7 +251,8 @@ IS_INFLATE = 2.0
 """``proposal="gmapping-is"`` draws from the fitted Gaussian with this many times its variance."""
 
 def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spec: FilterSpec,
-                      loglik_derivatives=None):
+                      loglik_derivatives=None, search_loglik=None,
+                      search_loglik_derivatives=None):
     """GMapping's improved proposal for one particle (:func:`gaussian_proposal`).
 
     The target in the motion noise's coordinates ``e`` is
@@ -246,6 +270,10 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
             ``loglik`` (:func:`jaxslam.refine.bilinear_derivatives`), carried to ``e`` by the
             chain rule through the motion model; ``None``: automatic differentiation of the
             target.
+        search_loglik, search_loglik_derivatives: an approximation of ``loglik`` (and its
+            derivatives) for the Newton search alone (:func:`gaussian_proposal`'s
+            ``search_target``; the filter's eq. 4 on every ``spec.proposal_search_stride``-th
+            return); ``None``: the search climbs ``loglik``.
         params, spec: model (``spec.refine_steps`` Newton steps, ``spec.motion_model``,
             ``spec.proposal``: ``"gmapping"`` weights by ``eta``, ``"gmapping-is"`` draws from
             the Gaussian with :data:`IS_INFLATE` times its variance and weights by the exact
@@ -257,18 +285,29 @@ def gmapping_proposal(pose, start, normals, control, loglik, params: Params, spe
     d = start.shape[-1]
     log_norm = -0.5 * d * math.log(2.0 * math.pi)
 
-    def target(e):
-        moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
-        return measurement.tempered(loglik(moved), params) - 0.5 * (e @ e) + log_norm
+    def target_of(lik):
+        def target(e):
+            moved = motion.move(pose, control, params.motion_noise, e, spec.motion_model)
+            return measurement.tempered(lik(moved), params) - 0.5 * (e @ e) + log_norm
+        return target
 
-    derivatives = (None if loglik_derivatives is None else
-                   noise_derivatives(pose, control, loglik_derivatives, params, spec))
+    def derivatives_of(lik_derivatives):
+        return (None if lik_derivatives is None else
+                noise_derivatives(pose, control, lik_derivatives, params, spec))
+
+    target, derivatives = target_of(loglik), derivatives_of(loglik_derivatives)
+    search_target = search_derivatives = None
+    if search_loglik is not None:
+        search_target = target_of(search_loglik)
+        search_derivatives = derivatives_of(search_loglik_derivatives)
     if spec.proposal_starts:
-        start = best_start(target, start, spec.proposal_starts,
+        start = best_start(search_target or target, start, spec.proposal_starts,
                            motion.heading_noise_index(spec.motion_model))
     inflate = IS_INFLATE if spec.proposal == "gmapping-is" else 1.0
     fit = gaussian_proposal(target, start, spec.refine_steps, normals, inflate=inflate,
-                            backtrack=spec.proposal_backtrack, derivatives=derivatives)
+                            backtrack=spec.proposal_backtrack, derivatives=derivatives,
+                            search_target=search_target,
+                            search_derivatives=search_derivatives)
     log_w = fit.log_ratio if spec.proposal == "gmapping-is" else fit.log_eta
     new_pose = motion.move(pose, control, params.motion_noise, fit.noise, spec.motion_model)
     return new_pose, log_w

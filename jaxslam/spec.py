@@ -316,6 +316,16 @@ class FilterSpec:
             search starts from the best: eq. 4 in the heading is rugged at the scale of a cell
             seen from the robot (about 2 degrees at 0.6 a.u.), and a local search from one draw
             stays in the nearest of its modes.
+        proposal_search_stride: the ``"gmapping"`` proposal's Newton search (its derivatives
+            and trial points) evaluates eq. 4 on every ``proposal_search_stride``-th of the
+            returns the fit uses (every ``weight_stride * proposal_search_stride``-th return),
+            scaled by ``proposal_search_stride`` so that it climbs the same target; from
+            the search's end one Newton step on the fit's returns (their gradient and the
+            Hessian the fit takes anyway) moves to the mode of the whole target, since an
+            unscented fit off the mode is biased. The Laplace fit, the fitting points and the
+            weight ``eta`` use every ``weight_stride``-th return (1, default: the search uses
+            the fit's returns). GMapping's scan matcher likewise searches on a subset of the beams
+            (``lskip``).
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
             cell. ``None`` (default) drops the occlusion test from eq. 4: ``d_n = P_d`` for
@@ -348,6 +358,7 @@ class FilterSpec:
     weight_stride: int = 1
     proposal_backtrack: tuple[float, ...] = (1.0, 0.25)
     proposal_starts: tuple[float, ...] = ()
+    proposal_search_stride: int = 1
 
     def __post_init__(self):
         if self.n_particles <= 0:
@@ -358,7 +369,8 @@ class FilterSpec:
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")
-        for name, least in (("gate_cells", 0), ("refine_stride", 1), ("weight_stride", 1)):
+        for name, least in (("gate_cells", 0), ("refine_stride", 1), ("weight_stride", 1),
+                            ("proposal_search_stride", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < least:
                 raise ValueError(f"{name} must be an integer >= {least}, got {v!r}")

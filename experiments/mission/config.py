@@ -132,6 +132,10 @@ class MissionConfig:
                                   "heading-noise offsets in standard deviations, comma "
                                   "separated (e.g. -2,-1,0,1,2); empty: from the motion "
                                   "draw only", check=_check_starts)
+    proposal_search_stride: int = option(1, "the gmapping proposal's Newton search climbs "
+                                         "eq. 4 on every k-th of the weights' returns (then "
+                                         "one Newton step on all of them); its fit and "
+                                         "weights use all", int_at_least(1))
     weight_stride: int = option(1, "the weights use every k-th return (beam skipping against "
                                 "correlated beams); the map update uses all", int_at_least(1))
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
@@ -227,7 +231,8 @@ class MissionConfig:
                           refine_stride=int(self.refine_stride),
                           gate_cells=int(self.gate_cells), proposal=self.proposal,
                           weight_stride=int(self.weight_stride),
-                          proposal_starts=parse_starts(self.proposal_starts))
+                          proposal_starts=parse_starts(self.proposal_starts),
+                          proposal_search_stride=int(self.proposal_search_stride))
 
     def params(self):
         """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""

@@ -59,6 +59,8 @@ class Setting:
         starts: ``FilterSpec.proposal_starts`` as ``"-2:-1:0:1:2"`` (extra starts of the
             GMapping proposal's search, in standard deviations of the heading noise; empty:
             none).
+        search_stride: ``FilterSpec.proposal_search_stride`` (the GMapping proposal's Newton
+            search on every k-th of the fit's returns).
     """
 
     proposal: str = "motion"
@@ -71,6 +73,7 @@ class Setting:
     motion_scale: float = 1.0
     backtrack: str = ":".join(f"{f:g}" for f in FilterSpec.proposal_backtrack)
     starts: str = ""
+    search_stride: int = 1
 
     def name(self) -> str:
         base = Setting()
@@ -146,7 +149,8 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
                                weight_stride=setting.weight_stride, proposal=setting.proposal,
                                proposal_backtrack=tuple(
                                    float(f) for f in setting.backtrack.split(":")),
-                               proposal_starts=parse_starts(setting.starts))
+                               proposal_starts=parse_starts(setting.starts),
+                               proposal_search_stride=setting.search_stride)
     base = log.sensor.params()
     params = base._replace(
         likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,

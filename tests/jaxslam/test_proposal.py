@@ -152,14 +152,24 @@ def _weighted(poses, log_w):
     return mean, (w[:, None] * (p - mean) ** 2).sum(0), 1.0 / np.sum(w * w)
 
 
-def _gmapping(key, replicas, spec):
+def _gmapping(key, replicas, spec, search_loglik=None):
     priors = jnp.asarray(np.repeat(X0 + OFFSETS, replicas, axis=0), jnp.float32)
     k1, k2 = jax.random.split(key)
     starts = jax.random.normal(k1, priors.shape[:1] + (2,))
     draws = jax.random.normal(k2, priors.shape[:1] + (2,))
     fn = jax.jit(jax.vmap(lambda p, s, n: F.gmapping_proposal(
-        p, s, n, jnp.asarray(U, jnp.float32), _loglik, PARAMS, spec)))
+        p, s, n, jnp.asarray(U, jnp.float32), _loglik, PARAMS, spec,
+        search_loglik=search_loglik)))
     return fn(priors, starts, draws)
+
+
+def _shifted_loglik(x):
+    """The fix moved by 0.8 of its standard deviation in every coordinate and 30 % narrower:
+    a stand-in for eq. 4 on a subset of the returns, whose peak is near, not at, the full
+    likelihood's."""
+    z = (x - jnp.asarray(FIX + 0.8 * FIX_SD, jnp.float32)) / jnp.asarray(0.7 * FIX_SD,
+                                                                          jnp.float32)
+    return -0.5 * jnp.sum(z * z)
 
 
 def _uncorrected(key, replicas):
@@ -195,6 +205,38 @@ def test_gmapping_weights_converge_to_the_enumerated_posterior(variant):
         assert np.all(z_mean < Z) and np.all(z_var < Z), (z_mean, z_var)
 
 
+def test_a_search_on_an_approximate_likelihood_keeps_the_weights_exact():
+    """``FilterSpec.proposal_search_stride``'s principle: the Newton search climbs an
+    approximation of the likelihood (here a fix moved by 0.8 standard deviations and narrower,
+    :func:`_shifted_loglik`), the fit and ``eta`` use the likelihood itself. The weighted
+    mean and variance still converge to the enumerated posterior; fitting to the
+    approximation as well (the search's likelihood used throughout) does not."""
+    mean, var, _ = _exact()
+    poses, log_w = _gmapping(jax.random.key(5), 2500, SPEC, search_loglik=_shifted_loglik)
+    m, v, ess = _weighted(poses, log_w)
+    assert ess > 0.3 * len(OFFSETS) * 2500
+    z_mean = np.abs(m - mean) / np.sqrt(var / ess)
+    z_var = np.abs(v - var) / (var * np.sqrt(2.0 / ess))
+    print(f"\nsearch on the shifted fix: ESS {ess:.0f} z(mean) {np.round(z_mean, 2)} "
+          f"z(var) {np.round(z_var, 2)}")
+    assert np.all(z_mean < Z) and np.all(z_var < Z), (z_mean, z_var)
+    # the same draws with the approximation as the whole likelihood: far off
+    priors = jnp.asarray(np.repeat(X0 + OFFSETS, 2500, axis=0), jnp.float32)
+    k1, k2 = jax.random.split(jax.random.key(5))
+    starts = jax.random.normal(k1, priors.shape[:1] + (2,))
+    draws = jax.random.normal(k2, priors.shape[:1] + (2,))
+    wrong = jax.jit(jax.vmap(lambda p, s, n: F.gmapping_proposal(
+        p, s, n, jnp.asarray(U, jnp.float32), _shifted_loglik, PARAMS, SPEC)))
+    m_bad, _, ess_bad = _weighted(*wrong(priors, starts, draws))
+    assert np.max(np.abs(m_bad - mean) / np.sqrt(var / ess_bad)) > 2 * Z
+
+
+def test_bad_search_stride_is_refused():
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="proposal_search_stride"):
+            FilterSpec(grid=GridSpec(10, 10), proposal_search_stride=bad)
+
+
 def test_uncorrected_refinement_does_not_converge():
     mean, var, _ = _exact()
     poses, log_w = _uncorrected(jax.random.key(3), 2500)
@@ -209,9 +251,12 @@ def test_uncorrected_refinement_does_not_converge():
     assert np.all(rel_var < 0.01)
 
 
-def test_filter_step_uses_the_proposal_and_its_weights():
+@pytest.mark.parametrize("search_stride", [1, 2])
+def test_filter_step_uses_the_proposal_and_its_weights(search_stride):
     """F.step with proposal="gmapping" moves each particle by gmapping_proposal (with eq. 4's
-    bilinear form as the likelihood) and adds log eta to its log weight."""
+    bilinear form as the likelihood) and adds log eta to its log weight; with
+    ``proposal_search_stride`` k the Newton search climbs k times eq. 4 on every k-th return
+    (built here from the per-return terms), the fit the whole scan."""
     from worlds import box_world
 
     from experiments.sim.world import SensorConfig, known_map_logodds
@@ -219,7 +264,8 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     world = box_world()
     sensor = SensorConfig(n_beams=60, r_max=1.5, max_clutter=6)
     spec = FilterSpec(grid=world.grid_spec, sensor=sensor.sensor_spec(), n_particles=3,
-                      proposal="gmapping", refine_steps=3, update_map=False)
+                      proposal="gmapping", refine_steps=3, update_map=False,
+                      proposal_search_stride=search_stride)
     params = default_params(resample_threshold=0.0, likelihood_temperature=3.0)
     lo = jnp.asarray(known_map_logodds(world, (0.0, 0.0, 0.0), world.grid_spec))
     prior = np.array([[0.4, 0.5, 0.2], [0.41, 0.49, 0.25], [0.6, 0.7, -0.3]], np.float32)
@@ -240,7 +286,11 @@ def test_filter_step_uses_the_proposal_and_its_weights():
     def loglik(p):
         return jnp.sum(terms(p))
 
-    proposal = jax.jit(lambda p, s0, d: F.gmapping_proposal(p, s0, d, u, loglik, params, spec))
+    def search(p):  # every k-th return of the scan, times k
+        return search_stride * jnp.sum(terms(p)[::search_stride])
+
+    proposal = jax.jit(lambda p, s0, d: F.gmapping_proposal(
+        p, s0, d, u, loglik, params, spec, search_loglik=search if search_stride > 1 else None))
     for i in range(3):
         pose, lw = proposal(state.poses[i], starts[i], draws[i])
         np.testing.assert_allclose(np.asarray(new.poses[i]), np.asarray(pose), atol=1e-6)
