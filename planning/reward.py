@@ -171,7 +171,7 @@ def _scan_terms(scan, params: Params, spec: FilterSpec):
             measurement.log_clutter(scan.ranges, params, spec.sensor))
 
 
-def _log_likelihood_fast(pose, trig, logodds_flat, base, depth, scan, pre, params: Params,
+def _log_likelihood_fast(pose, trig, occupancy_flat, base, depth, scan, pre, params: Params,
                          vspec: FilterSpec):
     """Eq. 4 (nearest cell): :func:`jaxslam.measurement.log_likelihood` up to float32 rounding.
 
@@ -179,7 +179,10 @@ def _log_likelihood_fast(pose, trig, logodds_flat, base, depth, scan, pre, param
     library's pieces (the cell of a return and its centre, :class:`~jaxslam.spec.GridSpec`;
     ``d_n``, :func:`jaxslam.measurement.likelihood_visibility`; ``log g`` from the residuals,
     :func:`jaxslam.measurement.log_gauss`; ``log lambda c``) and differs in three cheaper
-    arrangements of the same arithmetic: the heading's sine and cosine are combined with the
+    arrangements of the same arithmetic: the maps' occupancy probabilities ``sigmoid(l)`` come
+    computed once per reward call (``occupancy_flat``), not once per (particle, draw, return)
+    (the same float32 values: 0.16 M cells per map against 1.96 M terms per candidate); the
+    heading's sine and cosine are combined with the
     returns' (``pre``, shared by all particles) instead of a ``cos``/``sin`` per (particle,
     return); the bearing difference is the ``atan2`` of the cross and dot products of the
     return's and the cell's directions (no wrap); eq. 4's bracket is
@@ -189,8 +192,8 @@ def _log_likelihood_fast(pose, trig, logodds_flat, base, depth, scan, pre, param
     more per evaluation.
 
     Args:
-        pose: ``(3,)``; trig: ``(cos, sin)`` of its heading; logodds_flat: ``(S*H*W,)``
-        stacked maps, this one at ``base``;
+        pose: ``(3,)``; trig: ``(cos, sin)`` of its heading; occupancy_flat: ``(S*H*W,)``
+        the stacked maps' ``sigmoid(log-odds)``, this one at ``base``;
         depth: ``(N,)``; scan: ``(M,)``; pre: :func:`_scan_terms` of the scan.
     """
     grid = vspec.grid
@@ -203,7 +206,7 @@ def _log_likelihood_fast(pose, trig, logodds_flat, base, depth, scan, pre, param
     row, col = grid.cell_of(ex, ey)
     inside = grid.contains(row, col)
     flat = grid.flat_index(jnp.clip(row, 0, grid.height - 1), jnp.clip(col, 0, grid.width - 1))
-    r = jax.nn.sigmoid(logodds_flat[base + flat])
+    r = occupancy_flat[base + flat]
     dx, dy = grid.cell_offset(row, col, pose[0], pose[1])
     rho = jnp.sqrt(dx * dx + dy * dy)
     vis = measurement.likelihood_visibility(dx, dy, depth, params, vspec)
@@ -248,7 +251,8 @@ def _predict_eval_steps(poses0, controls, mask, steps, normals, motion_noise, pr
 
 
 def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
-                 spec: FilterSpec, settings: RewardSettings, tables=None, with_draws=False):
+                 spec: FilterSpec, settings: RewardSettings, tables=None, with_draws=False,
+                 occupancy_flat=None):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
     With ``with_draws`` (static), ``(reward, terms (J,))``: eq. 6's per-draw terms
     (:func:`planning.divergence.draw_terms`), whose mean is the reward.
@@ -258,6 +262,8 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
         chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``;
         tables: for the joint form, :func:`joint_cell_tables` of ``logodds``.
+        occupancy_flat: ``(S*H*W,)`` ``sigmoid(logodds)``, computed once per reward call
+            (``None``: here).
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
@@ -276,8 +282,9 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
                                             vspec, settings.joint_base)
         return _step_output(d, lam1, settings.estimator, with_draws)  # eq. 6
     # Eq. 4 of every draw under every particle, (S, J).
-    lo_flat = logodds.reshape(-1)
     if spec.likelihood == "nearest":
+        if occupancy_flat is None:
+            occupancy_flat = jax.nn.sigmoid(logodds).reshape(-1)
         # Loops, so that their outputs are materialised: fused into eq. 4's per-return loop,
         # XLA computed these sines and cosines again for every (particle, draw, return)
         # (docs/jax-cpu-notes.md).
@@ -286,7 +293,7 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         per_draw = jax.vmap(_log_likelihood_fast,
                             in_axes=(None, None, None, None, None, 0, 0, None, None))
         log_lik = jax.vmap(per_draw, in_axes=(0, 0, None, 0, 0, None, None, None, None))(
-            poses, trig, lo_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
+            poses, trig, occupancy_flat, bases, depth, scans, pre, params, vspec)  # (S, J)
     else:  # the library's eq. 4 (bilinear), vmapped
         depth_l = depth if depth.shape[-1] == vspec.sensor.n_vis_bins else jnp.full(
             (spec.n_particles, vspec.sensor.n_vis_bins), 1e6, jnp.float32)
@@ -327,6 +334,9 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     cdf = jnp.cumsum(w_sorted)
     cdf = cdf / cdf[-1]
     thr_flat = hypothetical.occupancy_thresholds(state.logodds).reshape(-1)
+    # eq. 4's occupancy per cell, once per call (not per particle, draw and return)
+    occupancy_flat = (jax.nn.sigmoid(state.logodds).reshape(-1)
+                      if settings.likelihood == "eq7" and spec.likelihood == "nearest" else None)
     opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     steps, weights = eval_schedule(mask, settings)
     s = spec.n_particles
@@ -347,7 +357,8 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
             if settings.likelihood == "eq7":
                 def step(pe, ch, nz):
                     return _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat, ch, nz,
-                                        params, spec, settings, with_draws=with_draws)
+                                        params, spec, settings, with_draws=with_draws,
+                                        occupancy_flat=occupancy_flat)
 
                 per_step = jax.vmap(step)(poses_eval, chosen, noise)  # (E,)
             else:
