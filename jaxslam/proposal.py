@@ -103,6 +103,15 @@ def _autodiff_derivatives(log_target):
     return derivatives
 
 
+def _newton_direction(g, h):
+    """The saddle-free Newton step ``V |L|^-1 V^T g`` for the Hessian ``h`` (``-h = V L V^T``),
+    clipped to :data:`MAX_STEP` per coordinate; zero where it is not finite."""
+    lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
+    delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
+    delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
+    return jnp.clip(delta, -MAX_STEP, MAX_STEP)
+
+
 def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK, derivatives=None):
     """The mode of ``log_target`` by saddle-free Newton steps from ``start`` (module docstring,
     step 1); ``derivatives`` as :func:`gaussian_proposal`'s."""
@@ -112,10 +121,8 @@ def _newton_mode(log_target, start, n_steps: int, backtrack=BACKTRACK, derivativ
 
     def body(_, e):
         val, g, h = derivatives(e)
-        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
-        delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        cand = e[None, :] + scales[:, None] * jnp.clip(delta, -MAX_STEP, MAX_STEP)[None, :]
+        delta = _newton_direction(g, h)
+        cand = e[None, :] + scales[:, None] * delta[None, :]
         vals = jax.vmap(log_target)(cand)
         k = jnp.argmax(vals)
         return jnp.where(vals[k] > val, cand[k], e)
@@ -165,10 +172,7 @@ def gaussian_proposal(log_target, start, n_steps: int, normals,
         searched, _, _ = _newton_mode(search_target, start, n_steps, backtrack,
                                       search_derivatives)
         _, g, h = (derivatives or _autodiff_derivatives(log_target))(searched)
-        lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
-        delta = vec @ ((vec.T @ g) / (jnp.abs(lam) + 1e-3))
-        delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, 0.0)
-        mode = searched + jnp.clip(delta, -MAX_STEP, MAX_STEP)
+        mode = searched + _newton_direction(g, h)
     lam, vec = jnp.linalg.eigh(-0.5 * (h + h.T))
     lam = jnp.where(jnp.isfinite(lam), jnp.maximum(jnp.abs(lam), 1.0), 1.0)
     vec = jnp.where(jnp.all(jnp.isfinite(vec)), vec, jnp.eye(d, dtype=vec.dtype))
