@@ -185,6 +185,8 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--path-check", "-0.5"], "--path-check must be a finite number >= 0"),
     (["explore", "--safety-margin", "inf"], "--safety-margin must be a finite number >= 0"),
     (["explore", "--refine-stride", "0"], "--refine-stride must be an integer >= 1"),
+    (["explore", "--proposal-search-stride", "0"],
+     "--proposal-search-stride must be an integer >= 1"),
     (["explore", "--tie-se", "-1"], "--tie-se must be"),
     (["explore", "--tie-se", "2", "--draws", "1"], "--tie-se 2 needs --draws >= 2"),
     (["map", "--refine-stride", "0"], "--refine-stride must be an integer >= 1, got 0"),
@@ -332,6 +334,16 @@ def test_follow_rejects_bad_waypoints():
         m.follow([[np.nan, 0.0]])
     with pytest.raises(ValueError, match="kind"):
         m.follow([[0.5, 0.0]], kind="wander")
+
+
+def test_proposal_search_stride_reaches_the_filter_spec():
+    """``--proposal-search-stride 2`` is ``FilterSpec.proposal_search_stride == 2``; the
+    default is 1 (the search on the fit's returns)."""
+    grid = GridSpec(20, 20)
+    assert MissionConfig().filter_spec(grid).proposal_search_stride == 1
+    cfg = MissionConfig(proposal_search_stride=2)
+    cfg.validate()
+    assert cfg.filter_spec(grid).proposal_search_stride == 2
 
 
 def test_proposal_starts_option_reaches_the_filter_spec_and_bad_ones_are_named():

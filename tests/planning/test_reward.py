@@ -238,7 +238,8 @@ def test_fast_likelihood_equals_library(vis_sigmas):
         depth = raycast.depth_buffer(pose[:2], lo[i] > 0, vspec.grid, vspec.sensor)
         ref = measurement.log_likelihood(pose, lo[i], depth, scan, params, vspec)
         trig = (jnp.cos(pose[2]), jnp.sin(pose[2]))
-        got = R._log_likelihood_fast(pose, trig, lo.reshape(-1), i * GRID.n_cells, depth, scan,
+        got = R._log_likelihood_fast(pose, trig, jax.nn.sigmoid(lo).reshape(-1),
+                                     i * GRID.n_cells, depth, scan,
                                      R._scan_terms(scan, params, SPEC), params, vspec)
         fast_depth = R._depth_buffer_fast(pose[:2], (lo > 0).astype(jnp.uint8).reshape(-1),
                                           i * GRID.n_cells, vspec)
