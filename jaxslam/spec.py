@@ -390,6 +390,12 @@ class FilterSpec:
         if self.proposal not in PROPOSALS:
             raise ValueError(f"proposal must be one of {', '.join(PROPOSALS)}, "
                              f"got {self.proposal!r}")
+        if self.proposal_search_stride > 1 and (self.proposal == "motion"
+                                                 or self.refine_steps < 1):
+            raise ValueError(f"proposal_search_stride {self.proposal_search_stride} applies to "
+                             f"the Newton search of proposal 'gmapping' or 'gmapping-is' with "
+                             f"refine_steps >= 1, got proposal {self.proposal!r} and "
+                             f"refine_steps {self.refine_steps}")
         if self.proposal == "gmapping" and self.likelihood == "rfs":
             raise ValueError("proposal 'gmapping' fits eq. 4's bilinear form; it cannot be "
                              "combined with likelihood='rfs'")

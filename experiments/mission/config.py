@@ -184,6 +184,11 @@ class MissionConfig:
         check_fields(self)
         if self.world is not None and self.start is None:
             raise UserError(f"{self.world}: --world needs --start x,y,heading_deg")
+        if self.proposal_search_stride > 1 and (self.proposal == "motion"
+                                                 or self.refine_steps < 1):
+            raise UserError(f"--proposal-search-stride {self.proposal_search_stride} needs "
+                            f"--proposal gmapping or gmapping-is and --refine-steps >= 1, got "
+                            f"--proposal {self.proposal} --refine-steps {self.refine_steps}")
         if self.tie_se > 0 and self.draws < 2:
             raise UserError(f"--tie-se {self.tie_se:g} needs --draws >= 2 (a standard error "
                             f"from the draws), got --draws {self.draws}")

@@ -187,6 +187,8 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--refine-stride", "0"], "--refine-stride must be an integer >= 1"),
     (["explore", "--proposal-search-stride", "0"],
      "--proposal-search-stride must be an integer >= 1"),
+    (["explore", "--proposal-search-stride", "2", "--proposal", "motion"],
+     "--proposal-search-stride 2 needs --proposal gmapping or gmapping-is"),
     (["explore", "--tie-se", "-1"], "--tie-se must be"),
     (["explore", "--tie-se", "2", "--draws", "1"], "--tie-se 2 needs --draws >= 2"),
     (["map", "--refine-stride", "0"], "--refine-stride must be an integer >= 1, got 0"),

@@ -234,7 +234,15 @@ def test_a_search_on_an_approximate_likelihood_keeps_the_weights_exact():
 def test_bad_search_stride_is_refused():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="proposal_search_stride"):
-            FilterSpec(grid=GridSpec(10, 10), proposal_search_stride=bad)
+            FilterSpec(grid=GridSpec(10, 10), proposal="gmapping", refine_steps=3,
+                       proposal_search_stride=bad)
+    # a stride where there is no Newton search to thin is refused, not ignored
+    for kind, steps in (("motion", 3), ("gmapping", 0)):
+        with pytest.raises(ValueError, match="applies to the Newton search"):
+            FilterSpec(grid=GridSpec(10, 10), proposal=kind, refine_steps=steps,
+                       proposal_search_stride=2)
+    FilterSpec(grid=GridSpec(10, 10), proposal="gmapping-is", refine_steps=1,
+               proposal_search_stride=2)
 
 
 def test_uncorrected_refinement_does_not_converge():
