@@ -324,7 +324,9 @@ class FilterSpec:
             Hessian the fit takes anyway) moves to the mode of the whole target, since an
             unscented fit off the mode is biased. The Laplace fit, the fitting points and the
             weight ``eta`` use every ``weight_stride``-th return (1, default: the search uses
-            the fit's returns). GMapping's scan matcher likewise searches on a subset of the beams
+            the fit's returns). Above 1 it needs ``proposal`` ``"gmapping"`` or
+            ``"gmapping-is"`` and ``refine_steps >= 1`` (there is no search to thin
+            otherwise). GMapping's scan matcher likewise searches on a subset of the beams
             (``lskip``).
         likelihood_vis_sigmas: in eq. 4, the cell of a return counts as visible when it lies
             no more than this many ``sigma_r`` (plus half a cell) behind the first opaque
