@@ -154,13 +154,8 @@ def _bilinear_loglik(logodds, scan: Scan, params: Params, spec: FilterSpec, stri
     ``(pose -> value, pose -> (value, gradient, Hessian))``."""
     terms = refine.bilinear_terms(logodds, scan, params, spec, stride=stride)
     derivatives = refine.bilinear_derivatives(logodds, scan, params, spec, stride=stride)
-    if scale == 1.0:
-        return (lambda p: jnp.sum(terms(p))), derivatives
-
-    def scaled(p):
-        return tuple(scale * x for x in derivatives(p))
-
-    return (lambda p: scale * jnp.sum(terms(p))), scaled
+    return (lambda p: scale * jnp.sum(terms(p))), (lambda p: tuple(scale * x
+                                                                   for x in derivatives(p)))
 
 
 def particle_step(pose, logodds, normals, control, scan: Scan, params: Params,

@@ -135,12 +135,15 @@ def step_reward_from_draws(d, log_gamma1, estimator: str = "mean"):
     Returns:
         scalar.
     """
+    v = _eq6_weights(log_gamma1, estimator)
+    return jnp.mean(d) if v is None else jnp.sum(v * d)
+
+
+def _eq6_weights(log_gamma1, estimator: str):
+    """Eq. 6's weights ``gamma_1`` normalised over the draws, or None for ``"mean"``."""
     if estimator not in ("mean", "eq6"):
         raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
-    if estimator == "mean":
-        return jnp.mean(d)
-    v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
-    return jnp.sum(v * d)
+    return None if estimator == "mean" else jnp.exp(log_gamma1 - logsumexp(log_gamma1))
 
 
 def draw_terms(d, log_gamma1, estimator: str = "mean"):
@@ -158,12 +161,8 @@ def draw_terms(d, log_gamma1, estimator: str = "mean"):
     Returns:
         ``(J,)``.
     """
-    if estimator not in ("mean", "eq6"):
-        raise ValueError(f"estimator must be 'mean' or 'eq6', got {estimator!r}")
-    if estimator == "mean":
-        return d
-    v = jnp.exp(log_gamma1 - logsumexp(log_gamma1))
-    return d.shape[-1] * v * d
+    v = _eq6_weights(log_gamma1, estimator)
+    return d if v is None else d.shape[-1] * v * d
 
 
 def path_reward(step_rewards, weights):

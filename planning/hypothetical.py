@@ -53,6 +53,7 @@ __all__ = [
     "hash_bits",
     "occupancy_thresholds",
     "sample_scan",
+    "thresholds_from_occupancy",
 ]
 
 _GOLDEN = 0x9E3779B1
@@ -114,7 +115,12 @@ def occupancy_thresholds(logodds):
         ``(..., H, W)`` uint32 (``r = 1`` maps to ``2^32 - 256``, the largest float32 below
         ``2^32``).
     """
-    r = jax.nn.sigmoid(jnp.asarray(logodds, jnp.float32))
+    return thresholds_from_occupancy(jax.nn.sigmoid(jnp.asarray(logodds, jnp.float32)))
+
+
+def thresholds_from_occupancy(r):
+    """:func:`occupancy_thresholds` from the occupancy probabilities ``r = sigmoid(l)``
+    themselves (for a caller that holds them already). ``(...)`` float32 -> uint32."""
     t = jnp.minimum(jnp.floor(r * jnp.float32(2.0 ** 32)), jnp.float32(4294967040.0))
     return t.astype(jnp.uint32)
 

@@ -361,14 +361,13 @@ def make_planner(name: str, spec: FilterSpec, reward_settings: RewardSettings | 
     if name == "renyi":
         fn = reward_fn if reward_fn is not None else make_reward(spec, reward_settings)
 
-        rs = reward_settings
-        if rs.tie_se > 0.0 and getattr(fn, "evaluate_draws", None) is None:
+        if reward_settings.tie_se > 0.0 and getattr(fn, "evaluate_draws", None) is None:
             raise ValueError("RewardSettings.tie_se > 0 needs a reward_fn with evaluate_draws "
                              "(planning.reward.make_reward builds one)")
 
         def renyi(key, state: FilterState, c: Candidates, prob, params: Params) -> Choice:
-            return renyi_decide(fn, rs, key, state, c.controls, c.mask, params, c.valid,
-                                c.kinds, c.path_lengths)
+            return renyi_decide(fn, reward_settings, key, state, c.controls, c.mask, params,
+                                c.valid, c.kinds, c.path_lengths)
 
         return renyi
 

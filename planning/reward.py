@@ -250,20 +250,19 @@ def _predict_eval_steps(poses0, controls, mask, steps, normals, motion_noise, pr
                                                    normals[steps])
 
 
-def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, params: Params,
-                 spec: FilterSpec, settings: RewardSettings, tables=None, with_draws=False,
-                 occupancy_flat=None):
+def _step_reward(poses, log_w, logodds, occupancy_flat, thr_flat, opaque_flat, chosen, noise,
+                 params: Params, spec: FilterSpec, settings: RewardSettings, tables=None,
+                 with_draws=False):
     """The eq. 6 reward of one evaluated step (a scalar): draw the ``J`` scans, score them.
     With ``with_draws`` (static), ``(reward, terms (J,))``: eq. 6's per-draw terms
     (:func:`planning.divergence.draw_terms`), whose mean is the reward.
 
     Args:
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
+        occupancy_flat: ``(S*H*W,)`` ``sigmoid(logodds)``, computed once per reward call;
         thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
         chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``;
         tables: for the joint form, :func:`joint_cell_tables` of ``logodds``.
-        occupancy_flat: ``(S*H*W,)`` ``sigmoid(logodds)``, computed once per reward call
-            (``None``: here).
     """
     vspec = reward_spec(spec, settings)
     bases = jnp.arange(spec.n_particles, dtype=jnp.int32) * spec.grid.n_cells
@@ -283,8 +282,6 @@ def _step_reward(poses, log_w, logodds, thr_flat, opaque_flat, chosen, noise, pa
         return _step_output(d, lam1, settings.estimator, with_draws)  # eq. 6
     # Eq. 4 of every draw under every particle, (S, J).
     if spec.likelihood == "nearest":
-        if occupancy_flat is None:
-            occupancy_flat = jax.nn.sigmoid(logodds).reshape(-1)
         # Loops, so that their outputs are materialised: fused into eq. 4's per-return loop,
         # XLA computed these sines and cosines again for every (particle, draw, return)
         # (docs/jax-cpu-notes.md).
@@ -333,10 +330,10 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     w_sorted = jnp.exp(log_w[order])
     cdf = jnp.cumsum(w_sorted)
     cdf = cdf / cdf[-1]
-    thr_flat = hypothetical.occupancy_thresholds(state.logodds).reshape(-1)
-    # eq. 4's occupancy per cell, once per call (not per particle, draw and return)
-    occupancy_flat = (jax.nn.sigmoid(state.logodds).reshape(-1)
-                      if settings.likelihood == "eq7" and spec.likelihood == "nearest" else None)
+    # eq. 4's occupancy per cell, once per call (not per particle, draw and return), and the
+    # hypothetical scans' thresholds from it
+    occupancy_flat = jax.nn.sigmoid(state.logodds).reshape(-1)
+    thr_flat = hypothetical.thresholds_from_occupancy(occupancy_flat)
     opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     steps, weights = eval_schedule(mask, settings)
     s = spec.n_particles
@@ -356,9 +353,9 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
             chosen = order[jnp.minimum(jnp.searchsorted(cdf, pick, side="right"), s - 1)]
             if settings.likelihood == "eq7":
                 def step(pe, ch, nz):
-                    return _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat, ch, nz,
-                                        params, spec, settings, with_draws=with_draws,
-                                        occupancy_flat=occupancy_flat)
+                    return _step_reward(pe, log_w, state.logodds, occupancy_flat, thr_flat,
+                                        opaque_flat, ch, nz, params, spec, settings,
+                                        with_draws=with_draws)
 
                 per_step = jax.vmap(step)(poses_eval, chosen, noise)  # (E,)
             else:
@@ -368,9 +365,9 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
                     pe, ch, nz, w = xs
                     return jax.lax.cond(
                         w > 0,
-                        lambda _: _step_reward(pe, log_w, state.logodds, thr_flat, opaque_flat,
-                                               ch, nz, params, spec, settings, tables,
-                                               with_draws),
+                        lambda _: _step_reward(pe, log_w, state.logodds, occupancy_flat,
+                                               thr_flat, opaque_flat, ch, nz, params, spec,
+                                               settings, tables, with_draws),
                         zeros, None)
 
                 per_step = jax.lax.map(one_step, (poses_eval, chosen, noise, wt))  # (E,)
