@@ -47,6 +47,7 @@ __all__ = [
     "FilterSpec",
     "Params",
     "Scan",
+    "compact_scan",
     "default_params",
     "MOTION_NOISE_DEFAULT",
     "REFINE_METHODS",
@@ -527,3 +528,38 @@ class Scan(NamedTuple):
     ranges: jax.Array
     bearings: jax.Array
     mask: jax.Array
+
+
+def compact_scan(scan: Scan, quantum: int = 64) -> Scan:
+    """A host-side scan with its real returns first, padded to fewer slots.
+
+    The filter's eq. 3-4 work over every slot of a scan, padding included; a simulated scan
+    of the note's sensor holds 490 slots (450 beams and 40 of clutter) of which about 230-380
+    are real returns (missed detections and beams beyond ``R_max`` are padding). This keeps
+    the real returns in their order, then padding, in the smallest multiple of ``quantum``
+    slots that holds them (at most ``M``). A filter step gives the same result for it as for
+    the full scan up to rounding (the padding adds exact zeros; the sums over the returns are
+    taken in another order), at fewer slots' cost; each slot count the filter meets is one
+    compilation of its step (at most ``M / quantum``).
+
+    Args:
+        scan: a :class:`Scan` of NumPy arrays ``(M,)``, or a stack of scans ``(T, M)`` (a
+            log), which keeps one slot count for all: that of its fullest scan.
+        quantum: the slot counts are multiples of this, ``>= 1``.
+
+    Returns:
+        A :class:`Scan` of NumPy arrays ``(M',)`` (or ``(T, M')``),
+        ``M' = min(M, quantum max(1, ceil(n / quantum)))``, ``n`` the real returns (of the
+        fullest scan).
+    """
+    if quantum < 1:
+        raise ValueError(f"quantum must be >= 1, got {quantum}")
+    mask = np.asarray(scan.mask, dtype=bool)
+    if mask.ndim not in (1, 2):
+        raise ValueError(f"compact_scan takes a scan (M,) or a stack of scans (T, M), got "
+                         f"mask {mask.shape}")
+    m = mask.shape[-1]
+    n = int(mask.sum(axis=-1).max()) if mask.size else 0
+    size = min(m, quantum * max(1, -(-n // quantum)))
+    order = np.argsort(~mask, axis=-1, kind="stable")[..., :size]
+    return Scan(*(np.take_along_axis(np.asarray(a), order, axis=-1) for a in scan))

@@ -51,6 +51,7 @@ from planning.paths import (
     reachable_from,
     shortest_paths,
     simplify_path,
+    trajectory_corridor,
     traversable_space,
 )
 from planning.settings import DEFAULT_SETTINGS, PlannerSettings
@@ -293,6 +294,7 @@ def plan_candidates(
     blacklist: Blacklist | None = None,
     now: int = 0,
     frontiers: FrontierResult | None = None,
+    corridor: np.ndarray | None = None,
 ) -> Candidates:
     """All candidate actions at one decision, padded to ``(k_max, l_max)``.
 
@@ -307,6 +309,9 @@ def plan_candidates(
         frontiers: :func:`planning.frontiers.find_frontiers` of ``prob`` with ``settings``
             when the caller has it already (a mission finds them after every step); None:
             found here. Frontiers do not depend on ``settings.robot_radius``.
+        corridor: ``(H, W)`` bool cells traversable besides the thinned free space
+            (:func:`planning.paths.trajectory_corridor`, :func:`plan_with_fallback`'s last
+            try), or None.
 
     Returns:
         :class:`Candidates`.
@@ -323,7 +328,7 @@ def plan_candidates(
     fr = find_frontiers(p, settings) if frontiers is None else frontiers
     tol = (settings.robot_radius + settings.reach_margin) / res + 1e-9
     trav, escape = traversable_space(fr.classes, start, settings.robot_radius, res,
-                                     settings.unknown_speck_cells)
+                                     settings.unknown_speck_cells, also=corridor)
     reachable = reachable_from(trav, start)
     near_dist, near_idx = _nearest_reachable(reachable)
 
@@ -466,22 +471,54 @@ def plan_with_fallback(
     blur, two views of one wall from slightly different pose estimates) closes on that radius
     first; the mission would then stop with every cluster unreachable. When that happens (the
     test holds while clusters are kept), the candidates are planned once more with
-    ``robot_radius = tight_radius`` (the robot's own; ``None``: no second try).
+    ``robot_radius = tight_radius`` (the robot's own; ``None``: no fallback at all).
 
-    ``frontiers``: as for :func:`plan_candidates` (found once for both tries).
+    A passage can close on the robot's own radius too, behind it: the robot is then
+    *stranded*, on a patch of thinned space that holds no point of its own path farther than
+    ``settings.revisit_min_distance`` (though it has one). Then the candidates are planned a
+    last time with the path's free cells traversable besides the thinned space
+    (:func:`planning.paths.trajectory_corridor`): the way back it came by. A robot whose
+    clusters are unreachable from the space its path lies in (the usual end) is not stranded,
+    and its decision is unchanged.
+
+    ``frontiers``: as for :func:`plan_candidates` (found once for all tries).
 
     Returns:
-        ``(candidates, tight)``; ``tight`` tells whether the fallback's candidates are returned.
+        ``(candidates, tight)``; ``tight`` tells whether a fallback's candidates are returned.
     """
     if frontiers is None:
         frontiers = find_frontiers(check_map(prob, spec), settings)
     cands = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now,
                             frontiers=frontiers)
-    if (cands.termination.done and cands.frontiers.kept.size > 0
-            and tight_radius is not None and 0.0 <= tight_radius < settings.robot_radius):
+    if not (cands.termination.done and cands.frontiers.kept.size > 0) or tight_radius is None:
+        return cands, False
+    last = cands
+    if 0.0 <= tight_radius < settings.robot_radius:
         tight = dataclasses.replace(settings, robot_radius=float(tight_radius))
-        alt = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now,
-                              frontiers=frontiers)
+        last = plan_candidates(prob, spec, pose, trajectory, tight, blacklist, now=now,
+                               frontiers=frontiers)
+        if not last.termination.done:
+            return last, True
+    if trajectory is not None and _stranded(last, pose, trajectory, spec, settings):
+        corridor = trajectory_corridor(trajectory, frontiers.classes, spec)
+        alt = plan_candidates(prob, spec, pose, trajectory, settings, blacklist, now=now,
+                              frontiers=frontiers, corridor=corridor)
         if not alt.termination.done:
             return alt, True
     return cands, False
+
+
+def _stranded(cands: Candidates, pose, trajectory, spec: GridSpec,
+              settings: PlannerSettings) -> bool:
+    """Whether none of the path's points farther than ``revisit_min_distance`` from ``pose``
+    lies in the space the robot can reach on ``cands``'s traversable cells (and one does)."""
+    traj = np.asarray(trajectory, dtype=np.float64).reshape(-1, np.shape(trajectory)[-1])
+    far = np.hypot(*(traj[:, :2] - np.asarray(pose, np.float64)[:2]).T) > (
+        settings.revisit_min_distance)
+    if not far.any():
+        return False
+    row, col = spec.cell_of(traj[far, 0], traj[far, 1])
+    row, col = np.asarray(row), np.asarray(col)
+    inside = spec.contains(row, col)
+    reach = reachable_from(cands.traversable, pose_cell(pose, spec))
+    return not bool(np.any(reach[row[inside], col[inside]]))

@@ -80,6 +80,7 @@ __all__ = [
     "scan_threats",
     "shortest_paths",
     "simplify_path",
+    "trajectory_corridor",
     "traversable_space",
 ]
 
@@ -234,7 +235,7 @@ def extract_path(field: PathField, goal: tuple[int, int]) -> np.ndarray | None:
 
 def traversable_space(
     classes: np.ndarray, start: tuple[int, int], robot_radius: float, resolution: float,
-    speck_cells: int = 0,
+    speck_cells: int = 0, also: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Thinned free space, plus an escape zone joining the robot to it when it is off it.
 
@@ -253,12 +254,16 @@ def traversable_space(
         resolution: a.u. per cell.
         speck_cells: unknown specks up to this size count as free
             (:func:`planning.cells.thin_free_space`).
+        also: ``(H, W)`` bool cells traversable besides the thinned space (e.g. a
+            :func:`trajectory_corridor`), or None.
 
     Returns:
         ``(traversable (H, W) bool, escape (H, W) bool)``; ``escape`` marks the added cells
         (empty when the robot is on the thinned space).
     """
     thinned = thin_free_space(classes, robot_radius, resolution, speck_cells)
+    if also is not None:
+        thinned = thinned | also
     escape = np.zeros_like(thinned)
     r, c = start
     if not thinned[r, c]:
@@ -278,6 +283,30 @@ def traversable_space(
             escape = uphill
         escape[r, c] = True
     return thinned | escape, escape
+
+
+def trajectory_corridor(trajectory, classes: np.ndarray, spec) -> np.ndarray:
+    """The free cells on the robot's estimated path so far, ``(H, W)`` bool.
+
+    The polyline through the trajectory's positions, drawn 8-connected on the grid
+    (``cv2.polylines``), where the map now holds free cells: ground the robot's centre has
+    crossed, so a way back however narrow the map draws the passage it came through (the
+    fallback of :func:`planning.candidates.plan_with_fallback`). Positions off the grid are
+    clipped to its border (the cells there are not free, so they add nothing).
+
+    Args:
+        trajectory: ``(T, 3)`` or ``(T, 2)`` estimated poses in the map frame.
+        classes: ``(H, W)`` int8 cell classes.
+        spec: the grid.
+    """
+    traj = np.asarray(trajectory, dtype=np.float64).reshape(-1, np.shape(trajectory)[-1])
+    h, w = classes.shape
+    col = np.clip(np.floor((traj[:, 0] - spec.origin_x) / spec.resolution), 0, w - 1)
+    row = np.clip(np.floor((traj[:, 1] - spec.origin_y) / spec.resolution), 0, h - 1)
+    pts = np.stack([col, row], axis=1).astype(np.int32).reshape(-1, 1, 2)
+    line = np.zeros((h, w), dtype=np.uint8)
+    cv2.polylines(line, [pts], False, 1, thickness=1, lineType=cv2.LINE_8)
+    return (line > 0) & (classes == FREE)
 
 
 def line_of_sight(traversable: np.ndarray, a, b, samples_per_cell: int = 4) -> bool:

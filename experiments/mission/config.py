@@ -141,11 +141,17 @@ class MissionConfig:
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
                                            "(>= 1, against correlated beams)",
                                            number(1.0))
+    scan_slots: int = option(64, "the filter takes each scan with its real returns first, in "
+                             "the fewest multiple of this many slots that holds them (the "
+                             "same results at less work; one compilation per slot count); "
+                             "0: all the sensor's slots", int_at_least(0))
     gate_cells: int = option(FilterSpec.gate_cells, "eq. 3 credits each return to the "
                              "(2 G + 1)^2 cells around it; 0 = only the cell it lands in",
                              int_at_least(0))
     tight_fallback: bool = option(True, "when no cluster is reachable, plan again on space "
-                                  "thinned by the robot's own radius before ending")
+                                  "thinned by the robot's own radius, then, if the robot "
+                                  "cannot reach its own earlier path, along that path, "
+                                  "before ending")
     bumper: bool = option(True, "after a collision, give the filter the part of the control "
                           "the robot carried out before the wall stopped it")
     backoff: float = option(0.05, "after a collision, reverse this far (a.u.) before "

@@ -59,7 +59,7 @@ from experiments.sim.world import filter_grid_spec
 from jaxslam import se2_np
 from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate, pose_in_region
 from jaxslam.grid import entropy_bits
-from jaxslam.spec import FilterSpec
+from jaxslam.spec import FilterSpec, compact_scan
 from planning import policy
 from planning.candidates import Blacklist, Candidates, plan_with_fallback
 from planning.frontiers import find_frontiers
@@ -267,8 +267,9 @@ class Mission:
         t0 = time.perf_counter()
         scan = self.world.simulate_scan(self.rng, self.robot.pose, self.sensor)
         key = jax.random.fold_in(self._key_filter, self.t)
-        self.state, info = self._step(key, self.state, jnp.asarray(control, jnp.float32), scan,
-                                      self.params)
+        slots = self.config.scan_slots
+        self.state, info = self._step(key, self.state, jnp.asarray(control, jnp.float32),
+                                      compact_scan(scan, slots) if slots else scan, self.params)
         self._infos.append((info.ess, info.unique_ancestors, info.pose_mean, info.pose_cov))
         prob, pose, ent = self._summary(self.state)
         self.prob = np.asarray(prob)

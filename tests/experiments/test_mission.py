@@ -189,6 +189,7 @@ def test_make_planner_rejects_an_unknown_name():
      "--proposal-search-stride must be an integer >= 1"),
     (["explore", "--proposal-search-stride", "2", "--proposal", "motion"],
      "--proposal-search-stride 2 needs --proposal gmapping or gmapping-is"),
+    (["explore", "--scan-slots", "-1"], "--scan-slots must be an integer >= 0"),
     (["explore", "--tie-se", "-1"], "--tie-se must be"),
     (["explore", "--tie-se", "2", "--draws", "1"], "--tie-se 2 needs --draws >= 2"),
     (["map", "--refine-stride", "0"], "--refine-stride must be an integer >= 1, got 0"),
@@ -336,6 +337,40 @@ def test_follow_rejects_bad_waypoints():
         m.follow([[np.nan, 0.0]])
     with pytest.raises(ValueError, match="kind"):
         m.follow([[0.5, 0.0]], kind="wander")
+
+
+@pytest.mark.parametrize("slots", [64, 0])
+def test_the_filter_takes_each_scan_with_its_returns_first_in_fewer_slots(slots):
+    """``--scan-slots 64`` (the default) hands the filter each simulated scan with its real
+    returns, all of them and in their order, in a multiple of 64 slots; ``0`` the whole
+    padded scan."""
+    m = Mission(dataclasses.replace(SMALL, scan_slots=slots))
+    seen, given = [], []
+    simulate, step = m.world.simulate_scan, m._step
+
+    def record_scan(*args, **kw):
+        seen.append(simulate(*args, **kw))
+        return seen[-1]
+
+    def record_step(key, state, control, scan, params):
+        given.append(scan)
+        return step(key, state, control, scan, params)
+
+    m.world.simulate_scan, m._step = record_scan, record_step
+    for _ in range(3):
+        m._filter_step(np.zeros(2))
+    full = m.sensor.max_returns
+    assert len(given) == 3
+    for raw, scan in zip(seen, given):
+        n = int(raw.mask.sum())
+        size = scan.mask.shape[0]
+        if slots == 0:
+            assert size == full and scan is raw
+            continue
+        assert size == min(full, 64 * -(-n // 64)) < full
+        np.testing.assert_array_equal(scan.ranges[:n], raw.ranges[raw.mask])
+        np.testing.assert_array_equal(scan.bearings[:n], raw.bearings[raw.mask])
+        assert scan.mask[:n].all() and not scan.mask[n:].any()
 
 
 def test_proposal_search_stride_reaches_the_filter_spec():

@@ -376,3 +376,50 @@ def test_fallback_plans_through_a_door_only_the_tight_radius_passes():
     # a radius that does not pass the door either gives the plain result back
     same, tight = plan_with_fallback(prob, spec, pose, None, wide, tight_radius=0.19)
     assert not tight and same.termination.done
+
+
+def _stranded_map():
+    """Two free rooms split by a wall at columns 60-62 with a door of 12 cells (0.24 a.u.),
+    too narrow on the map for a radius of 0.2 or 0.15 (21 and 16 cells); the left room is
+    unknown beyond column 14 (a frontier there), the right room is closed."""
+    res = 0.02
+    spec = GridSpec(height=100, width=140, resolution=res)
+    prob = np.full(spec.shape, 0.05)
+    prob[:2, :] = prob[-2:, :] = 0.95
+    prob[:, -2:] = 0.95
+    prob[:, 60:63] = 0.95
+    prob[44:56, 60:63] = 0.05  # the door, drawn narrow
+    prob[2:-2, :14] = 0.5  # unknown at the left
+    return spec, prob
+
+
+def test_a_stranded_robot_goes_back_the_way_it_came():
+    """The robot crossed the door, which the map now draws narrower than the robot: from the
+    right room every cluster is unreachable on the robot's own radius too. It is stranded
+    (no point of its path beyond 1 a.u. is reachable), so the last try plans on its path's
+    free cells as well and goes back through the door; a robot that never came through keeps
+    the plain end (not stranded), and so does one with no path."""
+    spec, prob = _stranded_map()
+    wide = PlannerSettings(robot_radius=0.2, min_cluster_size=14)
+    pose = np.array([1.7, 1.0, 0.0])
+    came = np.stack([np.linspace(0.5, 1.7, 61), np.full(61, 1.0), np.zeros(61)], axis=1)
+    plain, tight = plan_with_fallback(prob, spec, pose, None, wide, tight_radius=0.15)
+    assert not tight and plain.termination.done
+    assert plain.termination.reason.startswith("unreachable")
+    cands, tight = plan_with_fallback(prob, spec, pose, came, wide, tight_radius=0.15)
+    assert tight and not cands.termination.done
+    k = next(i for i, kind in enumerate(cands.kinds) if kind == "explore")
+    path = np.asarray(cands.paths[k])
+    assert path[-1, 0] < 1.2  # ends in the left room ...
+    cols = (path[:, 0] - spec.origin_x) / spec.resolution - 0.5
+    rows = (path[:, 1] - spec.origin_y) / spec.resolution - 0.5
+    through = (cols > 59) & (cols < 63)
+    assert through.any() and np.all(np.abs(rows[through] - 49.5) <= 1.0)  # along its path
+    # Not stranded: the path lies in the right room, which the robot can reach.
+    stayed = np.stack([np.linspace(2.5, 1.7, 41), np.full(41, 1.0), np.zeros(41)], axis=1)
+    same, tight = plan_with_fallback(prob, spec, pose, stayed, wide, tight_radius=0.15)
+    assert not tight and same.termination.done
+    # A path with nothing farther than revisit_min_distance: nothing to go back to.
+    short = came[-40:]
+    same, tight = plan_with_fallback(prob, spec, pose, short, wide, tight_radius=0.15)
+    assert not tight and same.termination.done

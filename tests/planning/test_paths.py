@@ -379,3 +379,24 @@ def test_escape_from_a_wall_corner_drives_away_from_it():
     zone = (cv2.dilate(seed, disc_kernel(radius / res + 2.0)) > 0) & (classes == FREE)
     q = extract_path(shortest_paths(thinned | zone, start), goal)
     assert min(np.min(np.hypot(*(block - c).T)) for c in q) < dist[0] - 0.5
+
+
+def test_trajectory_corridor_is_the_free_cells_on_the_path():
+    """The 8-connected polyline through the poses' cells, less the cells now not free; a
+    pose off the grid is clipped to its border."""
+    from jaxslam.spec import GridSpec
+    from planning.paths import trajectory_corridor
+
+    spec = GridSpec(height=10, width=12, resolution=0.5)
+    classes = np.full(spec.shape, FREE, dtype=np.int8)
+    classes[4, 6] = OCCUPIED
+    classes[4, 9] = UNKNOWN
+    # Cells (row 4, cols 1..10) then (rows 5..7, col 10), then off the grid to the right.
+    traj = np.array([[0.75, 2.25, 0.0], [5.25, 2.25, 0.0], [5.25, 3.75, 1.0], [9.0, 3.75, 0.0]])
+    got = trajectory_corridor(traj, classes, spec)
+    want = np.zeros(spec.shape, bool)
+    want[4, 1:11] = True
+    want[4:8, 10] = True
+    want[7, 10:12] = True  # to the border column 11
+    want[4, 6] = want[4, 9] = False  # occupied, unknown
+    np.testing.assert_array_equal(got, want)
