@@ -530,7 +530,7 @@ class Scan(NamedTuple):
     mask: jax.Array
 
 
-def compact_scan(scan: Scan, quantum: int = 64) -> Scan:
+def compact_scan(scan: Scan, quantum: int = 128) -> Scan:
     """A host-side scan with its real returns first, padded to fewer slots.
 
     The filter's eq. 3-4 work over every slot of a scan, padding included; a simulated scan

@@ -141,7 +141,7 @@ class MissionConfig:
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
                                            "(>= 1, against correlated beams)",
                                            number(1.0))
-    scan_slots: int = option(64, "the filter takes each scan with its real returns first, in "
+    scan_slots: int = option(128, "the filter takes each scan with its real returns first, in "
                              "the fewest multiple of this many slots that holds them (the "
                              "same results at less work; one compilation per slot count); "
                              "0: all the sensor's slots", int_at_least(0))
