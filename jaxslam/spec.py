@@ -540,7 +540,7 @@ def compact_scan(scan: Scan, quantum: int = 128) -> Scan:
     slots that holds them (at most ``M``). A filter step gives the same result for it as for
     the full scan up to rounding (the padding adds exact zeros; the sums over the returns are
     taken in another order), at fewer slots' cost; each slot count the filter meets is one
-    compilation of its step (at most ``M / quantum``).
+    compilation of its step (at most ``ceil(M / quantum)``).
 
     Args:
         scan: a :class:`Scan` of NumPy arrays ``(M,)``, or a stack of scans ``(T, M)`` (a
