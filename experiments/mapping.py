@@ -18,7 +18,7 @@ from experiments.sim.world import filter_grid_spec
 from jaxslam import filter as F
 from jaxslam import se2_np
 from jaxslam.grid import entropy_bits
-from jaxslam.spec import FilterSpec, Params, Scan
+from jaxslam.spec import FilterSpec, Params, Scan, compact_scan
 
 __all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score", "simulate_log"]
 
@@ -104,7 +104,8 @@ def filter_spec_for_log(log, n_particles: int = 40, **options) -> FilterSpec:
 
 
 def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: bool = False,
-            steps: int | None = None, chunk: int = 25, progress=None) -> MappingResult:
+            steps: int | None = None, chunk: int = 25, progress=None,
+            scan_slots: int = 128) -> MappingResult:
     """Run the filter over a log.
 
     Args:
@@ -118,6 +119,10 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
         chunk: steps per compiled ``lax.scan`` call; progress is reported between chunks,
             and a last, shorter remainder runs as scans of length one (a second compile).
         progress: optional callable ``progress(n_done)`` (e.g. a tqdm ``update``).
+        scan_slots: each compiled call takes its scans with their returns first, in the
+            fewest multiple of this many slots that holds the fullest of them
+            (:func:`jaxslam.spec.compact_scan`: the same steps up to rounding, at less work);
+            0: the log's padded scans.
 
     Returns:
         A :class:`MappingResult`.
@@ -126,8 +131,13 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
     n = log.n_steps if steps is None else min(int(steps), log.n_steps)
     controls = np.asarray(log.executed if true_pose_controls else log.controls, np.float32)[:n]
     controls = np.concatenate([np.zeros((1, 2), np.float32), controls])  # scan 0: no move
-    scans = log.scans
-    scans = Scan(*[jnp.asarray(np.asarray(a)[: n + 1]) for a in scans])
+    if scan_slots < 0:
+        raise ValueError(f"scan_slots must be >= 0, got {scan_slots}")
+    scans = Scan(*[np.asarray(a)[: n + 1] for a in log.scans])
+
+    def scans_of(sl):
+        part = Scan(*(a[sl] for a in scans))
+        return Scan(*map(jnp.asarray, compact_scan(part, scan_slots) if scan_slots else part))
     run = _RUN
     state = F.init_state(spec)
     keys = jax.random.split(key, n + 1)
@@ -139,13 +149,13 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
         if stop - start == chunk:
             sl = slice(start, stop)
             state, info, est = run(keys[start], state, jnp.asarray(controls[sl]),
-                                   Scan(*[a[sl] for a in scans]), params, spec)
+                                   scans_of(sl), params, spec)
             infos.append(jax.tree_util.tree_map(np.asarray, info))
             ests.append(np.asarray(est))
         else:
             for k in range(start, stop):
                 state, info, est = run(keys[k], state, jnp.asarray(controls[k:k + 1]),
-                                       Scan(*[a[k:k + 1] for a in scans]), params, spec)
+                                       scans_of(slice(k, k + 1)), params, spec)
                 infos.append(jax.tree_util.tree_map(np.asarray, info))
                 ests.append(np.asarray(est))
         if progress is not None:

@@ -84,6 +84,10 @@ def register(subparsers) -> None:
                    help=f"how the filter draws and weights the poses (default {SIM_PROPOSAL})")
     s.add_argument("--weight-stride", type=int, default=1,
                    help="the weights use every k-th return (default 1)")
+    s.add_argument("--scan-slots", type=int, default=128,
+                   help="the filter takes the scans with their returns first, in the fewest "
+                        "multiple of this many slots (the same steps up to rounding, at less "
+                        "work); 0: the padded scans (default 128)")
     s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
     p.set_defaults(func=run, recorded_defaults=recorded)
 
@@ -146,6 +150,8 @@ def _run_simulated(args) -> int:
         raise UserError(f"--steps must be >= 0, got {args.steps}")
     if args.weight_stride < 1:
         raise UserError(f"--weight-stride must be >= 1, got {args.weight_stride}")
+    if args.scan_slots < 0:
+        raise UserError(f"--scan-slots must be >= 0, got {args.scan_slots}")
     log = _load_or_simulate(args)
     params = _params(args, log)
     n_particles = 1 if args.known_poses else args.particles
@@ -164,12 +170,14 @@ def _run_simulated(args) -> int:
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
         result = map_log(jax.random.PRNGKey(args.seed), log, params, spec,
-                         true_pose_controls=args.known_poses, steps=steps, progress=bar.update)
+                         true_pose_controls=args.known_poses, steps=steps, progress=bar.update,
+                         scan_slots=args.scan_slots)
     metrics = score(result, log)
     metrics.update(particles=n_particles, known_poses=bool(args.known_poses),
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
                    gate_cells=args.gate_cells, refine_steps=refine_steps,
                    proposal=proposal, weight_stride=args.weight_stride,
+                   scan_slots=args.scan_slots,
                    likelihood_temperature=temperature,
                    refine_method=args.refine_method, refine_stride=args.refine_stride,
                    source=str(args.log or args.world or args.scenario or "paper-office"),

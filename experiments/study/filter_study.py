@@ -61,6 +61,8 @@ class Setting:
             none).
         search_stride: ``FilterSpec.proposal_search_stride`` (the GMapping proposal's Newton
             search on every k-th of the fit's returns).
+        scan_slots: :func:`experiments.mapping.map_log`'s ``scan_slots`` (the scans' returns
+            first, in multiples of this many slots; 0: padded, as before 2026-12-24 evening).
     """
 
     proposal: str = "motion"
@@ -74,6 +76,7 @@ class Setting:
     backtrack: str = ":".join(f"{f:g}" for f in FilterSpec.proposal_backtrack)
     starts: str = ""
     search_stride: int = 1
+    scan_slots: int = 128
 
     def name(self) -> str:
         base = Setting()
@@ -164,7 +167,8 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
         times.append((n, now - last[0]))
         last[0] = now
 
-    result = map_log(jax.random.PRNGKey(seed), log, params, spec, steps=steps, progress=progress)
+    result = map_log(jax.random.PRNGKey(seed), log, params, spec, steps=steps, progress=progress,
+                     scan_slots=setting.scan_slots)
     m = score(result, log)
     # Chunks of full length after the first (compiled): milliseconds per step.
     full = [t / n for n, t in times[1:] if n == times[0][0]]

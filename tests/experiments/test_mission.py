@@ -194,6 +194,7 @@ def test_make_planner_rejects_an_unknown_name():
     (["explore", "--tie-se", "2", "--draws", "1"], "--tie-se 2 needs --draws >= 2"),
     (["map", "--refine-stride", "0"], "--refine-stride must be an integer >= 1, got 0"),
     (["map", "--gate-cells", "-1"], "--gate-cells must be an integer >= 0, got -1"),
+    (["map", "--scan-slots", "-1"], "--scan-slots must be >= 0, got -1"),
     (["mc", "--runs", "0"], "--runs must be >= 1"),
     (["sweep", "--alpha", "0.5", "-2"], "--alpha values must be finite and >= 0"),
     (["sweep", "--planner", "renyi", "greedy"], "unknown planner 'greedy'"),

@@ -111,3 +111,40 @@ def test_a_filter_step_on_the_compacted_scan_is_the_step_on_the_full_scan(office
                                    atol=1e-2)
         state = want
     assert sizes  # every step ran on fewer slots than the sensor's
+
+
+@pytest.mark.parametrize("slots", [128, 0])
+def test_map_log_hands_each_chunk_its_scans_compacted(office, monkeypatch, slots):
+    """``map_log(scan_slots=128)`` gives each compiled call its scans with the returns first,
+    in the multiple of 128 that holds the fullest; ``0`` the log's padded scans."""
+    from experiments import mapping
+
+    log = office
+    spec = filter_spec_for_log(log, n_particles=4)
+    calls = []
+    run = mapping._RUN
+
+    def record(key, state, controls, scans, params, spec):
+        calls.append(scans)
+        return run(key, state, controls, scans, params, spec)
+
+    monkeypatch.setattr(mapping, "_RUN", record)
+    mapping.map_log(jax.random.PRNGKey(0), log, log.sensor.params(), spec, steps=6, chunk=4,
+                    scan_slots=slots)
+    full = np.asarray(log.scans.mask).shape[1]
+    masks = np.asarray(log.scans.mask)[:7]
+    starts = [0, 4, 5, 6]  # one chunk of 4, then the remainder one scan at a time
+    assert [c.mask.shape[0] for c in calls] == [4, 1, 1, 1]
+    for start, c in zip(starts, calls):
+        want = masks[start:start + c.mask.shape[0]]
+        n = want.sum(axis=1)
+        if slots == 0:
+            assert c.mask.shape[1] == full
+            np.testing.assert_array_equal(np.asarray(c.mask), want)
+            continue
+        assert c.mask.shape[1] == min(full, 128 * -(-int(n.max()) // 128))
+        np.testing.assert_array_equal(np.asarray(c.mask).sum(axis=1), n)
+        assert all(np.asarray(c.mask)[i, :k].all() for i, k in enumerate(n))
+    with pytest.raises(ValueError, match="scan_slots must be >= 0"):
+        mapping.map_log(jax.random.PRNGKey(0), log, log.sensor.params(), spec, steps=2,
+                        scan_slots=-1)
