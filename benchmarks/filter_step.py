@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
+from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec, compact_scan
 
 
 def numpy_step(rng, log_w, poses, logodds, control, ranges, bearings, mask, p, grid, n_bins,
@@ -198,6 +198,10 @@ def main(argv=None) -> int:
                     help="the gmapping proposal's Newton search on every K-th of the fit's "
                          "returns (FilterSpec.proposal_search_stride); several: one row each, "
                          "timed alternately with the other rows")
+    ap.add_argument("--scan-slots", nargs="+", type=int, default=[0], metavar="Q",
+                    help="hand the step each scan with its returns first in multiples of Q "
+                         "slots (jaxslam.spec.compact_scan, the missions' --scan-slots; 0: the "
+                         "padded scan); several: one row each, timed alternately")
     ap.add_argument("--weight-stride", type=int, default=1,
                     help="FilterSpec.weight_stride: weights on every k-th return")
     ap.add_argument("--likelihood-temperature", type=float, default=1.0,
@@ -228,6 +232,9 @@ def main(argv=None) -> int:
                  for st in args.proposal_starts]
     specs = [dataclasses.replace(sp, proposal_search_stride=k) for sp in specs
              for k in args.proposal_search_stride]
+    if any(q < 0 for q in args.scan_slots):
+        ap.error("--scan-slots must be >= 0")
+    variants = [(sp, q) for sp in specs for q in args.scan_slots]
     params = log.sensor.params()._replace(
         likelihood_temperature=jnp.float32(args.likelihood_temperature))
     key = jax.random.PRNGKey(0)
@@ -235,34 +242,36 @@ def main(argv=None) -> int:
     scans = log.scans
     ctrl = np.concatenate([np.zeros((1, 2)), log.controls]).astype(np.float32)
 
-    def scan_k(k):
-        return Scan(*[jnp.asarray(np.asarray(a)[k]) for a in scans])
+    def scan_k(k, slots=0):
+        one = Scan(*[np.asarray(a)[k] for a in scans])
+        return Scan(*map(jnp.asarray, compact_scan(one, slots) if slots else one))
 
     # Each variant compiles and warms up on the same scans; the timed steps then alternate
     # between the variants, so they share the machine's drift.
     warm = 10
     steps, states, compile_times = [], [], []
-    for sp in specs:
+    for sp, q in variants:
         init, step = F.make_filter(sp)
         state = init()
         t0 = time.perf_counter()
-        state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0), params)
+        state, info = step(key, state, jnp.asarray(ctrl[0]), scan_k(0, q), params)
         jax.block_until_ready(state)
         compile_times.append(time.perf_counter() - t0)
         for k in range(1, warm):
             state, info = step(jax.random.fold_in(key, k), state, jnp.asarray(ctrl[k]),
-                               scan_k(k), params)
+                               scan_k(k, q), params)
         jax.block_until_ready(state)
         steps.append(step)
         states.append(state)
     snapshot = jax.tree_util.tree_map(np.array, states[0])
-    times = [[] for _ in specs]
+    times = [[] for _ in variants]
     for r in range(args.repeats):
         k = warm + r % (n - warm)
-        z = scan_k(k)
+        zs = {q: scan_k(k, q) for q in args.scan_slots}
         u = jnp.asarray(ctrl[k])
-        jax.block_until_ready(z)
+        jax.block_until_ready(zs)
         for i, step in enumerate(steps):
+            z = zs[variants[i][1]]
             t = time.perf_counter()
             states[i], info = step(jax.random.fold_in(key, 1000 + r), states[i], u, z, params)
             jax.block_until_ready(states[i])
@@ -289,12 +298,16 @@ def main(argv=None) -> int:
     np_ms = 1000 * float(np.median(np_times))
 
     rows = []
-    for sp, ms in zip(specs, jax_ms):
+    for (sp, q), ms in zip(variants, jax_ms):
         label = f"refine={args.refine_steps}" + (
             f" {args.refine_method} stride {args.refine_stride}" if args.refine_steps else "")
         if args.proposal != "motion":
             label = (f"{args.proposal}, {args.refine_steps} steps, trials {_trials(sp)}, "
                      f"weight stride {args.weight_stride}")
+        if sp.proposal_search_stride > 1:
+            label += f", search stride {sp.proposal_search_stride}"
+        if q or len(args.scan_slots) > 1:
+            label += f", scan slots {q}" if q else ", padded scans"
         rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))
     rows.append(("NumPy float64 reference", np_ms, args.numpy_repeats))
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "
@@ -308,7 +321,7 @@ def main(argv=None) -> int:
     print(f"speed-up over NumPy: {np_ms / jax_ms[0]:.1f}x")
     if args.json:
         print(json.dumps({"median_ms": jax_ms[0], "numpy_median_ms": np_ms,
-                          "variants_median_ms": dict(zip(map(_trials, specs), jax_ms)),
+                          "variants_median_ms": {r[0]: r[1] for r in rows[:-1]},
                           "particles": spec.n_particles, "cells": g.n_cells,
                           "retain_memory": retain_freed_memory(),
                           "compile_s": compile_s}))
