@@ -94,7 +94,7 @@ class MissionConfig:
                             choices=ESTIMATORS)
     draws: int = option(10, "J, hypothetical scans per evaluated step", int_at_least(1))
     eval_steps: int = option(10, "most evaluated steps per path", int_at_least(1))
-    max_steps: int = option(400, "step cap", int_at_least(1))
+    max_steps: int = option(500, "step cap", int_at_least(1))
     replan_every: int = option(100, "re-plan at least every N steps", int_at_least(1))
     robot_radius: float = option(ROBOT_RADIUS_DEFAULT, "the true robot's radius (a.u.; "
                                  "collisions)", number(0.0))
