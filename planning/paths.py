@@ -301,9 +301,9 @@ def trajectory_corridor(trajectory, classes: np.ndarray, spec) -> np.ndarray:
     """
     traj = np.asarray(trajectory, dtype=np.float64).reshape(-1, np.shape(trajectory)[-1])
     h, w = classes.shape
-    col = np.clip(np.floor((traj[:, 0] - spec.origin_x) / spec.resolution), 0, w - 1)
-    row = np.clip(np.floor((traj[:, 1] - spec.origin_y) / spec.resolution), 0, h - 1)
-    pts = np.stack([col, row], axis=1).astype(np.int32).reshape(-1, 1, 2)
+    row, col = spec.cell_of(traj[:, 0], traj[:, 1])
+    pts = np.stack([np.clip(col, 0, w - 1), np.clip(row, 0, h - 1)], axis=1)
+    pts = pts.astype(np.int32).reshape(-1, 1, 2)
     line = np.zeros((h, w), dtype=np.uint8)
     cv2.polylines(line, [pts], False, 1, thickness=1, lineType=cv2.LINE_8)
     return (line > 0) & (classes == FREE)

@@ -143,7 +143,8 @@ class MissionConfig:
                                            number(1.0))
     scan_slots: int = option(128, "the filter takes each scan with its real returns first, in "
                              "the fewest multiple of this many slots that holds them (the "
-                             "same results at less work; one compilation per slot count); "
+                             "same steps up to rounding, at less work; one compilation per "
+                             "slot count); "
                              "0: all the sensor's slots", int_at_least(0))
     gate_cells: int = option(FilterSpec.gate_cells, "eq. 3 credits each return to the "
                              "(2 G + 1)^2 cells around it; 0 = only the cell it lands in",

@@ -90,11 +90,9 @@ def test_a_filter_step_on_the_compacted_scan_is_the_step_on_the_full_scan(office
     ctrl = np.concatenate([np.zeros((1, 2)), log.controls]).astype(np.float32)
     key = jax.random.PRNGKey(3)
     m = np.asarray(log.scans.mask).shape[1]
-    sizes = set()
     for k in range(8):
         full = Scan(*(np.asarray(a)[k] for a in log.scans))
         small = compact_scan(full, quantum=64)
-        sizes.add(small.mask.shape[0])
         assert small.mask.shape[0] < m and small.mask.shape[0] % 64 == 0
         kk = jax.random.fold_in(key, k)
         u = jnp.asarray(ctrl[k])
@@ -110,7 +108,6 @@ def test_a_filter_step_on_the_compacted_scan_is_the_step_on_the_full_scan(office
         np.testing.assert_allclose(ginfo.log_likelihoods, winfo.log_likelihoods, rtol=1e-5,
                                    atol=1e-2)
         state = want
-    assert sizes  # every step ran on fewer slots than the sensor's
 
 
 @pytest.mark.parametrize("slots", [128, 0])
