@@ -4,7 +4,7 @@ The note's settings: S = 40 particles, 450 beams (+ clutter), the paper-office g
 start frame, 0.02 cells. The scans come from a simulated run of the paper-office route; the
 filter is warmed up on the first scans, then each timed step processes the next scan.
 
-    python benchmarks/filter_step.py [--particles 40] [--repeats 30] [--json]
+    python benchmarks/filter_step.py [--particles 40] [--layout 40x1 80x4] [--repeats 30] [--json]
 
 The NumPy reference is an independent float64 implementation of the same step (a loop over
 particles, vectorised within a particle); ``tests/jaxslam/test_benchmark_reference.py`` checks that
@@ -159,6 +159,17 @@ def _trials(spec) -> str:
     return text
 
 
+def _layout(text: str):
+    """``"80x4"`` -> ``(80, 4)``: S particles as N islands (N must divide S)."""
+    try:
+        n, k = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a layout is SxN (e.g. 80x4), got {text!r}") from None
+    if n < 1 or k < 1 or n % k:
+        raise argparse.ArgumentTypeError(f"islands N must divide particles S >= 1, got {text!r}")
+    return n, k
+
+
 def _setup(n_particles: int):
     import tempfile
 
@@ -209,6 +220,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-retain-memory", action="store_true",
                     help="let malloc return the step's temporaries to the OS after every step "
                          "(JAXSLAM_RETAIN_MEMORY=0; see jaxslam.runtime)")
+    ap.add_argument("--layout", nargs="+", type=_layout, default=None, metavar="SxN",
+                    help="particles S as N islands (FilterSpec.islands), e.g. 40x1 80x4: "
+                         "one timed row each, alternated (default: --particles as one filter)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.no_retain_memory:
@@ -232,6 +246,9 @@ def main(argv=None) -> int:
                  for st in args.proposal_starts]
     specs = [dataclasses.replace(sp, proposal_search_stride=k) for sp in specs
              for k in args.proposal_search_stride]
+    if args.layout is not None:
+        specs = [dataclasses.replace(sp, n_particles=n, islands=k) for sp in specs
+                 for n, k in args.layout]
     if any(q < 0 for q in args.scan_slots):
         ap.error("--scan-slots must be >= 0")
     variants = [(sp, q) for sp in specs for q in args.scan_slots]
@@ -306,6 +323,8 @@ def main(argv=None) -> int:
                      f"weight stride {args.weight_stride}")
         if sp.proposal_search_stride > 1:
             label += f", search stride {sp.proposal_search_stride}"
+        if args.layout is not None:
+            label += f", S={sp.n_particles} as {sp.islands} island(s)"
         if q or len(args.scan_slots) > 1:
             label += f", scan slots {q}" if q else ", padded scans"
         rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))

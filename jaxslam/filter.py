@@ -46,6 +46,8 @@ __all__ = [
     "StepInfo",
     "gmapping_proposal",
     "init_state",
+    "island_view",
+    "lead_island",
     "make_filter",
     "map_estimate",
     "particle_step",
@@ -255,6 +257,9 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, inc
     ``loglik`` is reported in :class:`StepInfo`; ``increment`` is added to the log weights.
     """
     s = spec.n_particles
+    if spec.islands > 1:
+        return _reweigh_and_resample_islands(key_resample, log_weights, poses, logodds, loglik,
+                                             increment, params, spec)
     log_w, log_marginal = resampling.normalise(log_weights + increment)
     ess = resampling.effective_sample_size(log_w)
     threshold = params.resample_threshold
@@ -270,11 +275,102 @@ def _reweigh_and_resample(key_resample, log_weights, poses, logodds, loglik, inc
 
     log_w, poses, logodds, n_unique = jax.lax.cond(
         do_resample, resample, lambda args: args, (log_w, poses, logodds, jnp.int32(s)))
+    return _finish(log_w, poses, logodds, loglik, ess, do_resample, log_marginal, n_unique)
+
+
+def _finish(log_w, poses, logodds, loglik, ess, resampled, log_marginal, n_unique):
+    """The new state and the step's :class:`StepInfo` (the pose moments of the new set)."""
     mean, cov = pose_moments(jax.lax.stop_gradient(poses), jax.lax.stop_gradient(log_w))
-    info = StepInfo(ess=ess, resampled=do_resample, log_marginal=log_marginal,
+    info = StepInfo(ess=ess, resampled=resampled, log_marginal=log_marginal,
                     log_likelihoods=loglik, unique_ancestors=n_unique, pose_mean=mean,
                     pose_cov=cov)
     return FilterState(log_w, poses, logodds), info
+
+
+def _reweigh_and_resample_islands(key_resample, log_weights, poses, logodds, loglik, increment,
+                                  params: Params, spec: FilterSpec):
+    """Step 6 for ``spec.islands`` filters side by side (``FilterSpec.islands``).
+
+    Particles ``[i m, (i + 1) m)`` are island ``i`` (``m = S / islands``). The log weights of
+    the whole set stay normalised: a particle's weight is its island's share times its weight
+    within the island. The share is ``1 / islands`` for ``island_weights="equal"``; for
+    ``"evidence"`` it is multiplied by the island's marginal likelihood increment (the sum of
+    its particles' weighted increments), and when the ESS of the shares is below
+    ``threshold * islands`` the islands are resampled whole (systematically; the copies part
+    again through their own motion noise) and the shares reset to ``1 / islands``. An island
+    is then resampled within itself when its own ESS is below ``threshold * m``. The reported
+    ESS is the whole set's, ``resampled`` whether anything was, and ``log_marginal`` the
+    mixture's increment.
+    """
+    s, n = spec.n_particles, spec.islands
+    m = s // n
+    evidence = spec.island_weights == "evidence"
+    lw = log_weights + increment
+    log_marginal = jax.scipy.special.logsumexp(lw)
+    lw_isl, log_share = jax.vmap(resampling.normalise)(lw.reshape(n, m))
+    if evidence:
+        log_share = log_share - jax.scipy.special.logsumexp(log_share)
+    else:
+        log_share = jnp.full((n,), -math.log(n), lw.dtype)
+    log_w = (lw_isl + log_share[:, None]).reshape(s)
+    ess = resampling.effective_sample_size(log_w)
+    threshold = params.resample_threshold
+    ess_isl = jax.vmap(resampling.effective_sample_size)(lw_isl)
+    do_isl = (ess_isl < threshold * m) | (threshold >= 1.0)  # (n,)
+    do_islands = ((resampling.effective_sample_size(log_share) < threshold * n)
+                  | (threshold >= 1.0)) if evidence else jnp.bool_(False)
+
+    def resample(args):
+        lw_, p, mp, _ = args
+        k_islands, k_local = jax.random.split(key_resample)
+        own_islands = jnp.arange(n, dtype=jnp.int32)
+        anc = (jnp.where(do_islands, resampling.systematic(k_islands, jnp.exp(log_share), n),
+                         own_islands) if evidence else own_islands)  # island i copies anc[i]
+        within, redo = lw_isl[anc], do_isl[anc]
+        local = jax.vmap(resampling.systematic, in_axes=(0, 0, None))(
+            jax.random.split(k_local, n), jnp.exp(within), m)  # (n, m) within each island
+        own = jnp.arange(m, dtype=jnp.int32)[None, :]
+        idx = (jnp.where(redo[:, None], local, own) + m * anc[:, None]).reshape(s)
+        share = jnp.where(do_islands, -math.log(n), log_share[anc])
+        target = (jnp.where(redo[:, None], -math.log(m), within) + share[:, None]).reshape(s)
+        moved = jnp.repeat(redo | do_islands, m)
+        a = lw_[idx]
+        # Resampled particles: the target value, with the gradient of the ancestor's weight
+        # (the stop-gradient construction of the one-filter step); the others keep theirs.
+        new_lw = jnp.where(moved, a - jax.lax.stop_gradient(a)
+                           + jax.lax.stop_gradient(target), a)
+        n_unique = jnp.sum(jnp.zeros((s,), jnp.int32).at[idx].set(1), dtype=jnp.int32)
+        return new_lw, p[idx], resampling.take_particles(mp, idx), n_unique
+
+    any_resampled = jnp.any(do_isl) | do_islands
+    log_w, poses, logodds, n_unique = jax.lax.cond(
+        any_resampled, resample, lambda args: args, (log_w, poses, logodds, jnp.int32(s)))
+    return _finish(log_w, poses, logodds, loglik, ess, any_resampled, log_marginal, n_unique)
+
+
+def lead_island(state: FilterState, spec: FilterSpec):
+    """The island whose estimate a robot acts on (``FilterSpec.islands``), ``()`` int32: the
+    island with the largest share for ``island_weights="evidence"``, island 0 for
+    ``"equal"`` (the islands are exchangeable; their equal shares differ only by rounding).
+    0 with one island."""
+    if spec.islands == 1 or spec.island_weights == "equal":
+        return jnp.int32(0)
+    m = spec.n_particles // spec.islands
+    shares = jax.scipy.special.logsumexp(state.log_weights.reshape(spec.islands, m), axis=1)
+    return jnp.argmax(shares).astype(jnp.int32)
+
+
+def island_view(state: FilterState, spec: FilterSpec, island) -> FilterState:
+    """The particles of one island as a filter state of ``S / islands`` particles, weights
+    normalised within it (``island`` may be traced). The whole state with one island."""
+    if spec.islands == 1:
+        return state
+    m = spec.n_particles // spec.islands
+    start = island * m
+    lw = jax.lax.dynamic_slice_in_dim(state.log_weights, start, m)
+    return FilterState(lw - jax.scipy.special.logsumexp(lw),
+                       jax.lax.dynamic_slice_in_dim(state.poses, start, m),
+                       jax.lax.dynamic_slice_in_dim(state.logodds, start, m))
 
 
 class Filter(NamedTuple):

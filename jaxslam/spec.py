@@ -52,6 +52,7 @@ __all__ = [
     "MOTION_NOISE_DEFAULT",
     "REFINE_METHODS",
     "MOTION_MODELS",
+    "ISLAND_WEIGHTS",
     "PROPOSALS",
 ]
 
@@ -236,6 +237,7 @@ MOTION_MODELS = ("note", "odometry")
 """What a control is (:class:`FilterSpec` ``motion_model``), default first."""
 
 PROPOSALS = ("motion", "gmapping", "gmapping-is")
+ISLAND_WEIGHTS = ("equal", "evidence")
 """How a step draws and weights the particles' poses (:class:`FilterSpec` ``proposal``)."""
 
 
@@ -340,6 +342,22 @@ class FilterSpec:
             ``"odometry"`` (:mod:`jaxslam.odometry`): a ``(dx, dy, dtheta)`` odometry increment
             in the frame of the earlier odometry pose, with ``Params.motion_noise`` the four
             rotation-translation-rotation alphas of *Probabilistic Robotics*, table 5.6.
+        islands: the particles form this many independent filters ("islands") of
+            ``n_particles / islands`` particles each (1, default: one filter). Each island
+            normalises and resamples its own particles (when its own ESS drops below
+            ``Params.resample_threshold`` times its size) and keeps the weight
+            ``1 / islands``; the set's estimates (pose moments, map estimate, the reward) are
+            those of the equal mixture. A filter's particles share their ancestry within a
+            few steps, so one filter's cloud holds only the last steps' uncertainty; the
+            islands' lineages part for good, and their spread carries the drift accumulated
+            along the route (``docs/decisions.md``, "Islands"). ``n_particles`` must be a
+            multiple of ``islands``.
+        island_weights: how the islands are weighted: ``"equal"`` (default), each keeps
+            ``1 / islands`` (independent filters side by side); ``"evidence"``, each island's
+            share is multiplied by its marginal likelihood every step (the island particle
+            filter of Vergé, Dubarry, Del Moral and Moulines, 2015), and the islands
+            themselves are resampled, whole, when the ESS of their shares drops below
+            ``Params.resample_threshold`` times ``islands``.
     """
 
     grid: GridSpec
@@ -362,10 +380,19 @@ class FilterSpec:
     proposal_backtrack: tuple[float, ...] = (1.0, 0.25)
     proposal_starts: tuple[float, ...] = ()
     proposal_search_stride: int = 1
+    islands: int = 1
+    island_weights: str = "equal"
 
     def __post_init__(self):
         if self.n_particles <= 0:
             raise ValueError(f"n_particles must be positive, got {self.n_particles}")
+        isl = self.islands
+        if isinstance(isl, bool) or int(isl) != isl or isl < 1 or self.n_particles % isl:
+            raise ValueError(f"islands must be a positive integer that divides n_particles "
+                             f"({self.n_particles}), got {isl!r}")
+        if self.island_weights not in ISLAND_WEIGHTS:
+            raise ValueError(f"island_weights must be one of {', '.join(ISLAND_WEIGHTS)}, "
+                             f"got {self.island_weights!r}")
         if self.likelihood not in ("nearest", "bilinear", "rfs"):
             raise ValueError(f"likelihood must be 'nearest', 'bilinear' or 'rfs', "
                              f"got {self.likelihood!r}")

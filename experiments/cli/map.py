@@ -53,7 +53,7 @@ def _is_recorded(path) -> bool:
 def register(subparsers) -> None:
     from experiments.recorded import cli_map_log
     from experiments.sim.scenarios import SCENARIOS
-    from jaxslam.spec import PROPOSALS
+    from jaxslam.spec import ISLAND_WEIGHTS, PROPOSALS
 
     p = subparsers.add_parser(
         "map", help="run the SLAM filter on a route, a simulated log or a recorded log",
@@ -88,6 +88,13 @@ def register(subparsers) -> None:
                    help="the filter takes the scans with their returns first, in the fewest "
                         "multiple of this many slots (the same steps up to rounding, at less "
                         "work); 0: the padded scans (default 128)")
+    s.add_argument("--islands", type=int, default=1,
+                   help="the particles form this many independent filters of S / islands "
+                        "particles; it must divide --particles (default 1)")
+    s.add_argument("--island-weights", choices=list(ISLAND_WEIGHTS), default="equal",
+                   help="equal (independent filters) or evidence (weighted by their marginal "
+                        "likelihoods, resampled whole when their shares' ESS is low); "
+                        "default equal")
     s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
     p.set_defaults(func=run, recorded_defaults=recorded)
 
@@ -152,6 +159,10 @@ def _run_simulated(args) -> int:
         raise UserError(f"--weight-stride must be >= 1, got {args.weight_stride}")
     if args.scan_slots < 0:
         raise UserError(f"--scan-slots must be >= 0, got {args.scan_slots}")
+    n_islands = 1 if args.known_poses else args.islands
+    if n_islands < 1 or args.particles % n_islands:
+        raise UserError(f"--islands must be a positive divisor of --particles "
+                        f"{args.particles}, got {args.islands}")
     log = _load_or_simulate(args)
     params = _params(args, log)
     n_particles = 1 if args.known_poses else args.particles
@@ -166,7 +177,8 @@ def _run_simulated(args) -> int:
                                refine_steps=refine_steps,
                                refine_method=args.refine_method,
                                refine_stride=args.refine_stride, proposal=proposal,
-                               weight_stride=args.weight_stride)
+                               weight_stride=args.weight_stride, islands=n_islands,
+                               island_weights=args.island_weights)
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
         result = map_log(jax.random.PRNGKey(args.seed), log, params, spec,
@@ -177,7 +189,8 @@ def _run_simulated(args) -> int:
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
                    gate_cells=args.gate_cells, refine_steps=refine_steps,
                    proposal=proposal, weight_stride=args.weight_stride,
-                   scan_slots=args.scan_slots,
+                   scan_slots=args.scan_slots, islands=n_islands,
+                   island_weights=args.island_weights,
                    likelihood_temperature=temperature,
                    refine_method=args.refine_method, refine_stride=args.refine_stride,
                    source=str(args.log or args.world or args.scenario or "paper-office"),

@@ -27,7 +27,7 @@ from experiments.options import (
 )
 from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
-from jaxslam.spec import PROPOSALS, REFINE_METHODS, FilterSpec
+from jaxslam.spec import ISLAND_WEIGHTS, PROPOSALS, REFINE_METHODS, FilterSpec
 from planning.planners import PLANNERS
 from planning.reward_settings import PREDICTIONS, STEP_WEIGHTS, RewardSettings
 from planning.settings import PlannerSettings
@@ -82,6 +82,14 @@ class MissionConfig:
     seed: int = option(0, "the one random seed of the mission", int_at_least(0))
     alpha: float = option(0.5, "Renyi divergence order, >= 0", number(0.0))
     particles: int = option(40, "S, number of particles", int_at_least(1))
+    islands: int = option(1, "the particles form this many independent filters of "
+                          "S / islands particles (it must divide S); the robot acts on "
+                          "one island's estimate, the reward and the reported uncertainty "
+                          "take all", int_at_least(1))
+    island_weights: str = option("equal", "how the islands are weighted: equal (independent "
+                                 "filters) or evidence (by their marginal likelihoods, "
+                                 "resampled whole when their shares' ESS is low)",
+                                 choices=ISLAND_WEIGHTS)
     planner: str = option("renyi", "how to choose among the candidates", choices=PLANNERS)
     reward_variant: str = option("eq7", "likelihood inside gamma: eq7 (the note) or joint "
                                  "(pose and map)", choices=REWARD_VARIANTS)
@@ -196,6 +204,9 @@ class MissionConfig:
             raise UserError(f"--proposal-search-stride {self.proposal_search_stride} needs "
                             f"--proposal gmapping or gmapping-is and --refine-steps >= 1, got "
                             f"--proposal {self.proposal} --refine-steps {self.refine_steps}")
+        if self.particles % self.islands:
+            raise UserError(f"--islands {self.islands} must divide --particles "
+                            f"{self.particles}")
         if self.tie_se > 0 and self.draws < 2:
             raise UserError(f"--tie-se {self.tie_se:g} needs --draws >= 2 (a standard error "
                             f"from the draws), got --draws {self.draws}")
@@ -244,7 +255,8 @@ class MissionConfig:
                           gate_cells=int(self.gate_cells), proposal=self.proposal,
                           weight_stride=int(self.weight_stride),
                           proposal_starts=parse_starts(self.proposal_starts),
-                          proposal_search_stride=int(self.proposal_search_stride))
+                          proposal_search_stride=int(self.proposal_search_stride),
+                          islands=int(self.islands), island_weights=self.island_weights)
 
     def params(self):
         """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""

@@ -57,7 +57,15 @@ from experiments.mission.outputs import MissionResult, installation, write_outpu
 from experiments.sim.robot import TrueRobot
 from experiments.sim.world import filter_grid_spec
 from jaxslam import se2_np
-from jaxslam.filter import FilterState, make_filter, map_estimate, pose_estimate, pose_in_region
+from jaxslam.filter import (
+    FilterState,
+    island_view,
+    lead_island,
+    make_filter,
+    map_estimate,
+    pose_estimate,
+    pose_in_region,
+)
 from jaxslam.grid import entropy_bits
 from jaxslam.spec import FilterSpec, compact_scan
 from planning import policy
@@ -129,8 +137,11 @@ def _filter_engine(spec: FilterSpec):
     init, step = make_filter(spec)
 
     def summary(state: FilterState):
-        prob = map_estimate(state, spec)
-        return prob, pose_estimate(state), entropy_bits(prob)
+        # With islands the robot acts on one island's estimate (FilterSpec.islands); the
+        # reward and the reported uncertainty take the whole set.
+        view = island_view(state, spec, lead_island(state, spec))
+        prob = map_estimate(view, spec)
+        return prob, pose_estimate(view), entropy_bits(prob)
 
     return init, step, jax.jit(summary)
 

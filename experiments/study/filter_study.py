@@ -63,6 +63,9 @@ class Setting:
             search on every k-th of the fit's returns).
         scan_slots: :func:`experiments.mapping.map_log`'s ``scan_slots`` (the scans' returns
             first, in multiples of this many slots; 0: padded, as before 2026-12-24 evening).
+        islands: ``FilterSpec.islands`` (filters of ``particles / islands`` particles side
+            by side).
+        island_weights: ``FilterSpec.island_weights`` (``equal`` or ``evidence``).
     """
 
     proposal: str = "motion"
@@ -77,6 +80,8 @@ class Setting:
     starts: str = ""
     search_stride: int = 1
     scan_slots: int = 128
+    islands: int = 1
+    island_weights: str = "equal"
 
     def name(self) -> str:
         base = Setting()
@@ -153,7 +158,9 @@ def run_one(log, setting: Setting, seed: int, steps: int | None = None):
                                proposal_backtrack=tuple(
                                    float(f) for f in setting.backtrack.split(":")),
                                proposal_starts=parse_starts(setting.starts),
-                               proposal_search_stride=setting.search_stride)
+                               proposal_search_stride=setting.search_stride,
+                               islands=setting.islands,
+                               island_weights=setting.island_weights)
     base = log.sensor.params()
     params = base._replace(
         likelihood_temperature=base.likelihood_temperature * 0 + setting.temperature,

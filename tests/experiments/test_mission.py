@@ -397,3 +397,37 @@ def test_proposal_starts_option_reaches_the_filter_spec_and_bad_ones_are_named()
     for bad in ("abc", "1,nan", "1,,x"):
         with pytest.raises(UserError, match="proposal_starts|proposal-starts"):
             MissionConfig(proposal_starts=bad).validate()
+
+
+def test_with_islands_the_robot_acts_on_the_lead_island_and_reports_the_whole_set():
+    """``--islands 2``: the map and pose a mission plans with are island 0's (its particles'
+    plain mean occupancy and weighted mean pose, in NumPy from the state), not the whole set's;
+    the pose moments recorded for ``pose_coverage_95`` are the whole set's. Bad counts are
+    refused by name."""
+    from experiments.errors import UserError
+
+    cfg = dataclasses.replace(SMALL, islands=2, max_steps=6)
+    cfg.validate()
+    assert cfg.filter_spec(GridSpec(20, 20)).islands == 2
+    mission = Mission(cfg)
+    mission.decide()
+    for _ in range(4):
+        if mission.advance() is not None:
+            break
+    st = mission.state
+    lw = np.asarray(st.log_weights, np.float64)
+    poses = np.asarray(st.poses, np.float64)
+    occ = 1.0 / (1.0 + np.exp(-np.asarray(st.logodds, np.float64)))
+    half = len(lw) // 2
+    np.testing.assert_allclose(mission.prob, occ[:half].mean(axis=0), atol=1e-6)
+    assert np.abs(mission.prob - occ.mean(axis=0)).max() > 1e-3  # the islands' maps differ
+    w = np.exp(lw[:half] - lw[:half].max())
+    w /= w.sum()
+    np.testing.assert_allclose(mission.pose[:2], w @ poses[:half, :2], atol=1e-5)
+    wall = np.exp(lw - lw.max())
+    wall /= wall.sum()
+    _, _, mean, _ = mission._infos[-1]  # the step's moments, of the set after it
+    np.testing.assert_allclose(np.asarray(mean)[:2], wall @ poses[:, :2], atol=1e-5)
+    assert np.abs(mission.pose[:2] - np.asarray(mean)[:2]).max() > 0  # two estimates
+    with pytest.raises(UserError, match="--islands 3 must divide --particles 16"):
+        dataclasses.replace(SMALL, islands=3).validate()

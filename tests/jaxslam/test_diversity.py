@@ -240,3 +240,143 @@ def test_study_command_writes_its_runs_and_tables(tmp_path, capsys):
     assert len(paired) == 2  # the means row (1 seed) and the paired row (1 pair)
     assert main(["--tables", str(out)]) == 0
     assert paired[1] in capsys.readouterr().out
+
+
+def _systematic_np(u, w, n):
+    """Systematic resampling in float64: pointers ``(k + u) / n`` into the weights' CDF."""
+    cdf = np.cumsum(w) / np.sum(w)
+    return np.minimum(np.searchsorted(cdf, (np.arange(n) + u) / n, side="right"), len(w) - 1)
+
+
+def test_islands_resample_within_themselves_against_numpy():
+    """``FilterSpec.islands``: step 6 on three islands of four particles against float64 NumPy.
+    Island 0 is degenerate (one particle holds 0.97 of its mass) and is resampled, island 1 is
+    even and is not, island 2 is uneven enough to be resampled; every particle's ancestor lies
+    in its own island, each island keeps the share 1/3, and the systematic draws are NumPy's
+    with the same uniforms."""
+    n, m = 3, 4
+    s = n * m
+    grid = GridSpec(height=6, width=5, resolution=0.1, origin_x=0.0, origin_y=0.0)
+    spec = FilterSpec(grid=grid, sensor=SensorSpec(n_beams=8, max_clutter=2), n_particles=s,
+                      islands=n)
+    rng = np.random.default_rng(7)
+    prior = np.full(s, -math.log(s))
+    inc = np.zeros(s)
+    inc[0:4] = [math.log(0.97), math.log(0.01), math.log(0.01), math.log(0.01)]
+    inc[4:8] = rng.normal(0.0, 0.05, 4)
+    inc[8:12] = [0.0, 0.0, 2.5, -1.0]
+    poses = np.column_stack([np.arange(s, dtype=np.float64), np.zeros(s), np.zeros(s)])
+    maps = np.broadcast_to(np.arange(s, dtype=np.float32)[:, None, None], (s,) + grid.shape)
+    key = jax.random.key_data(jax.random.key(11))
+    params = default_params()
+    state, info = jax.jit(F._reweigh_and_resample_islands, static_argnums=(7,))(
+        key, jnp.asarray(prior, jnp.float32), jnp.asarray(poses, jnp.float32),
+        jnp.asarray(maps), jnp.asarray(inc, jnp.float32), jnp.asarray(inc, jnp.float32),
+        params, spec)
+    # NumPy: weights within each island, its ESS, resampled when below 0.5 * m
+    lw = (prior + inc).reshape(n, m)
+    w = np.exp(lw - lw.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    ess_isl = 1.0 / np.sum(w ** 2, axis=1)
+    redo = ess_isl < 0.5 * m
+    assert redo.tolist() == [True, False, True]  # the case is as described
+    keys = jax.random.split(jax.random.split(key)[1], n)  # the within-island draws' keys
+    anc = np.arange(s).reshape(n, m).copy()
+    for i in np.nonzero(redo)[0]:
+        u = float(jax.random.uniform(keys[i], (), dtype=jnp.float32))
+        anc[i] = i * m + _systematic_np(u, w[i], m)
+    want_lw = np.where(redo[:, None], -math.log(s), np.log(w) - math.log(n)).reshape(s)
+    got_anc = np.asarray(state.poses[:, 0]).round().astype(int)
+    np.testing.assert_array_equal(got_anc, anc.reshape(s))
+    np.testing.assert_array_equal(np.asarray(state.logodds[:, 0, 0]).astype(int), anc.reshape(s))
+    assert np.all(got_anc // m == np.repeat(np.arange(n), m))  # within their own islands
+    np.testing.assert_allclose(np.asarray(state.log_weights), want_lw, atol=1e-5)
+    # the ESS before resampling is the whole set's: weights w / n
+    assert float(info.ess) == pytest.approx(1.0 / np.sum((w / n) ** 2), rel=1e-5)
+    assert bool(info.resampled)
+    assert int(info.unique_ancestors) == len(np.unique(anc))
+    # the mixture's increment: log sum_i w_i exp(inc_i) with the prior weights
+    assert float(info.log_marginal) == pytest.approx(
+        math.log(np.sum(np.exp(prior + inc))), abs=1e-5)
+
+
+def test_islands_must_divide_the_particles():
+    grid = GridSpec(height=6, width=5, resolution=0.1, origin_x=0.0, origin_y=0.0)
+    for bad in (0, 3, 2.5, True):
+        with pytest.raises(ValueError, match="islands must be a positive integer that divides"):
+            FilterSpec(grid=grid, n_particles=8, islands=bad)
+    assert FilterSpec(grid=grid, n_particles=8, islands=4).islands == 4
+
+
+def test_evidence_weighted_islands_against_numpy():
+    """``island_weights="evidence"``: the islands' shares take their marginal likelihoods
+    (float64 NumPy), and when the shares' ESS falls below ``threshold * islands`` the islands
+    are resampled whole with NumPy's systematic draws from the same uniform, the shares reset
+    to equal, and each copied island resampled within itself by its own ESS."""
+    n, m = 4, 3
+    s = n * m
+    grid = GridSpec(height=6, width=5, resolution=0.1, origin_x=0.0, origin_y=0.0)
+    sensor = SensorSpec(n_beams=8, max_clutter=2)
+    spec = FilterSpec(grid=grid, sensor=sensor, n_particles=s, islands=n,
+                      island_weights="evidence")
+    poses = np.column_stack([np.arange(s, dtype=np.float64), np.zeros(s), np.zeros(s)])
+    maps = np.broadcast_to(np.arange(s, dtype=np.float32)[:, None, None], (s,) + grid.shape)
+    key = jax.random.key_data(jax.random.key(5))
+    params = default_params()
+    step = jax.jit(F._reweigh_and_resample_islands, static_argnums=(7,))
+    prior = np.full(s, -math.log(s))
+    # islands 0 and 3 fit much better than 1 and 2; within island 0 one particle dominates
+    inc = np.array([5.0, 0.0, 0.0, 0.1, 0.0, -0.1, -0.2, 0.0, 0.1, 3.0, 3.1, 2.9])
+    state, info = step(key, jnp.asarray(prior, jnp.float32), jnp.asarray(poses, jnp.float32),
+                       jnp.asarray(maps), jnp.asarray(inc, jnp.float32),
+                       jnp.asarray(inc, jnp.float32), params, spec)
+    lw = (prior + inc).reshape(n, m)
+    tot = np.log(np.exp(lw).sum(axis=1))
+    share = np.exp(tot - tot.max())
+    share /= share.sum()
+    w = np.exp(lw - tot[:, None])
+    assert 1.0 / np.sum(share ** 2) < 0.5 * n  # the islands are resampled
+    k_islands, k_local = jax.random.split(key)
+    u = float(jax.random.uniform(k_islands, (), dtype=jnp.float32))
+    anc_isl = _systematic_np(u, share, n)
+    assert 1 not in anc_isl and 2 not in anc_isl  # the poor islands are replaced
+    keys = jax.random.split(k_local, n)
+    anc = np.empty((n, m), int)
+    want_lw = np.empty((n, m))
+    for i, a in enumerate(anc_isl):
+        wi = w[a]
+        if 1.0 / np.sum(wi ** 2) < 0.5 * m:
+            uu = float(jax.random.uniform(keys[i], (), dtype=jnp.float32))
+            anc[i] = a * m + _systematic_np(uu, wi, m)
+            want_lw[i] = -math.log(s)
+        else:
+            anc[i] = a * m + np.arange(m)
+            want_lw[i] = np.log(wi) - math.log(n)
+    np.testing.assert_array_equal(np.asarray(state.poses[:, 0]).round().astype(int),
+                                  anc.reshape(s))
+    np.testing.assert_allclose(np.asarray(state.log_weights), want_lw.reshape(s), atol=1e-5)
+    assert float(info.ess) == pytest.approx(1.0 / np.sum((share[:, None] * w) ** 2), rel=1e-4)
+    assert int(F.lead_island(state, spec)) in range(n)
+    # Without island resampling (a threshold of 0) the shares are the evidence itself, and the
+    # lead island is the one with the largest share.
+    keep = default_params(resample_threshold=0.0)
+    state, info = step(key, jnp.asarray(prior, jnp.float32), jnp.asarray(poses, jnp.float32),
+                       jnp.asarray(maps), jnp.asarray(inc, jnp.float32),
+                       jnp.asarray(inc, jnp.float32), keep, spec)
+    assert not bool(info.resampled)
+    np.testing.assert_allclose(np.asarray(state.log_weights),
+                               (np.log(w) + np.log(share)[:, None]).reshape(s), atol=1e-5)
+    assert int(F.lead_island(state, spec)) == int(np.argmax(share)) == 0
+    for i in (0, 3):
+        view = F.island_view(state, spec, i)
+        np.testing.assert_array_equal(np.asarray(view.poses[:, 0]), m * i + np.arange(m))
+        np.testing.assert_allclose(np.asarray(view.log_weights), np.log(w[i]), atol=1e-5)
+    # with island 0's evidence lowered, island 3 leads
+    inc2 = inc.copy()
+    inc2[0] = 0.0
+    state, _ = step(key, jnp.asarray(prior, jnp.float32), jnp.asarray(poses, jnp.float32),
+                    jnp.asarray(maps), jnp.asarray(inc2, jnp.float32),
+                    jnp.asarray(inc2, jnp.float32), keep, spec)
+    assert int(F.lead_island(state, spec)) == 3
+    equal = FilterSpec(grid=grid, sensor=sensor, n_particles=s, islands=n)
+    assert int(F.lead_island(state, equal)) == 0
