@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -87,6 +88,10 @@ def simulate_log(path, scenario: str = "paper-office", seed: int = 0, steps: int
     sensor = SensorConfig() if sensor is None else sensor
     result = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(seed),
                       sensor=sensor, max_steps=steps)
+    if result.stuck_at is not None:
+        warnings.warn(f"{scenario} route, seed {seed}: the simulated robot stuck against a wall "
+                      f"from step {result.stuck_at}; the log stops there, "
+                      f"{len(result.controls)} moves into the route", stacklevel=2)
     saved = save_log(path, true_poses=result.true_poses, controls=result.controls,
                      executed=result.executed, collided=result.collided, scans=result.scans,
                      start_pose=sc.start_pose, motion_noise=MOTION_NOISE_DEFAULT,

@@ -139,6 +139,9 @@ def run(args) -> int:
     if _is_recorded(args.log):
         if args.scenario or args.world:
             raise UserError("give either --log or --scenario/--world, not both")
+        if args.islands != 1 or args.island_weights != "equal":
+            raise UserError("--islands and --island-weights apply to simulated sources; the "
+                            "recorded-log filter runs one filter")
         from experiments.recorded import cli_map_log
 
         return cli_map_log.run(args)
@@ -159,7 +162,10 @@ def _run_simulated(args) -> int:
         raise UserError(f"--weight-stride must be >= 1, got {args.weight_stride}")
     if args.scan_slots < 0:
         raise UserError(f"--scan-slots must be >= 0, got {args.scan_slots}")
-    n_islands = 1 if args.known_poses else args.islands
+    if args.known_poses and args.islands != 1:
+        raise UserError(f"--known-poses maps with one particle; it takes no --islands "
+                        f"(got {args.islands})")
+    n_islands = args.islands
     if n_islands < 1 or args.particles % n_islands:
         raise UserError(f"--islands must be a positive divisor of --particles "
                         f"{args.particles}, got {args.islands}")

@@ -41,7 +41,9 @@ def run(args) -> int:
                              steps=args.steps, return_model=args.return_model)
     result, world = out["result"], out["world"]
     travelled = float(np.sum(np.hypot(*np.diff(result.true_poses[:, :2], axis=0).T)))
-    status = "route completed" if result.finished else "stopped at the step cap"
+    status = ("route completed" if result.finished else
+              f"stopped: the robot stuck against a wall from step {result.stuck_at}"
+              if result.stuck_at is not None else "stopped at the step cap")
     print(f"{world.name}: {len(result.controls)} steps, {travelled:.2f} a.u. travelled, "
           f"{int(result.collided.sum())} collisions, {status}, {out['elapsed_s']:.1f} s")
     print(f"wrote {out['log']} and {out['figure']}")

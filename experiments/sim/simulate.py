@@ -29,7 +29,7 @@ from experiments.sim.simlog import save_log
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import MOTION_NOISE_DEFAULT, Scan
 
-__all__ = ["SimResult", "check_start", "parse_start", "simulate", "simulate_to_folder"]
+__all__ = ["STUCK_MOVES", "SimResult", "check_start", "parse_start", "simulate", "simulate_to_folder"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -42,6 +42,15 @@ class SimResult:
     collided: np.ndarray    # (T,)
     scans: Scan             # (T+1, M) arrays
     finished: bool          # the route was completed within the step cap
+    stuck_at: int | None = None  # the first of STUCK_MOVES moves blocked by a wall, if any
+
+
+STUCK_MOVES = 10
+""":func:`simulate` stops when this many moves in a row are blocked by a wall before they
+translate at all: the route follower steers at its waypoint without avoiding walls, and a
+robot whose noise put a wall between it and the waypoint would otherwise push against the
+wall until the step cap (the paper-office route of seed 1 did, from step 64 to 2668, while the
+commanded controls carried a filter's estimate out of the map)."""
 
 
 def parse_start(text: str) -> np.ndarray:
@@ -86,7 +95,8 @@ def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
         progress: show a tqdm bar.
 
     Returns:
-        :class:`SimResult` with ``T`` moves.
+        :class:`SimResult` with ``T`` moves; it ends early, with ``stuck_at`` set, when
+        :data:`STUCK_MOVES` moves in a row are blocked by a wall before they translate.
     """
     sensor = SensorConfig() if sensor is None else sensor
     if max_steps is None:
@@ -101,6 +111,8 @@ def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
 
         bar = tqdm(total=len(follower.waypoints), desc="waypoints", unit="wp", disable=None)
     done_before = 0
+    blocked = 0  # moves in a row that a wall stopped before they translated
+    stuck_at = None
     while len(controls) < max_steps:
         u = follower.next_control(robot.pose)
         if bar is not None and follower.index > done_before:
@@ -108,19 +120,25 @@ def simulate(world: World, start_pose, waypoints, rng: np.random.Generator,
             done_before = follower.index
         if u is None:
             break
-        collided.append(robot.move(rng, u))
+        hit = robot.move(rng, u)
+        collided.append(hit)
         controls.append(u)
         executed.append(robot.executed.copy())
         poses.append(robot.pose.copy())
         scans.append(world.simulate_scan(rng, robot.pose, sensor))
-    finished = follower.next_control(robot.pose) is None
+        blocked = blocked + 1 if hit and robot.executed[0] == 0.0 else 0
+        if blocked >= STUCK_MOVES:
+            stuck_at = len(controls) - STUCK_MOVES
+            break
+    finished = stuck_at is None and follower.next_control(robot.pose) is None
     if bar is not None:
         bar.update(follower.index - done_before)
         bar.close()
     stack = Scan(*(np.stack([getattr(s, f) for s in scans]) for f in Scan._fields))
     return SimResult(true_poses=np.asarray(poses), controls=np.asarray(controls).reshape(-1, 2),
                      executed=np.asarray(executed).reshape(-1, 2),
-                     collided=np.asarray(collided, dtype=bool), scans=stack, finished=finished)
+                     collided=np.asarray(collided, dtype=bool), scans=stack, finished=finished,
+                     stuck_at=stuck_at)
 
 
 

@@ -65,7 +65,8 @@ def test_map_bad_input_exits_2(tmp_path, capsys):
     ("--particles", "0"), ("--alphas", "1,2"), ("--search", "foo"), ("--search", "0,1,1,1"),
     ("--prior-occupancy", "1.5"), ("--likelihood", "bogus"), ("--max-scans", "0"),
     ("--laser-pose", "1,2"), ("--temporal-update", "-1"), ("--format", "xyz"),
-    ("--r-max", "nan"), ("--seed", "-1"), ("--refine-method", "adam")])
+    ("--r-max", "nan"), ("--seed", "-1"), ("--refine-method", "adam"), ("--islands", "2"),
+    ("--island-weights", "evidence")])
 def test_map_bad_recorded_option_is_one_line(tmp_path, capsys, option, value):
     # The options are checked before the log is read: the one line names the option, not
     # the (missing) log.
@@ -110,3 +111,14 @@ def test_map_takes_the_missions_name_for_the_temperature():
         assert args.temperature == 7.5
     args = parser.parse_args(["explore", "--likelihood-temperature", "7.5"])
     assert args.likelihood_temperature == 7.5
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--islands", "3"], "--islands must be a positive divisor of --particles 40, got 3"),
+    (["--islands", "0"], "--islands must be a positive divisor"),
+    (["--known-poses", "--islands", "2"], "--known-poses maps with one particle"),
+])
+def test_map_bad_islands_on_a_simulated_source_are_one_line(tmp_path, capsys, argv, message):
+    rc = main(["map", "--scenario", "loop", "--steps", "2", *argv, "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and message in err[0]
