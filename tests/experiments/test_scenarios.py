@@ -114,3 +114,17 @@ def test_unknown_scenario_and_bad_route(tmp_path):
     with pytest.raises(UserError, match="leg from waypoint 1 .* crosses a wall"):
         validate_route(w, [2.2, 0.65, 0], [[2.35, 1.5], [4.5, 1.5]], source="r.txt")
     assert isinstance(w, World)
+
+
+@pytest.mark.parametrize("name", ["paper-office", "loop", "pillar-hall"])
+def test_every_built_in_route_is_driven_to_its_end(name):
+    """The route follower steers at its waypoints without avoiding walls, so a leg that grazes
+    a wall's inflated corner strands the robot whenever the noise pushes it to that side (the
+    paper-office route did on 17 of 30 seeds before its waypoint (1.6, 3.6)). Simulator seeds
+    0-5: every route is completed, never stuck."""
+    from experiments.sim.simulate import simulate
+
+    sc = load_scenario(name)
+    for seed in range(6):
+        res = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(seed))
+        assert res.stuck_at is None and res.finished, (name, seed, res.stuck_at)

@@ -171,31 +171,45 @@ def test_load_log_rejects_broken_logs(office_log, tmp_path):
         load_log(tmp_path / "none.npz")
 
 
-def test_a_robot_stuck_against_a_wall_ends_the_route_with_a_warning(tmp_path, capsys):
-    """On the paper-office route, simulator seed 1, the noise leaves a wall between the robot
-    and its waypoint at step 64; the follower would push against it to the step cap (2,668
-    moves). The simulation stops after STUCK_MOVES blocked moves in a row, says so, and
-    ``simulate_log`` warns; seed 0 completes its route."""
+GRAZING = np.array([(2.35, 1.5), (2.35, 2.5), (1.25, 2.5), (1.25, 3.6), (1.9, 4.4),
+                    (1.25, 3.6), (1.25, 2.5)])
+"""The paper-office route's first legs before 2026-12-24: the leg from (1.25, 3.6) to (1.9, 4.4)
+passes 0.4 mm from the table's corner for the robot's radius."""
+
+
+def test_a_robot_stuck_against_a_wall_ends_the_route_with_a_warning(tmp_path, capsys,
+                                                                     monkeypatch):
+    """On a leg that grazes a corner (:data:`GRAZING`), simulator seed 1, the noise leaves the
+    corner between the robot and its waypoint at step 64; the follower would push against it
+    to the step cap. The simulation stops after STUCK_MOVES blocked moves in a row, the command
+    says so and ``simulate_log`` warns; the built-in route completes (its own test in
+    test_scenarios.py)."""
+    import dataclasses
     import warnings
 
+    import experiments.sim.scenarios as scenarios
     from experiments.mapping import simulate_log
-    from experiments.sim.scenarios import load_scenario
     from experiments.sim.simulate import STUCK_MOVES, simulate
 
     sc = load_scenario("paper-office")
-    res = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(1))
+    res = simulate(sc.world, sc.start_pose, GRAZING, np.random.default_rng(1))
     assert res.stuck_at == 64 and not res.finished
     assert len(res.controls) == res.stuck_at + STUCK_MOVES
     tail = slice(res.stuck_at, None)
     assert res.collided[tail].all() and np.all(res.executed[tail, 0] == 0.0)
     assert not (res.collided[res.stuck_at - 1] and res.executed[res.stuck_at - 1, 0] == 0.0)
     np.testing.assert_array_equal(res.true_poses[-1, :2], res.true_poses[res.stuck_at, :2])
+    route = tmp_path / "grazing.txt"
+    write_route(route, GRAZING)
+    assert main(["simulate", "--route", str(route), "--seed", "1",
+                 "--out", str(tmp_path / "s")]) == 0
+    assert "stopped: the robot stuck against a wall from step 64" in capsys.readouterr().out
+    monkeypatch.setattr(scenarios, "load_scenario",
+                        lambda name: dataclasses.replace(sc, route=GRAZING))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         log = simulate_log(tmp_path / "log.npz", "paper-office", seed=1)
     assert log.n_steps == len(res.controls)
     assert any("stuck against a wall from step 64" in str(w.message) for w in caught)
-    assert main(["simulate", "--seed", "1", "--out", str(tmp_path / "s")]) == 0
-    assert "stopped: the robot stuck against a wall from step 64" in capsys.readouterr().out
-    ok = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(0))
+    ok = simulate(sc.world, sc.start_pose, sc.route, np.random.default_rng(1))
     assert ok.finished and ok.stuck_at is None

@@ -151,8 +151,12 @@ def _paper_office() -> Scenario:
     # Furniture: a table in E, a column in C, a wall stub in D, a shelf along G's back wall.
     rects += ((0.6, 3.9, 1.3, 4.3), (4.0, 0.8, 4.3, 1.1), (6.0, 0.1, 6.08, 0.9),
               (5.2, 4.6, 6.4, 4.9))
-    route = ((2.35, 1.5), (2.35, 2.5), (1.25, 2.5), (1.25, 3.6), (1.9, 4.4), (1.25, 3.6),
-             (1.25, 2.5), (3.65, 2.5), (3.65, 3.6), (3.65, 4.15), (5.2, 4.15), (5.85, 3.6),
+    # Room E by way of (1.6, 3.6): the straight leg from (1.25, 3.6) to (1.9, 4.4) passed 0.4 mm
+    # from the table's corner for a robot of radius 0.15, and on 17 of 30 simulator seeds the
+    # noise put the corner between the robot and its waypoint (the follower does not avoid
+    # walls), so it stayed stuck there.
+    route = ((2.35, 1.5), (2.35, 2.5), (1.25, 2.5), (1.25, 3.6), (1.6, 3.6), (1.9, 4.4),
+             (1.6, 3.6), (1.25, 3.6), (1.25, 2.5), (3.65, 2.5), (3.65, 3.6), (3.65, 4.15), (5.2, 4.15), (5.85, 3.6),
              (5.85, 2.5), (5.95, 2.5), (5.95, 1.5), (5.5, 0.65), (4.6, 0.65), (4.6, 1.5),
              (4.05, 1.5), (4.05, 2.5), (2.35, 2.5), (2.35, 1.5), (2.0, 0.95), (0.8, 0.95))
     return Scenario(
