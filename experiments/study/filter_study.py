@@ -18,7 +18,8 @@ interval; with ``--json`` it writes every run's metrics, and ``--tables FILE ...
 tables of such files together (runs made by several processes, or by two commits, one in a
 worktree) without running anything. ``--save DIR`` writes each run's estimates and the
 filter's per-step diagnostics (``DIR/<setting>-seed<k>.npz``), which is how a refactor is
-checked bit for bit.
+checked bit for bit. ``--keys N`` filters each seed's route with N filter keys (the same scans)
+and adds a table of how far each seed's error moves with the key alone.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ import numpy as np
 
 from jaxslam.spec import FilterSpec
 
-__all__ = ["BASE", "FIELDS", "Setting", "TABLE_KEYS", "main", "paired_rows", "parse_setting",
-           "print_tables", "run_one"]
+__all__ = ["BASE", "FIELDS", "KEY_STRIDE", "Setting", "TABLE_KEYS", "key_spread", "main",
+           "paired_rows", "parse_setting", "print_key_spread", "print_tables", "run_one"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,7 +212,7 @@ def paired_rows(runs: list[dict], keys=TABLE_KEYS) -> list[dict]:
     from experiments.study.compare import mean_interval
 
     names = list(dict.fromkeys(r["setting"] for r in runs))
-    by = {(r["setting"], r["seed"]): r for r in runs}
+    by = {(r["setting"], (r["seed"], r.get("key", 0))): r for r in runs}
     rows = []
     for name in names[1:]:
         seeds = [s for (n, s) in by if n == name and (names[0], s) in by]
@@ -225,8 +226,8 @@ def paired_rows(runs: list[dict], keys=TABLE_KEYS) -> list[dict]:
 def print_tables(runs: list[dict], title: str) -> None:
     """The means per setting, then the paired differences to the first setting."""
     names = list(dict.fromkeys(r["setting"] for r in runs))
-    print(f"\n{title}: means over the seeds")
-    print("| setting | seeds | mean position error | ESS median | unique ancestors | coverage 95 % "
+    print(f"\n{title}: means over the runs (seeds, or seeds x keys)")
+    print("| setting | runs | mean position error | ESS median | unique ancestors | coverage 95 % "
           "| coverage 95 % (x, y) | error / spread | map accuracy | ms per step |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
@@ -291,6 +292,10 @@ def main(argv=None) -> int:
                    help="print the tables of earlier --json files (runs of several processes "
                         "or commits together) and run nothing")
     p.add_argument("--save", metavar="DIR", help="write each run's estimates and diagnostics")
+    p.add_argument("--keys", type=int, default=1,
+                   help="filter each seed's route with this many filter keys (key k of seed s "
+                        "is PRNGKey(s + 100000 k)); a table then gives each seed's spread of "
+                        "the error over its keys (default 1)")
     args = p.parse_args(argv)
     if args.tables:
         try:
@@ -299,10 +304,14 @@ def main(argv=None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         print_tables(runs, ", ".join(args.tables))
+        if any(r.get("key", 0) for r in runs):
+            print_key_spread(runs)
         return 0
     try:
         settings = [parse_setting(s) for s in (args.setting or ["base"])]
         seeds = _seeds(args.seeds)
+        if args.keys < 1:
+            raise ValueError(f"--keys must be >= 1, got {args.keys}")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -313,13 +322,13 @@ def main(argv=None) -> int:
         logs = {s: simulate_log(Path(tmp) / f"log{s}.npz", args.scenario, seed=s,
                                 steps=args.steps) for s in seeds}
         for st in settings:
-            for s in seeds:
-                m, result = run_one(logs[s], st, s, steps=args.steps)
-                m.update(setting=st.name(), seed=s)
+            for s, k in ((s, k) for s in seeds for k in range(args.keys)):
+                m, result = run_one(logs[s], st, s + KEY_STRIDE * k, steps=args.steps)
+                m.update(setting=st.name(), seed=s, key=k)
                 runs.append(m)
                 if args.json:  # as it goes: an interrupted study keeps its finished runs
                     _write_runs(Path(args.json), runs)
-                print(f"  {st.name()} seed {s}: err {m['mean_position_error']:.4f} ess "
+                print(f"  {st.name()} seed {s}{f' key {k}' if args.keys > 1 else ''}: err {m['mean_position_error']:.4f} ess "
                       f"{m['ess_median']:.1f} anc {m['unique_ancestors_median']:.1f} cov "
                       f"{m['pose_coverage_95']:.3f} (xy {m['pose_coverage_95_xy']:.3f}) err/spread "
                       f"{m['error_over_spread_median']:.2f} {m['ms_per_step']:.0f} ms/step",
@@ -327,14 +336,44 @@ def main(argv=None) -> int:
                 if args.save:
                     out = Path(args.save)
                     out.mkdir(parents=True, exist_ok=True)
-                    np.savez(out / f"{st.name().replace('=', '').replace(',', '_')}-seed{s}.npz",
+                    tag = f"-key{k}" if args.keys > 1 else ""
+                    np.savez(out / f"{st.name().replace('=', '').replace(',', '_')}-seed{s}{tag}.npz",
                              est_world=result.est_world, prob=result.prob, ess=result.ess,
                              log_marginal=result.log_marginal,
                              unique_ancestors=result.unique_ancestors,
                              pose_covered=result.pose_covered, pose_mean=result.pose_mean,
                              pose_cov=result.pose_cov, true_map=result.true_map)
     print_tables(runs, f"{args.scenario}, seeds {args.seeds}")
+    if args.keys > 1:
+        print_key_spread(runs)
     return 0
+
+
+KEY_STRIDE = 100_000
+"""Filter key ``k`` of seed ``s`` is ``PRNGKey(s + KEY_STRIDE * k)`` (``--keys``; key 0 is the
+study's usual ``PRNGKey(s)``)."""
+
+
+def key_spread(runs: list[dict]) -> list[dict]:
+    """Per setting and seed with several filter keys: how far the mean position error moves
+    with the key alone (the route and its scans are the same), ``[{"setting", "seed", "keys",
+    "min", "median", "max"}]``."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault((r["setting"], r["seed"]), []).append(r["mean_position_error"])
+    return [{"setting": n, "seed": s, "keys": len(v), "min": float(np.min(v)),
+             "median": float(np.median(v)), "max": float(np.max(v))}
+            for (n, s), v in groups.items() if len(v) > 1]
+
+
+def print_key_spread(runs: list[dict]) -> None:
+    """The :func:`key_spread` table, markdown."""
+    print("\nmean position error over the filter keys of each seed (same route, same scans)")
+    print("| setting | seed | keys | min | median | max |")
+    print("|---|---|---|---|---|---|")
+    for r in key_spread(runs):
+        print(f"| {r['setting']} | {r['seed']} | {r['keys']} | {r['min']:.4f} | "
+              f"{r['median']:.4f} | {r['max']:.4f} |")
 
 
 if __name__ == "__main__":

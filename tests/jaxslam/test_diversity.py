@@ -380,3 +380,36 @@ def test_evidence_weighted_islands_against_numpy():
     assert int(F.lead_island(state, spec)) == 3
     equal = FilterSpec(grid=grid, sensor=sensor, n_particles=s, islands=n)
     assert int(F.lead_island(state, equal)) == 0
+
+
+def test_study_keys_pair_by_seed_and_key_and_spread_by_hand(capsys):
+    """``--keys``: runs pair by (seed, key), and the spread table gives each seed's min, median
+    and max error over its keys (by hand: 0.01, 0.02, 0.06 for seed 0)."""
+    from experiments.study.filter_study import key_spread, paired_rows, print_key_spread
+
+    ref = []
+    for k, err in enumerate((0.02, 0.01, 0.06)):
+        run = _study_run("base", 0, err, 10.0)
+        run["key"] = k
+        ref.append(run)
+    other = []
+    for k, err in enumerate((0.03, 0.03, 0.07)):
+        run = _study_run("islands=4", 0, err, 12.0)
+        run["key"] = k
+        other.append(run)
+    (row,) = paired_rows(ref + other)
+    assert row["pairs"] == 3  # one seed, three keys
+    mean, _, _ = row["mean_position_error"]
+    assert mean == pytest.approx((0.01 + 0.02 + 0.01) / 3)
+    spread = key_spread(ref + other)
+    assert [(r["setting"], r["seed"], r["keys"]) for r in spread] == [
+        ("base", 0, 3), ("islands=4", 0, 3)]
+    assert (spread[0]["min"], spread[0]["median"], spread[0]["max"]) == pytest.approx(
+        (0.01, 0.02, 0.06))
+    print_key_spread(ref)
+    assert "| base | 0 | 3 | 0.0100 | 0.0200 | 0.0600 |" in capsys.readouterr().out
+    # runs written before --keys (no "key") pair as key 0
+    old = [dict(r) for r in ref[:1]]
+    del old[0]["key"]
+    (row,) = paired_rows(old + other[:1])
+    assert row["pairs"] == 1
