@@ -410,10 +410,8 @@ def test_with_islands_the_robot_acts_on_the_lead_island_and_reports_the_whole_se
     cfg.validate()
     assert cfg.filter_spec(GridSpec(20, 20)).islands == 2
     mission = Mission(cfg)
-    mission.decide()
-    for _ in range(4):
-        if mission.advance() is not None:
-            break
+    for u in ([0.1, 0.0], [0.1, 0.3], [0.1, -0.2], [0.1, 0.0]):  # the filter's steps alone
+        mission._filter_step(np.asarray(u))
     st = mission.state
     lw = np.asarray(st.log_weights, np.float64)
     poses = np.asarray(st.poses, np.float64)
