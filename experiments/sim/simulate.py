@@ -49,8 +49,8 @@ STUCK_MOVES = 10
 """:func:`simulate` stops when this many moves in a row are blocked by a wall before they
 translate at all: the route follower steers at its waypoint without avoiding walls, and a
 robot whose noise put a wall between it and the waypoint would otherwise push against the
-wall until the step cap (the paper-office route of seed 1 did, from step 64 to 2668, while the
-commanded controls carried a filter's estimate out of the map)."""
+wall until the step cap (the paper-office route before 2026-12-24, seed 1, did from step 64
+to 2,668, while the commanded controls carried a filter's estimate out of the map)."""
 
 
 def parse_start(text: str) -> np.ndarray:
