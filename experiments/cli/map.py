@@ -96,7 +96,20 @@ def register(subparsers) -> None:
                         "likelihoods, resampled whole when their shares' ESS is low); "
                         "default equal")
     s.add_argument("--return-model", choices=["cell_centre", "exact"], default="cell_centre")
-    p.set_defaults(func=run, recorded_defaults=recorded)
+    # The simulated sources' own options, refused with a recorded log (_check_recorded).
+    sim_only = {a.dest: (a.option_strings[0], a.default) for a in s._group_actions}
+    p.set_defaults(func=run, recorded_defaults=recorded, sim_only=sim_only)
+
+
+def _check_recorded(args) -> None:
+    """A recorded log takes none of the simulated sources' options: name those given."""
+    if args.scenario or args.world:
+        raise UserError("give either --log or --scenario/--world, not both")
+    given = [opt for dest, (opt, default) in args.sim_only.items()
+             if getattr(args, dest) != default]
+    if given:
+        raise UserError(f"{', '.join(given)}: options of simulated sources; a recorded log "
+                        f"(--log {args.log}) does not take them")
 
 
 def _fill_defaults(args) -> None:
@@ -137,11 +150,7 @@ def _params(args, log):
 def run(args) -> int:
     _fill_defaults(args)
     if _is_recorded(args.log):
-        if args.scenario or args.world:
-            raise UserError("give either --log or --scenario/--world, not both")
-        if args.islands != 1 or args.island_weights != "equal":
-            raise UserError("--islands and --island-weights apply to simulated sources; the "
-                            "recorded-log filter runs one filter")
+        _check_recorded(args)
         from experiments.recorded import cli_map_log
 
         return cli_map_log.run(args)

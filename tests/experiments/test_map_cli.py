@@ -66,7 +66,9 @@ def test_map_bad_input_exits_2(tmp_path, capsys):
     ("--prior-occupancy", "1.5"), ("--likelihood", "bogus"), ("--max-scans", "0"),
     ("--laser-pose", "1,2"), ("--temporal-update", "-1"), ("--format", "xyz"),
     ("--r-max", "nan"), ("--seed", "-1"), ("--refine-method", "adam"), ("--islands", "2"),
-    ("--island-weights", "evidence")])
+    ("--island-weights", "evidence"), ("--weight-stride", "2"), ("--scan-slots", "0"),
+    ("--proposal", "motion"), ("--steps", "5"), ("--map-estimate", "weighted"),
+    ("--return-model", "exact")])
 def test_map_bad_recorded_option_is_one_line(tmp_path, capsys, option, value):
     # The options are checked before the log is read: the one line names the option, not
     # the (missing) log.
@@ -122,3 +124,18 @@ def test_map_bad_islands_on_a_simulated_source_are_one_line(tmp_path, capsys, ar
     rc = main(["map", "--scenario", "loop", "--steps", "2", *argv, "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and message in err[0]
+
+
+def test_map_recorded_log_names_every_simulated_option_given(tmp_path, capsys):
+    """Options of simulated sources given with a recorded log are all named in one line (they
+    used to be ignored without a word); the options' defaults pass."""
+    rc = main(["map", "--log", str(tmp_path / "missing.log"), "--known-poses", "--islands", "4",
+               "--scan-slots", "0", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert all(o in err[0] for o in ("--known-poses", "--scan-slots", "--islands"))
+    assert "options of simulated sources" in err[0]
+    rc = main(["map", "--log", str(tmp_path / "missing.log"), "--scan-slots", "128",
+               "--islands", "1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "options of simulated sources" not in err and "missing.log" in err
