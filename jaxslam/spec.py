@@ -237,8 +237,11 @@ MOTION_MODELS = ("note", "odometry")
 """What a control is (:class:`FilterSpec` ``motion_model``), default first."""
 
 PROPOSALS = ("motion", "gmapping", "gmapping-is")
-ISLAND_WEIGHTS = ("equal", "evidence")
 """How a step draws and weights the particles' poses (:class:`FilterSpec` ``proposal``)."""
+
+ISLAND_WEIGHTS = ("equal", "evidence")
+"""How the islands share the particle set (:class:`FilterSpec` ``island_weights``), default
+first."""
 
 
 @_static_pytree

@@ -174,8 +174,7 @@ def _run_simulated(args) -> int:
     if args.known_poses and args.islands != 1:
         raise UserError(f"--known-poses maps with one particle; it takes no --islands "
                         f"(got {args.islands})")
-    n_islands = args.islands
-    if n_islands < 1 or args.particles % n_islands:
+    if args.islands < 1 or args.particles % args.islands:
         raise UserError(f"--islands must be a positive divisor of --particles "
                         f"{args.particles}, got {args.islands}")
     log = _load_or_simulate(args)
@@ -192,7 +191,7 @@ def _run_simulated(args) -> int:
                                refine_steps=refine_steps,
                                refine_method=args.refine_method,
                                refine_stride=args.refine_stride, proposal=proposal,
-                               weight_stride=args.weight_stride, islands=n_islands,
+                               weight_stride=args.weight_stride, islands=args.islands,
                                island_weights=args.island_weights)
     steps = log.n_steps if args.steps is None else min(args.steps, log.n_steps)
     with tqdm(total=steps + 1, desc="filter", unit="step", disable=None) as bar:
@@ -204,7 +203,7 @@ def _run_simulated(args) -> int:
                    likelihood=args.likelihood, map_estimate=args.map_estimate,
                    gate_cells=args.gate_cells, refine_steps=refine_steps,
                    proposal=proposal, weight_stride=args.weight_stride,
-                   scan_slots=args.scan_slots, islands=n_islands,
+                   scan_slots=args.scan_slots, islands=args.islands,
                    island_weights=args.island_weights,
                    likelihood_temperature=temperature,
                    refine_method=args.refine_method, refine_stride=args.refine_stride,

@@ -29,7 +29,8 @@ from experiments.sim.simlog import save_log
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
 from jaxslam.spec import MOTION_NOISE_DEFAULT, Scan
 
-__all__ = ["STUCK_MOVES", "SimResult", "check_start", "parse_start", "simulate", "simulate_to_folder"]
+__all__ = ["STUCK_MOVES", "SimResult", "check_start", "parse_start", "simulate",
+           "simulate_to_folder"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -325,10 +325,11 @@ def main(argv=None) -> int:
             for s, k in ((s, k) for s in seeds for k in range(args.keys)):
                 m, result = run_one(logs[s], st, s + KEY_STRIDE * k, steps=args.steps)
                 m.update(setting=st.name(), seed=s, key=k)
+                tag = f" key {k}" if args.keys > 1 else ""
                 runs.append(m)
                 if args.json:  # as it goes: an interrupted study keeps its finished runs
                     _write_runs(Path(args.json), runs)
-                print(f"  {st.name()} seed {s}{f' key {k}' if args.keys > 1 else ''}: err {m['mean_position_error']:.4f} ess "
+                print(f"  {st.name()} seed {s}{tag}: err {m['mean_position_error']:.4f} ess "
                       f"{m['ess_median']:.1f} anc {m['unique_ancestors_median']:.1f} cov "
                       f"{m['pose_coverage_95']:.3f} (xy {m['pose_coverage_95_xy']:.3f}) err/spread "
                       f"{m['error_over_spread_median']:.2f} {m['ms_per_step']:.0f} ms/step",
@@ -336,8 +337,9 @@ def main(argv=None) -> int:
                 if args.save:
                     out = Path(args.save)
                     out.mkdir(parents=True, exist_ok=True)
-                    tag = f"-key{k}" if args.keys > 1 else ""
-                    np.savez(out / f"{st.name().replace('=', '').replace(',', '_')}-seed{s}{tag}.npz",
+                    stem = st.name().replace("=", "").replace(",", "_")
+                    key_part = f"-key{k}" if args.keys > 1 else ""
+                    np.savez(out / f"{stem}-seed{s}{key_part}.npz",
                              est_world=result.est_world, prob=result.prob, ess=result.ess,
                              log_marginal=result.log_marginal,
                              unique_ancestors=result.unique_ancestors,

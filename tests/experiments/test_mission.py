@@ -342,9 +342,9 @@ def test_follow_rejects_bad_waypoints():
 
 @pytest.mark.parametrize("slots", [64, 0])
 def test_the_filter_takes_each_scan_with_its_returns_first_in_fewer_slots(slots):
-    """``--scan-slots 64`` (the default) hands the filter each simulated scan with its real
-    returns, all of them and in their order, in a multiple of 64 slots; ``0`` the whole
-    padded scan."""
+    """``--scan-slots 64`` hands the filter each simulated scan with its real returns, all of
+    them and in their order, in a multiple of 64 slots (the default, 128, works alike); ``0``
+    the whole padded scan."""
     m = Mission(dataclasses.replace(SMALL, scan_slots=slots))
     seen, given = [], []
     simulate, step = m.world.simulate_scan, m._step
