@@ -480,12 +480,17 @@ class Mission:
                                for i in range(4))
         true_map = se2_np.between(np.asarray(self.start_pose)[None, :], true_world)
         inside = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32)))
+        # The whole set's weighted mean, the centre of that region; with islands the robot
+        # acts on one island's estimate instead (mean_position_error), with one they agree.
+        mixture_err = np.hypot(*(mean[:, :2].astype(np.float64) - true_map[:, :2]).T)
         self.history_diversity = dict(
             ess=ess, unique_ancestors=anc, pose_in_95=inside,
-            pose_spread=np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)))
+            pose_spread=np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)),
+            mixture_position_error=mixture_err)
         return dict(ess_median=float(np.median(ess)), ess_mean=float(np.mean(ess)),
                     unique_ancestors_median=float(np.median(anc)),
-                    pose_coverage_95=float(np.mean(inside)))
+                    pose_coverage_95=float(np.mean(inside)),
+                    mixture_position_error=float(np.mean(mixture_err)))
 
 
     def result(self) -> MissionResult:

@@ -23,9 +23,10 @@ METRIC_KEYS = (
     "mean_heading_error_deg", "final_position_error", "max_position_error", "path_length",
     "collisions", "decisions", "replans", "blacklisted", "bans_lifted", "shortened_controls",
     "tight_plans", "clusters_left", "ess_median", "ess_mean", "unique_ancestors_median",
-    "pose_coverage_95", "steps_to_coverage_90", "steps_to_coverage_95",
-    "decision_log", "ties", "revisits_chosen", "wall_time_s", "decision_time_s",
-    "filter_time_s", "seed", "alpha", "planner", "world", "start_pose", "config", "settings",
+    "pose_coverage_95", "mixture_position_error", "steps_to_coverage_90",
+    "steps_to_coverage_95", "decision_log", "ties", "revisits_chosen", "wall_time_s",
+    "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world", "start_pose",
+    "config", "settings",
 )
 """Every key of ``metrics.json``."""
 
@@ -80,7 +81,9 @@ class MissionResult:
         coverage: ``(T+1,)`` fraction of the true reachable free space mapped free.
         diversity: ``(T+1,)`` arrays per filter step: ``ess`` (before resampling),
             ``unique_ancestors``, ``pose_in_95`` (the true pose in the particles' 95 % region),
-            ``pose_spread`` (a.u., the particles' position standard deviation).
+            ``pose_spread`` (a.u., the particles' position standard deviation),
+            ``mixture_position_error`` (a.u., of the whole set's weighted mean: with islands
+            not the pose the robot acts on, whose error is ``pos_err``).
         pos_err, head_err_deg: ``(T+1,)`` pose errors.
         decisions: the :class:`Decision` list.
         figure_decisions: the decisions kept for pictures.
