@@ -82,10 +82,11 @@ class MissionConfig:
     seed: int = option(0, "the one random seed of the mission", int_at_least(0))
     alpha: float = option(0.5, "Renyi divergence order, >= 0", number(0.0))
     particles: int = option(40, "S, number of particles", int_at_least(1))
-    islands: int = option(1, "the particles form this many independent filters of "
-                          "S / islands particles (it must divide S); the robot acts on "
-                          "one island's estimate, the reward and the reported uncertainty "
-                          "take all", int_at_least(1))
+    islands: int = option(2, "the particles form this many independent filters of "
+                          "S / islands particles (it must divide S; 1: one filter, the "
+                          "default until 2026-12-24); the robot acts on one island's "
+                          "estimate, the reward and the reported uncertainty take all",
+                          int_at_least(1))
     island_weights: str = option("equal", "how the islands are weighted: equal (independent "
                                  "filters) or evidence (by their marginal likelihoods, "
                                  "resampled whole when their shares' ESS is low)",
@@ -206,7 +207,7 @@ class MissionConfig:
                             f"--proposal {self.proposal} --refine-steps {self.refine_steps}")
         if self.particles % self.islands:
             raise UserError(f"--islands {self.islands} must divide --particles "
-                            f"{self.particles}")
+                            f"{self.particles} (--islands 1 runs them as one filter)")
         if self.tie_se > 0 and self.draws < 2:
             raise UserError(f"--tie-se {self.tie_se:g} needs --draws >= 2 (a standard error "
                             f"from the draws), got --draws {self.draws}")

@@ -1,5 +1,6 @@
 """Coverage over a mission's steps, and the steps it takes to reach a fraction of it."""
 
+import dataclasses
 
 import numpy as np
 from worlds import SMALL_ROOM
@@ -53,8 +54,14 @@ def test_the_missions_diversity_metrics_are_those_of_its_series():
     assert m["unique_ancestors_median"] == float(np.median(d["unique_ancestors"]))
     assert m["pose_coverage_95"] == float(np.mean(d["pose_in_95"]))
     assert np.all(d["pose_spread"] >= 0.0)
+    assert m["mixture_position_error"] == float(np.mean(d["mixture_position_error"]))
+    # Two islands (the default): the robot acts on island 0's pose, the region is centred on
+    # the whole set's mean; two estimates.
+    assert cfg.islands == 2
+    assert np.abs(d["mixture_position_error"] - result.pos_err).max() > 1e-5
     # One island: the whole set's mean is the pose the robot acts on, computed apart (the
     # step's moments in the map frame against the mission's estimate carried to the world).
-    assert m["mixture_position_error"] == float(np.mean(d["mixture_position_error"]))
-    np.testing.assert_allclose(d["mixture_position_error"], result.pos_err, atol=2e-6)
-    assert result.pos_err.max() > 1e-3  # not trivially zero
+    one = Mission(dataclasses.replace(cfg, islands=1)).run()
+    np.testing.assert_allclose(one.diversity["mixture_position_error"], one.pos_err,
+                               atol=2e-6)
+    assert one.pos_err.max() > 1e-3  # not trivially zero

@@ -429,3 +429,8 @@ def test_with_islands_the_robot_acts_on_the_lead_island_and_reports_the_whole_se
     assert np.abs(mission.pose[:2] - np.asarray(mean)[:2]).max() > 0  # two estimates
     with pytest.raises(UserError, match="--islands 3 must divide --particles 16"):
         dataclasses.replace(SMALL, islands=3).validate()
+    # The default is two islands; an odd S is refused with the way out named.
+    assert MissionConfig().islands == 2
+    with pytest.raises(UserError, match=r"--islands 2 must divide --particles 15 \(--islands 1"):
+        MissionConfig(particles=15).validate()
+    MissionConfig(particles=15, islands=1).validate()
