@@ -482,7 +482,7 @@ class Mission:
         inside = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32)))
         # The whole set's weighted mean, the centre of that region; with islands the robot
         # acts on one island's estimate instead (mean_position_error), with one they agree.
-        mixture_err = np.hypot(*(mean[:, :2].astype(np.float64) - true_map[:, :2]).T)
+        mixture_err, _ = mx.pose_errors(mx.trajectory_to_world(mean, self.start_pose), true_world)
         self.history_diversity = dict(
             ess=ess, unique_ancestors=anc, pose_in_95=inside,
             pose_spread=np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)),
