@@ -5,7 +5,7 @@ start frame, 0.02 cells. The scans come from a simulated run of the paper-office
 filter is warmed up on the first scans, then each timed step processes the next scan.
 
     python benchmarks/filter_step.py [--particles 40] [--layout 40x1 80x4 40x7:16] [--repeats 30]
-        [--json]
+        [--map-update block dense] [--json]
 
 The NumPy reference is an independent float64 implementation of the same step (a loop over
 particles, vectorised within a particle); ``tests/jaxslam/test_benchmark_reference.py`` checks that
@@ -229,6 +229,9 @@ def main(argv=None) -> int:
                          "with :L a lead island of L particles (FilterSpec.lead_island_size), "
                          "e.g. 40x7:16: one timed row each, alternated (default: --particles "
                          "as one filter)")
+    ap.add_argument("--map-update", nargs="+", choices=("block", "dense"), default=["block"],
+                    help="steps 2-5 on a block round each particle (FilterSpec.update_window, "
+                         "the default) or on the whole grid; several: one row each")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.no_retain_memory:
@@ -258,6 +261,8 @@ def main(argv=None) -> int:
                      for sp in specs for n, k, lead in args.layout]
         except ValueError as e:
             ap.error(f"--layout: {e}")
+    specs = [dataclasses.replace(sp, update_window=(u == "block")) for sp in specs
+             for u in args.map_update]
     if any(q < 0 for q in args.scan_slots):
         ap.error("--scan-slots must be >= 0")
     variants = [(sp, q) for sp in specs for q in args.scan_slots]
@@ -335,6 +340,8 @@ def main(argv=None) -> int:
         if args.layout is not None:
             label += f", S={sp.n_particles} as {sp.islands} island(s)" + (
                 f" (lead {sp.lead_island_size})" if sp.lead_island_size else "")
+        if len(args.map_update) > 1:
+            label += ", block update" if sp.update_window else ", dense update"
         if q or len(args.scan_slots) > 1:
             label += f", scan slots {q}" if q else ", padded scans"
         rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))

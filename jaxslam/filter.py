@@ -13,6 +13,10 @@ Each particle carries a pose and its own occupancy grid (log-odds). One step:
    (:func:`jaxslam.grid.update_logodds`);
 6. resample systematically when the effective sample size drops below ``threshold * S``.
 
+Steps 2-5 run on a block of each particle's grid round it that holds every cell within the
+sensor's reach (:mod:`jaxslam.update_window`, ``FilterSpec.update_window``), with the same
+values as on the whole grid.
+
 Resampling uses the stop-gradient construction of Scibior and Wood (2021): after resampling,
 the log weights are ``lw[a] - stop_gradient(lw[a]) - log S``, equal to ``-log S`` in value,
 whose gradient carries the score of the ancestor weights. The forward pass is unchanged.
@@ -35,7 +39,16 @@ import jax
 import jax.numpy as jnp
 
 from jaxslam import grid as grid_ops
-from jaxslam import measurement, moments, motion, raycast, refine, resampling, runtime
+from jaxslam import (
+    measurement,
+    moments,
+    motion,
+    raycast,
+    refine,
+    resampling,
+    runtime,
+    update_window,
+)
 from jaxslam.moments import pose_in_region, pose_moments
 from jaxslam.proposal import gmapping_proposal
 from jaxslam.refine import refine_pose, refine_pose_bhhh
@@ -116,29 +129,72 @@ def init_state(spec: FilterSpec, pose=None) -> FilterState:
 
 
 def _opaque(logodds, ratio, nearest, params: Params, spec: FilterSpec):
-    """Cells that stop a visibility ray for one particle, ``(H, W)`` bool."""
+    """Cells that stop a visibility ray for one particle, ``logodds``'s shape, bool.
+
+    ``logodds`` is the particle's grid or a block of it, and ``nearest`` flat indices into it.
+    """
     opaque = logodds > params.opaque_logodds
     if spec.opaque_from_scan == "ratio":
         opaque = opaque | (ratio > 1.0)
     elif spec.opaque_from_scan == "endpoint":
         # Scattering into the thresholded map (not OR-ing a separate hit grid) leaves one
         # materialised bool grid, so the depth buffer's samples make one gather each.
-        hits = jnp.where(nearest >= 0, nearest, spec.grid.n_cells)
-        opaque = opaque.reshape(-1).at[hits].set(True, mode="drop").reshape(spec.grid.shape)
+        hits = jnp.where(nearest >= 0, nearest, logodds.size)
+        opaque = opaque.reshape(-1).at[hits].set(True, mode="drop").reshape(logodds.shape)
     return opaque
 
 
 def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
-                      spec: FilterSpec):
-    """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update."""
-    opaque = _opaque(logodds, ratio, nearest, params, spec)
-    depth = raycast.widen_depth(raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor),
-                                spec.footprint_bins)
-    loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec)
+                      spec: FilterSpec, block: update_window.Block | None = None, sub=None,
+                      weigh: bool = True):
+    """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update.
+
+    ``(new map, weight)``; the weight is ``None`` unless ``weigh``. With a ``block``
+    (:mod:`jaxslam.update_window`), ``sub`` is that block of the prior map ``logodds``, and
+    ``ratio``, ``nearest`` and the new cells returned are the block's, the same values as on
+    the whole grid; eq. 4 reads the whole map.
+    """
+    cells = logodds if block is None else sub
+    opaque = _opaque(cells, ratio, nearest, params, spec)
+    depth = raycast.widen_depth(
+        raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor, block=block),
+        spec.footprint_bins)
+    loglik = measurement.log_likelihood(pose, logodds, depth, scan, params, spec) if weigh \
+        else None
     visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor,
-                                      slack=spec.update_vis_slack)
-    new = grid_ops.update_logodds(logodds, visible, ratio, params)
-    return new, loglik
+                                      slack=spec.update_vis_slack, block=block)
+    return grid_ops.update_logodds(cells, visible, ratio, params), loglik
+
+
+def _update_maps(poses, logodds, scan: Scan, params: Params, spec: FilterSpec, weigh: bool):
+    """Steps 2-5 for all particles: ``(new maps (S, H, W), eq. 4 weights (S,) or None)``.
+
+    On a block of each particle's grid round it where the grid is much larger than the
+    sensor's reach (:mod:`jaxslam.update_window`; the same maps bit for bit), else on the
+    whole grid.
+    """
+    shape = update_window.block_shape(spec)
+    if shape is None:
+        ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
+        new, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
+            poses, logodds, ratio, nearest, scan, params, spec)
+        return new, (loglik if weigh else None)
+    flat, value, nearest = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
+        poses, scan, params, spec)
+    block = update_window.place(poses, spec, shape)
+    to_block = jax.vmap(update_window.to_block, in_axes=(0, update_window.Block(0, 0, None,
+                                                                                   None), None))
+    block_flat, flat_in = to_block(flat, block, spec.grid.width)
+    block_nearest, nearest_in = to_block(nearest, block, spec.grid.width)
+    # Terms and marks outside a particle's block are beyond its reach: dropped.
+    ratio = measurement.stack_ratio(block_flat, jnp.where(flat_in, value, 0.0), shape)  # eq. 3
+    sub = update_window.slice_maps(logodds, block)
+    new, loglik = jax.vmap(_weigh_and_update,
+                           in_axes=(0, 0, 0, 0, None, None, None,
+                                    update_window.Block(0, 0, None, None), 0, None))(
+        poses, logodds, ratio, jnp.where(nearest_in, block_nearest, -1), scan, params, spec,
+        block, sub, weigh)
+    return update_window.write_maps(logodds, new, block), loglik
 
 
 def _weigh_only(pose, logodds, scan: Scan, params: Params, spec: FilterSpec):
@@ -223,9 +279,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
         poses, log_eta = jax.lax.stop_gradient((poses, log_eta))
         logodds = state.logodds
         if spec.update_map:
-            ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
-            logodds, _ = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
-                poses, state.logodds, ratio, nearest, scan, params, spec)
+            logodds, _ = _update_maps(poses, state.logodds, scan, params, spec, weigh=False)
         return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, log_eta,
                                      log_eta, params, spec)
     poses = jax.vmap(motion.move, in_axes=(0, None, None, 0, None))(
@@ -244,9 +298,7 @@ def step(key, state: FilterState, control, scan: Scan, params: Params, spec: Fil
             poses, state.logodds, scan, params, spec)
         return _reweigh_and_resample(key_resample, state.log_weights, poses, state.logodds,
                                      loglik, measurement.tempered(loglik, params), params, spec)
-    ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
-    logodds, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
-        poses, state.logodds, ratio, nearest, scan, params, spec)
+    logodds, loglik = _update_maps(poses, state.logodds, scan, params, spec, weigh=True)
     return _reweigh_and_resample(key_resample, state.log_weights, poses, logodds, loglik,
                                  measurement.tempered(loglik, params), params, spec)
 

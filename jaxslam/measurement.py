@@ -41,6 +41,7 @@ __all__ = [
     "ratio_sum",
     "ratio_sums",
     "scatter_ratio",
+    "stack_ratio",
     "log_likelihood",
     "log_likelihood_terms",
     "rfs_log_likelihood",
@@ -193,16 +194,22 @@ def ratio_sums(poses, scan: Scan, params: Params, spec: FilterSpec):
         ``(ratio (S, H, W), nearest (S, M))``: the sums ``S_n`` and, per return, the flat index
         of its own cell in its particle's grid (-1 outside the grid or for padding).
     """
-    s = poses.shape[0]
-    hw = spec.grid.n_cells
     flat, value, nearest = jax.vmap(ratio_stencil, in_axes=(0, None, None, None))(
         poses, scan, params, spec)
+    return stack_ratio(flat, value, spec.grid.shape), nearest
+
+
+def stack_ratio(flat, value, shape: tuple[int, int]):
+    """Eq. 3's sums of a stack of grids: ``ratio_stencil``'s ``(S, M, G*G)`` indices into
+    each particle's ``shape`` grid (or block) and their values, one flat scatter.
+    Returns ``(S,) + shape``."""
+    s = flat.shape[0]
+    hw = shape[0] * shape[1]
     offset = (jnp.arange(s, dtype=jnp.int32) * hw)[:, None, None]
     # The barrier stops XLA from fusing the stencil's arithmetic into the (serial) scatter
     # loop, which made the scatter about 5x slower on the CPU.
     index, value = jax.lax.optimization_barrier(((flat + offset).reshape(-1), value.reshape(-1)))
-    ratio = scatter_ratio(index, value, s * hw)
-    return ratio.reshape((s,) + spec.grid.shape), nearest
+    return scatter_ratio(index, value, s * hw).reshape((s,) + tuple(shape))
 
 
 def bilinear_corners(xy, grid: GridSpec):

@@ -66,14 +66,18 @@ def n_ray_samples(grid: GridSpec, sensor: SensorSpec) -> int:
     return int(math.ceil(sensor.r_max / (sensor.ray_step * grid.resolution)))
 
 
-def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
+def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec, block=None):
     """Range of the first opaque cell centre in each bearing bin, for one particle.
 
     Args:
         position: ``(2,)`` the ray origin ``[x, y]`` in the map frame.
-        opaque: ``(H, W)`` bool, the cells that stop a ray.
+        opaque: ``(H, W)`` bool, the cells that stop a ray; with ``block``, the block's
+            ``(h, w)`` cells only.
         grid: the grid geometry.
         sensor: provides ``r_max``, ``n_vis_bins`` and ``ray_step``.
+        block: ``None``, or the :class:`jaxslam.update_window.Block` that ``opaque`` is,
+            which must hold every cell of the grid within ``R_max`` of ``position``
+            (:func:`jaxslam.update_window.place`); the depths are the same as on the grid.
 
     Returns:
         ``(n_vis_bins,)`` float32 depths; a large number where a ray meets nothing opaque.
@@ -84,6 +88,13 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
     step = sensor.ray_step * grid.resolution
     dirs = jnp.asarray(bin_directions(n_bins), dtype=jnp.float32)  # (N, 2)
     flat_opaque = opaque.reshape(-1)
+    if block is None:
+        index = grid.flat_index
+    else:
+        corner = block.row * block.width + block.col
+
+        def index(row, col):
+            return row * block.width + col - corner
 
     def sample(k):
         """Range of sample ``k``'s cell centre where that cell is opaque, else _BIG. (N,)"""
@@ -92,7 +103,7 @@ def depth_buffer(position, opaque, grid: GridSpec, sensor: SensorSpec):
         py = position[1] + dirs[:, 1] * s
         row, col = grid.cell_of(px, py)
         inside = grid.contains(row, col)
-        hit = inside & flat_opaque[jnp.where(inside, grid.flat_index(row, col), 0)]
+        hit = inside & flat_opaque[jnp.where(inside, index(row, col), 0)]
         cx, cy = grid.cell_offset(row, col, position[0], position[1])
         return jnp.where(hit, jnp.sqrt(cx * cx + cy * cy), _BIG)
 
@@ -192,7 +203,8 @@ def widen_depth(depth, half_width: int):
                                  "VALID")
 
 
-def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0):
+def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0,
+                    block=None):
     """Cells visible from ``position`` given its depth buffer.
 
     Args:
@@ -202,13 +214,19 @@ def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec, slack=0
         sensor: sensor geometry.
         slack: extra range behind the depth that still counts as visible (see
             :func:`points_visible`).
+        block: ``None`` (every cell), or a :class:`jaxslam.update_window.Block`: its cells
+            only, with the grid's own cell centres.
 
     Returns:
-        ``(H, W)`` bool.
+        ``(H, W)`` bool, or the block's ``(h, w)``.
     """
     xs, ys = grid.cell_centres()
-    dx = jnp.asarray(xs, dtype=jnp.float32)[None, :] - position[0]
-    dy = jnp.asarray(ys, dtype=jnp.float32)[:, None] - position[1]
+    xs, ys = jnp.asarray(xs, dtype=jnp.float32), jnp.asarray(ys, dtype=jnp.float32)
+    if block is not None:
+        xs = jax.lax.dynamic_slice(xs, (block.col,), (block.width,))
+        ys = jax.lax.dynamic_slice(ys, (block.row,), (block.height,))
+    dx = xs[None, :] - position[0]
+    dy = ys[:, None] - position[1]
     return points_visible(dx, dy, depth, grid, sensor, slack)
 
 

@@ -373,6 +373,11 @@ class FilterSpec:
             uncertainty (``docs/decisions.md``, "A large island and small ones"). The shares
             stay ``1 / islands``; needs ``island_weights="equal"`` (islands of other sizes
             cannot copy one another).
+        update_window: True (default): steps 2-5 (eq. 3's sums, the opaque cells, the
+            visibility and eq. 2) run on a block of the grid round the particles that holds
+            every cell within ``R_max`` of them, when the grid is much larger than that block
+            (:mod:`jaxslam.update_window`); the maps are the same bit for bit. False: on the
+            whole grid always. Only the step's cost differs.
     """
 
     grid: GridSpec
@@ -398,6 +403,7 @@ class FilterSpec:
     islands: int = 1
     island_weights: str = "equal"
     lead_island_size: int = 0
+    update_window: bool = True
 
     def __post_init__(self):
         if self.n_particles <= 0:
