@@ -182,16 +182,15 @@ def _update_maps(poses, logodds, scan: Scan, params: Params, spec: FilterSpec, w
     flat, value, nearest = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
         poses, scan, params, spec)
     block = update_window.place(poses, spec, shape)
-    to_block = jax.vmap(update_window.to_block, in_axes=(0, update_window.Block(0, 0, None,
-                                                                                   None), None))
+    to_block = jax.vmap(update_window.to_block, in_axes=(0, update_window.BLOCK_AXES, None))
     block_flat, flat_in = to_block(flat, block, spec.grid.width)
     block_nearest, nearest_in = to_block(nearest, block, spec.grid.width)
     # Terms and marks outside a particle's block are beyond its reach: dropped.
     ratio = measurement.stack_ratio(block_flat, jnp.where(flat_in, value, 0.0), shape)  # eq. 3
     sub = update_window.slice_maps(logodds, block)
     new, loglik = jax.vmap(_weigh_and_update,
-                           in_axes=(0, 0, 0, 0, None, None, None,
-                                    update_window.Block(0, 0, None, None), 0, None))(
+                           in_axes=(0, 0, 0, 0, None, None, None, update_window.BLOCK_AXES,
+                                    0, None))(
         poses, logodds, ratio, jnp.where(nearest_in, block_nearest, -1), scan, params, spec,
         block, sub, weigh)
     return update_window.write_maps(logodds, new, block), loglik

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from jaxslam.spec import FilterSpec
 
-__all__ = ["Block", "block_shape", "place", "slice_maps", "to_block", "write_maps"]
+__all__ = ["BLOCK_AXES", "Block", "block_shape", "place", "slice_maps", "to_block", "write_maps"]
 
 # Cells beyond R_max / resolution + ray_step (the depth buffer's last sample, in cells) that
 # the reach adds: the particle's position inside its cell and the distance from a point to the
@@ -48,6 +48,10 @@ class Block(NamedTuple):
     @property
     def n_cells(self) -> int:
         return self.height * self.width
+
+
+# ``vmap``'s ``in_axes`` for a Block of every particle: its corners mapped, its size shared.
+BLOCK_AXES = Block(0, 0, None, None)
 
 
 def _reach(spec: FilterSpec) -> int:
