@@ -23,7 +23,7 @@ from jaxslam.spec import FilterSpec, Params, Scan, compact_scan
 
 __all__ = ["MappingResult", "filter_spec_for_log", "map_log", "score", "simulate_log"]
 
-_RUN = jax.jit(F.run, static_argnums=(5,))  # one compiled replay per spec and chunk shape
+_RUN = jax.jit(F.run, static_argnums=(5, 6))  # one compiled replay per spec and chunk shape
 
 
 @dataclasses.dataclass
@@ -34,7 +34,10 @@ class MappingResult:
         spec: the filter spec used.
         prob: ``(H, W)`` final map estimate, start frame.
         prob_world: ``(Hw, Ww)`` the estimate on the world grid.
-        est_world: ``(T+1, 3)`` pose estimates, world frame (row 0: the start).
+        est_world: ``(T+1, 3)`` pose estimates of the whole set, world frame (row 0: the
+            start).
+        acting_world: ``(T+1, 3)`` those of the island a robot acts on
+            (:func:`jaxslam.filter.acting_pose_estimate`; ``est_world`` with one island).
         true_world: ``(T+1, 3)`` true poses.
         ess: ``(T+1,)`` effective sample sizes.
         resampled: ``(T+1,)`` bool.
@@ -58,6 +61,7 @@ class MappingResult:
     log_marginal: np.ndarray
     wall_time_s: float
     unique_ancestors: np.ndarray | None = None
+    acting_world: np.ndarray | None = None
     pose_covered: np.ndarray | None = None
     pose_mean: np.ndarray | None = None
     pose_cov: np.ndarray | None = None
@@ -147,6 +151,7 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
     state = F.init_state(spec)
     keys = jax.random.split(key, n + 1)
     infos, ests = [], []
+    acting = spec.islands > 1  # the acting island's estimate too (FilterSpec.islands)
     total = n + 1
     start = 0
     while start < total:
@@ -154,20 +159,21 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
         if stop - start == chunk:
             sl = slice(start, stop)
             state, info, est = run(keys[start], state, jnp.asarray(controls[sl]),
-                                   scans_of(sl), params, spec)
+                                   scans_of(sl), params, spec, acting)
             infos.append(jax.tree_util.tree_map(np.asarray, info))
-            ests.append(np.asarray(est))
+            ests.append(jax.tree_util.tree_map(np.asarray, est))
         else:
             for k in range(start, stop):
                 state, info, est = run(keys[k], state, jnp.asarray(controls[k:k + 1]),
-                                       scans_of(slice(k, k + 1)), params, spec)
+                                       scans_of(slice(k, k + 1)), params, spec, acting)
                 infos.append(jax.tree_util.tree_map(np.asarray, info))
-                ests.append(np.asarray(est))
+                ests.append(jax.tree_util.tree_map(np.asarray, est))
         if progress is not None:
             progress(stop - start)
         start = stop
     info = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *infos)
-    est = np.concatenate(ests)
+    est = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *ests)
+    est, acting_est = est if acting else (est, est)
     prob = np.asarray(F.map_estimate(state, spec))
     wall = time.perf_counter() - t0
     world = log.world()
@@ -178,6 +184,7 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
         spec=spec, prob=prob,
         prob_world=metrics.map_to_world(prob, spec.grid, log.start_pose, world),
         est_world=metrics.trajectory_to_world(est, log.start_pose),
+        acting_world=metrics.trajectory_to_world(acting_est, log.start_pose),
         true_world=np.asarray(log.true_poses[: n + 1], np.float64),
         ess=info.ess, resampled=info.resampled, log_marginal=info.log_marginal,
         wall_time_s=wall, unique_ancestors=info.unique_ancestors, pose_covered=covered,
@@ -191,6 +198,9 @@ def score(result: MappingResult, log) -> dict:
     return {
         "steps": int(result.est_world.shape[0] - 1),
         "mean_position_error": float(np.mean(pos)),
+        "acting_position_error": (float(np.mean(metrics.pose_errors(
+            result.acting_world, result.true_world)[0])) if result.acting_world is not None
+            else float(np.mean(pos))),
         "final_position_error": float(pos[-1]),
         "mean_heading_error_deg": float(np.mean(head)),
         "final_entropy": float(entropy_bits(jnp.asarray(result.prob))),

@@ -58,6 +58,7 @@ __all__ = [
     "Filter",
     "FilterState",
     "StepInfo",
+    "acting_pose_estimate",
     "gmapping_proposal",
     "init_state",
     "island_view",
@@ -535,6 +536,12 @@ def pose_estimate(state: FilterState):
     return moments.mean_pose(state.poses, state.log_weights)
 
 
+def acting_pose_estimate(state: FilterState, spec: FilterSpec):
+    """The pose estimate of the island a robot acts on (:func:`lead_island`), ``(3,)``; the
+    whole set's :func:`pose_estimate` with one island."""
+    return pose_estimate(island_view(state, spec, lead_island(state, spec)))
+
+
 def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = None):
     """The map estimate ``r_hat``: the particles' average occupancy (the note), ``(H, W)``.
 
@@ -559,7 +566,8 @@ def map_estimate(state: FilterState, spec: FilterSpec, weighted: bool | None = N
     return jax.lax.fori_loop(0, s, add, jnp.zeros(state.logodds.shape[1:], w.dtype))
 
 
-def run(key, state: FilterState, controls, scans: Scan, params: Params, spec: FilterSpec):
+def run(key, state: FilterState, controls, scans: Scan, params: Params, spec: FilterSpec,
+        acting: bool = False):
     """Replay a whole log offline as one ``lax.scan``.
 
     Args:
@@ -568,17 +576,21 @@ def run(key, state: FilterState, controls, scans: Scan, params: Params, spec: Fi
         controls: ``(T, 2)``.
         scans: :class:`Scan` of ``(T, M)`` arrays.
         params, spec: model.
+        acting: also the estimate of the island a robot would act on (static).
 
     Returns:
         ``(final_state, infos, pose_estimates)``: a :class:`StepInfo` of ``(T, ...)``
-        arrays and the ``(T, 3)`` pose estimate after each step.
+        arrays and the ``(T, 3)`` pose estimate of the whole set after each step; with
+        ``acting``, ``pose_estimates`` is the pair ``(whole set's, acting island's)``
+        (:func:`acting_pose_estimate`).
     """
     keys = jax.random.split(key, controls.shape[0])
 
     def _step(st, xs):
         k, u, z = xs
         st, info = step(k, st, u, z, params, spec)
-        return st, (info, pose_estimate(st))
+        est = pose_estimate(st)
+        return st, (info, (est, acting_pose_estimate(st, spec)) if acting else est)
 
     final, (infos, est) = jax.lax.scan(_step, state, (keys, controls, scans))
     return final, infos, est

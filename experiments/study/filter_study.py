@@ -231,13 +231,18 @@ def print_tables(runs: list[dict], title: str) -> None:
     """The means per setting, then the paired differences to the first setting."""
     names = list(dict.fromkeys(r["setting"] for r in runs))
     print(f"\n{title}: means over the runs (seeds, or seeds x keys)")
-    print("| setting | runs | mean position error | ESS median | unique ancestors | coverage 95 % "
-          "| coverage 95 % (x, y) | error / spread | map accuracy | ms per step |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| setting | runs | mean position error | acting island's error | ESS median "
+          "| unique ancestors | coverage 95 % | coverage 95 % (x, y) | error / spread "
+          "| map accuracy | ms per step |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         per = [r for r in runs if r["setting"] == name]
         m = {k: float(np.mean([r[k] for r in per])) for k in TABLE_KEYS}
-        print(f"| {name} | {len(per)} | {m['mean_position_error']:.4f} | {m['ess_median']:.1f} | "
+        # Runs written before the acting island's error was recorded have none ("-").
+        acting = [r["acting_position_error"] for r in per if "acting_position_error" in r]
+        acting = f"{np.mean(acting):.4f}" if len(acting) == len(per) else "-"
+        print(f"| {name} | {len(per)} | {m['mean_position_error']:.4f} | {acting} | "
+              f"{m['ess_median']:.1f} | "
               f"{m['unique_ancestors_median']:.1f} | {m['pose_coverage_95']:.3f} | "
               f"{m['pose_coverage_95_xy']:.3f} | {m['error_over_spread_median']:.2f} | "
               f"{m['map_accuracy']:.3f} | {m['ms_per_step']:.0f} |")

@@ -121,9 +121,9 @@ def test_map_log_hands_each_chunk_its_scans_compacted(office, monkeypatch, slots
     calls = []
     run = mapping._RUN
 
-    def record(key, state, controls, scans, params, spec):
+    def record(key, state, controls, scans, params, spec, *acting):
         calls.append(scans)
-        return run(key, state, controls, scans, params, spec)
+        return run(key, state, controls, scans, params, spec, *acting)
 
     monkeypatch.setattr(mapping, "_RUN", record)
     mapping.map_log(jax.random.PRNGKey(0), log, log.sensor.params(), spec, steps=6, chunk=4,

@@ -502,3 +502,29 @@ def test_study_keys_pair_by_seed_and_key_and_spread_by_hand(capsys):
     del old[0]["key"]
     (row,) = paired_rows(old + other[:1])
     assert row["pairs"] == 1
+
+
+@pytest.mark.parametrize("islands, lead", [(2, 0), (3, 6)])
+def test_acting_pose_estimate_is_island_zeros_weighted_mean_by_hand(islands, lead):
+    """The acting island's estimate against float64 NumPy: island 0's weighted mean position
+    and circular mean heading (its weights renormalised), for two equal islands of 6 and for a
+    lead island of 6 beside two of 3; the whole set's mean differs from it."""
+    grid = GridSpec(height=20, width=20, resolution=0.1, origin_x=-1.0, origin_y=-1.0)
+    spec = FilterSpec(grid=grid, sensor=SensorSpec(), n_particles=12, islands=islands,
+                      lead_island_size=lead)
+    rng = np.random.default_rng(3)
+    poses = rng.normal(0.0, 0.3, (12, 3))
+    poses[:, 2] = rng.uniform(-3.1, 3.1, 12)
+    lw = np.log(rng.uniform(0.1, 1.0, 12))
+    lw -= np.log(np.sum(np.exp(lw)))
+    state = F.FilterState(jnp.asarray(lw, jnp.float32), jnp.asarray(poses, jnp.float32),
+                          jnp.zeros((12, 20, 20), jnp.float32))
+    w = np.exp(lw[:6]) / np.sum(np.exp(lw[:6]))  # island 0: the first 6 particles either way
+    want = np.array([w @ poses[:6, 0], w @ poses[:6, 1],
+                     math.atan2(w @ np.sin(poses[:6, 2]), w @ np.cos(poses[:6, 2]))])
+    got = np.asarray(F.acting_pose_estimate(state, spec), np.float64)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    assert np.abs(np.asarray(F.pose_estimate(state)) - want).max() > 1e-3
+    one = dataclasses.replace(spec, islands=1, lead_island_size=0)
+    np.testing.assert_array_equal(np.asarray(F.acting_pose_estimate(state, one)),
+                                  np.asarray(F.pose_estimate(state)))
