@@ -194,13 +194,13 @@ def map_log(key, log, params: Params, spec: FilterSpec, *, true_pose_controls: b
 def score(result: MappingResult, log) -> dict:
     """The ``metrics.json`` numbers of a mapping run."""
     pos, head = metrics.pose_errors(result.est_world, result.true_world)
+    acting = result.est_world if result.acting_world is None else result.acting_world
     world = log.world()
     return {
         "steps": int(result.est_world.shape[0] - 1),
         "mean_position_error": float(np.mean(pos)),
-        "acting_position_error": (float(np.mean(metrics.pose_errors(
-            result.acting_world, result.true_world)[0])) if result.acting_world is not None
-            else float(np.mean(pos))),
+        "acting_position_error": float(np.mean(metrics.pose_errors(acting,
+                                                                   result.true_world)[0])),
         "final_position_error": float(pos[-1]),
         "mean_heading_error_deg": float(np.mean(head)),
         "final_entropy": float(entropy_bits(jnp.asarray(result.prob))),

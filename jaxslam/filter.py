@@ -146,16 +146,15 @@ def _opaque(logodds, ratio, nearest, params: Params, spec: FilterSpec):
 
 
 def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
-                      spec: FilterSpec, block: update_window.Block | None = None, sub=None,
+                      spec: FilterSpec, block: update_window.Block | None = None,
                       weigh: bool = True):
     """Steps 3-5 for one particle: visibility, eq. 4 weight, eq. 2 map update.
 
     ``(new map, weight)``; the weight is ``None`` unless ``weigh``. With a ``block``
-    (:mod:`jaxslam.update_window`), ``sub`` is that block of the prior map ``logodds``, and
-    ``ratio``, ``nearest`` and the new cells returned are the block's, the same values as on
-    the whole grid; eq. 4 reads the whole map.
+    (:mod:`jaxslam.update_window`), ``ratio``, ``nearest`` and the new cells returned are the
+    block's, the same values as on the whole grid; eq. 4 reads the whole prior map.
     """
-    cells = logodds if block is None else sub
+    cells = logodds if block is None else update_window.slice_map(logodds, block)
     opaque = _opaque(cells, ratio, nearest, params, spec)
     depth = raycast.widen_depth(
         raycast.depth_buffer(pose[:2], opaque, spec.grid, spec.sensor, block=block),
@@ -184,16 +183,15 @@ def _update_maps(poses, logodds, scan: Scan, params: Params, spec: FilterSpec, w
         poses, scan, params, spec)
     block = update_window.place(poses, spec, shape)
     to_block = jax.vmap(update_window.to_block, in_axes=(0, update_window.BLOCK_AXES, None))
-    block_flat, flat_in = to_block(flat, block, spec.grid.width)
-    block_nearest, nearest_in = to_block(nearest, block, spec.grid.width)
+    block_flat, flat_in = to_block(flat, block, spec.grid)
+    block_nearest, nearest_in = to_block(nearest, block, spec.grid)
     # Terms and marks outside a particle's block are beyond its reach: dropped.
     ratio = measurement.stack_ratio(block_flat, jnp.where(flat_in, value, 0.0), shape)  # eq. 3
-    sub = update_window.slice_maps(logodds, block)
     new, loglik = jax.vmap(_weigh_and_update,
                            in_axes=(0, 0, 0, 0, None, None, None, update_window.BLOCK_AXES,
-                                    0, None))(
+                                    None))(
         poses, logodds, ratio, jnp.where(nearest_in, block_nearest, -1), scan, params, spec,
-        block, sub, weigh)
+        block, weigh)
     return update_window.write_maps(logodds, new, block), loglik
 
 
@@ -419,8 +417,7 @@ def _reweigh_and_resample_unequal(key_resample, log_weights, poses, logodds, log
     below ``threshold`` times its size, with its own key from ``split(k_local, islands)``.
     """
     s, n = spec.n_particles, spec.islands
-    sizes = spec.island_sizes
-    starts = [sum(sizes[:i]) for i in range(n)]
+    sizes, starts = spec.island_sizes, spec.island_starts
     lw = log_weights + increment
     log_marginal = jax.scipy.special.logsumexp(lw)
     lw_isl = [resampling.normalise(lw[a:a + m])[0] for a, m in zip(starts, sizes)]
@@ -476,8 +473,7 @@ def island_view(state: FilterState, spec: FilterSpec, island) -> FilterState:
         if not isinstance(island, int):
             raise TypeError(f"with islands of unequal sizes the island must be a Python int, "
                             f"got {type(island).__name__}")
-        sizes = spec.island_sizes
-        start, m = sum(sizes[:island]), sizes[island]
+        start, m = spec.island_starts[island], spec.island_sizes[island]
         lw = state.log_weights[start:start + m]
         return FilterState(lw - jax.scipy.special.logsumexp(lw),
                            state.poses[start:start + m], state.logodds[start:start + m])

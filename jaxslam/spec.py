@@ -484,6 +484,12 @@ class FilterSpec:
         return (lead,) + ((self.n_particles - lead) // (n - 1),) * (n - 1)
 
     @property
+    def island_starts(self) -> tuple[int, ...]:
+        """The index of each island's first particle (the prefix sums of ``island_sizes``)."""
+        sizes = self.island_sizes
+        return tuple(sum(sizes[:i]) for i in range(len(sizes)))
+
+    @property
     def equal_islands(self) -> bool:
         """Whether every island has ``n_particles / islands`` particles."""
         return len(set(self.island_sizes)) == 1

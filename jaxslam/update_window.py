@@ -26,9 +26,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxslam.spec import FilterSpec
+from jaxslam.spec import FilterSpec, GridSpec
 
-__all__ = ["BLOCK_AXES", "Block", "block_shape", "place", "slice_maps", "to_block", "write_maps"]
+__all__ = ["BLOCK_AXES", "Block", "block_shape", "place", "slice_map", "to_block", "write_maps"]
 
 # Cells beyond R_max / resolution + ray_step (the depth buffer's last sample, in cells) that
 # the reach adds: the particle's position inside its cell and the distance from a point to the
@@ -44,10 +44,6 @@ class Block(NamedTuple):
     col: jax.Array
     height: int
     width: int
-
-    @property
-    def n_cells(self) -> int:
-        return self.height * self.width
 
 
 # ``vmap``'s ``in_axes`` for a Block of every particle: its corners mapped, its size shared.
@@ -88,23 +84,23 @@ def place(poses, spec: FilterSpec, shape: tuple[int, int]) -> Block:
     return Block(r0, c0, shape[0], shape[1])
 
 
-def to_block(flat, block: Block, width: int):
-    """One particle's flat grid indices ``row * width + col`` as flat indices into its block.
+def to_block(flat, block: Block, grid: GridSpec):
+    """One particle's flat grid indices (:meth:`GridSpec.flat_index`) as flat indices into
+    its block.
 
     Returns:
         ``(index, inside)``: the block's row-major index (0 where the cell is outside it) and
         whether the cell lies in the block. Negative ``flat`` (no cell) is outside.
     """
-    row, col = flat // width - block.row, flat % width - block.col
+    row, col = grid.unflatten(flat)
+    row, col = row - block.row, col - block.col
     inside = (flat >= 0) & (row >= 0) & (row < block.height) & (col >= 0) & (col < block.width)
     return jnp.where(inside, row * block.width + col, 0), inside
 
 
-def slice_maps(logodds, block: Block):
-    """Every particle's block of its map, ``(S, h, w)``, from ``logodds`` ``(S, H, W)``."""
-    size = (block.height, block.width)
-    return jax.vmap(lambda m, r, c: jax.lax.dynamic_slice(m, (r, c), size))(
-        logodds, block.row, block.col)
+def slice_map(logodds, block: Block):
+    """One particle's block of its map ``(H, W)``, ``(h, w)``."""
+    return jax.lax.dynamic_slice(logodds, (block.row, block.col), (block.height, block.width))
 
 
 def write_maps(logodds, new_block, block: Block):

@@ -27,8 +27,8 @@ def _scan(log, k):
 
 
 def _spread_state(spec, log, offsets):
-    """The start pose plus per-particle offsets (so the particles' blocks differ), with the
-    first scan mapped."""
+    """Every particle at the start pose plus its offset (so the particles' blocks differ),
+    on the empty prior map."""
     state = F.init_state(spec, log.start_pose)
     poses = state.poses + jnp.asarray(offsets, jnp.float32)
     return state._replace(poses=poses)
