@@ -480,16 +480,20 @@ class Mission:
                                for i in range(4))
         true_map = se2_np.between(np.asarray(self.start_pose)[None, :], true_world)
         inside = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32)))
+        # The position alone (chi-square 2): a region that holds the heading but misses the
+        # position is a bias the particles share, not a spread too narrow in every direction.
+        inside_xy = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32), dims=2))
         # The whole set's weighted mean, the centre of that region; with islands the robot
         # acts on one island's estimate instead (mean_position_error), with one they agree.
         mixture_err, _ = mx.pose_errors(mx.trajectory_to_world(mean, self.start_pose), true_world)
         self.history_diversity = dict(
-            ess=ess, unique_ancestors=anc, pose_in_95=inside,
+            ess=ess, unique_ancestors=anc, pose_in_95=inside, pose_in_95_xy=inside_xy,
             pose_spread=np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0)),
             mixture_position_error=mixture_err)
         return dict(ess_median=float(np.median(ess)), ess_mean=float(np.mean(ess)),
                     unique_ancestors_median=float(np.median(anc)),
                     pose_coverage_95=float(np.mean(inside)),
+                    pose_coverage_95_xy=float(np.mean(inside_xy)),
                     mixture_position_error=float(np.mean(mixture_err)))
 
 

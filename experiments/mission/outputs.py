@@ -28,7 +28,10 @@ METRIC_KEYS = (
     "decision_time_s", "filter_time_s", "seed", "alpha", "planner", "world", "start_pose",
     "config", "settings",
 )
-"""Every key of ``metrics.json``."""
+"""The keys every ``metrics.json`` has; a run that lacks one is unfinished. Runs made since
+2026-12-25 also record ``pose_coverage_95_xy`` (how often the true position lies in the
+particles' 95 % position region, chi-square with 2 degrees of freedom), which is not required,
+so that older batch folders still resume."""
 
 TIMING_KEYS = ("wall_time_s", "decision_time_s", "filter_time_s")
 """The metrics that measure time: the only ones that differ between two runs of one seed."""

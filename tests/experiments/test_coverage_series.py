@@ -53,6 +53,8 @@ def test_the_missions_diversity_metrics_are_those_of_its_series():
     assert m["ess_median"] == float(np.median(d["ess"]))
     assert m["unique_ancestors_median"] == float(np.median(d["unique_ancestors"]))
     assert m["pose_coverage_95"] == float(np.mean(d["pose_in_95"]))
+    assert d["pose_in_95_xy"].shape == d["pose_in_95"].shape
+    assert m["pose_coverage_95_xy"] == float(np.mean(d["pose_in_95_xy"]))
     assert np.all(d["pose_spread"] >= 0.0)
     assert m["mixture_position_error"] == float(np.mean(d["mixture_position_error"]))
     # Two islands (the default): the robot acts on island 0's pose, the region is centred on
