@@ -18,7 +18,7 @@ Student-t interval over steps (neighbouring steps are not independent, so the in
 optimistic).
 
     python -m experiments.study.likelihood_lag --scenario pillar-hall --seeds 0-4
-        [--islands 7 --lead-island 16] [--planner nearest] --out DIR
+        [--islands 7 --lead-island 16] [--planner nearest] [--likelihood bilinear] --out DIR
 
 Each mission's profile is written to ``DIR/seed_<s>.npz`` as it finishes; a rerun skips the
 seeds already there.
@@ -27,6 +27,7 @@ seeds already there.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -88,17 +89,24 @@ def eq4_profile(prev_poses, move, logodds, scan, params, spec, deltas):
     return jax.vmap(one)(prev_poses, logodds)
 
 
-def profile_mission(config, span: float = 0.03, points: int = 61) -> dict:
+def profile_mission(config, span: float = 0.03, points: int = 61,
+                    likelihood: str = "bilinear") -> dict:
     """Run one mission and profile eq. 4 at every filter step after the first.
 
+    ``likelihood``: ``"bilinear"`` (default), the form the missions' GMapping proposal
+    searches, fits and weighs with (:func:`jaxslam.refine.bilinear_terms`), or ``"nearest"``,
+    the note's cell nearest the return (``FilterSpec.likelihood``'s default).
+
     Returns:
-        ``dict(offsets (T, S), deltas (D,), controls (T, 2), collided (T,), coverage (T+1,),
-        true_world (T+1, 3), est_world (T+1, 3))``.
+        ``dict(offsets (T, S), deltas (D,), likelihood, controls (T, 2), collided (T,),
+        coverage (T+1,), true_world (T+1, 3), est_world (T+1, 3))``.
     """
     from experiments.mission import loop
 
+    if likelihood not in ("bilinear", "nearest"):
+        raise ValueError(f"likelihood must be bilinear or nearest, got {likelihood!r}")
     mission = loop.Mission(config)
-    spec = mission.spec
+    spec = dataclasses.replace(mission.spec, likelihood=likelihood)
     deltas = jnp.linspace(-span, span, points, dtype=jnp.float32)
     profile = jax.jit(lambda p, m, lo, sc, pa: eq4_profile(p, m, lo, sc, pa, spec, deltas))
     offsets = []
@@ -115,7 +123,7 @@ def profile_mission(config, span: float = 0.03, points: int = 61) -> dict:
 
     mission._step = step
     result = mission.run()
-    return dict(offsets=np.stack(offsets), deltas=np.asarray(deltas),
+    return dict(offsets=np.stack(offsets), deltas=np.asarray(deltas), likelihood=likelihood,
                 controls=np.asarray(result.controls), collided=np.asarray(result.collided),
                 coverage=np.asarray(result.coverage), true_world=result.true_world,
                 est_world=result.est_world)
@@ -171,6 +179,8 @@ def main(argv=None) -> int:
     p.add_argument("--lead-island", type=int, default=None, help="as jaxslam explore's")
     p.add_argument("--span", type=float, default=0.03, help="largest |delta| (a.u.)")
     p.add_argument("--max-steps", type=int, default=None, help="step cap (as jaxslam explore's)")
+    p.add_argument("--likelihood", choices=("bilinear", "nearest"), default="bilinear",
+                   help="eq. 4's form: bilinear (the missions' proposal and weights) or nearest")
     p.add_argument("--out", required=True, help="folder of the per-seed profiles")
     args = p.parse_args(argv)
     from experiments.mission import MissionConfig
@@ -194,13 +204,19 @@ def main(argv=None) -> int:
     for s in seeds:
         f = out / f"seed_{s}.npz"
         if not f.is_file():
-            prof = profile_mission(configs[s], span=args.span)
+            prof = profile_mission(configs[s], span=args.span, likelihood=args.likelihood)
             tmp = out / f".seed_{s}.tmp.npz"
             np.savez(tmp, **prof)
             tmp.replace(f)
             print(f"  seed {s}: {len(prof['offsets'])} steps", flush=True)
         with np.load(f) as z:
-            profiles.append({k: z[k] for k in z.files})
+            prof = {k: z[k] for k in z.files}
+        made = str(prof.get("likelihood", "nearest"))  # files of 2026-12-25 before the option
+        if made != args.likelihood:
+            print(f"error: {f} profiles the {made} eq. 4, not --likelihood {args.likelihood}; "
+                  "use another --out", file=sys.stderr)
+            return 2
+        profiles.append(prof)
     step = configs[seeds[0]].step_length
     table = group_offsets(profiles, step_length=step)
     print(f"{args.scenario}, seeds {args.seeds}: eq. 4's mode along the true move, mean over "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
@@ -55,14 +56,23 @@ def test_the_profile_is_eq4_at_each_shifted_pose_against_float64_numpy():
                                                 jnp.asarray(mask)),
         params, SPEC, jnp.asarray(deltas, jnp.float32)))
     assert got.shape == (2, 5)
+    bil = np.asarray(lag.eq4_profile(
+        jnp.asarray(prev, jnp.float32), jnp.asarray(move, jnp.float32),
+        jnp.asarray(logodds, jnp.float32), Scan(jnp.asarray(ranges), jnp.asarray(bearings),
+                                                jnp.asarray(mask)),
+        params, dataclasses.replace(SPEC, likelihood="bilinear"),
+        jnp.asarray(deltas, jnp.float32)))
     depth = np.full(SENSOR.n_vis_bins, np.inf)
+    grid = (GRID.resolution, GRID.origin_x, GRID.origin_y)
     for i in range(2):
         for k, d in enumerate(deltas):
             pose = se2_np.compose(se2_np.compose(prev[i], move), np.array([d, 0.0, 0.0]))
-            want = npref.log_likelihood(pose, logodds[i], depth, ranges, bearings, mask,
-                                        GRID.resolution, GRID.origin_x, GRID.origin_y,
+            want = npref.log_likelihood(pose, logodds[i], depth, ranges, bearings, mask, *grid,
                                         _ref_params(params))
             assert abs(got[i, k] - want) <= 1e-4 * abs(want) + 1e-3
+            want_b = npref.bilinear_log_likelihood(pose, logodds[i], ranges, bearings, mask,
+                                                   *grid, _ref_params(params))
+            assert abs(bil[i, k] - want_b) <= 1e-4 * abs(want_b) + 1e-3
     with pytest.raises(ValueError, match="without its occlusion test"):
         lag.eq4_profile(jnp.asarray(prev, jnp.float32), jnp.asarray(move, jnp.float32),
                         jnp.asarray(logodds, jnp.float32),
@@ -114,3 +124,5 @@ def test_a_short_mission_is_profiled_written_and_resumed(tmp_path, capsys):
     assert sum(r["n"] for r in table) == 3
     assert lag.main(args) == 0  # the seed's file is there: nothing is run again
     assert "seed 0:" not in capsys.readouterr().out
+    assert lag.main(args + ["--likelihood", "nearest"]) == 2  # not mixed with other profiles
+    assert "profiles the bilinear eq. 4, not --likelihood nearest" in capsys.readouterr().err
