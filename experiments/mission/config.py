@@ -154,6 +154,10 @@ class MissionConfig:
     likelihood_temperature: float = option(15.0, "eq. 4 in the weights is divided by this "
                                            "(>= 1, against correlated beams)",
                                            number(1.0))
+    filter_sigma_r: float = option(0.0, "sigma_r of eq. 3-4 in the filter and the reward "
+                                   "(a.u.); 0: the simulated sensor's. Above it, the spread "
+                                   "of a return about its cell's centre that the filter's "
+                                   "grid adds", number(0.0))
     scan_slots: int = option(128, "the filter takes each scan with its real returns first, in "
                              "the fewest multiple of this many slots that holds them (the "
                              "same steps up to rounding, at less work; one compilation per "
@@ -276,8 +280,10 @@ class MissionConfig:
 
     def params(self):
         """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""
+        extra = {"sigma_r": float(self.filter_sigma_r)} if self.filter_sigma_r > 0 else {}
         return self.sensor().params(alpha=float(self.alpha),
-                                    likelihood_temperature=float(self.likelihood_temperature))
+                                    likelihood_temperature=float(self.likelihood_temperature),
+                                    **extra)
 
 
 _DEFAULTS = MissionConfig()

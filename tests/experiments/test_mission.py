@@ -399,6 +399,21 @@ def test_proposal_starts_option_reaches_the_filter_spec_and_bad_ones_are_named()
             MissionConfig(proposal_starts=bad).validate()
 
 
+def test_filter_sigma_r_reaches_the_filters_params_and_not_the_simulated_sensor():
+    """``--filter-sigma-r`` sets eq. 3-4's ``sigma_r`` (the filter's and the reward's params)
+    and leaves the simulated sensor's; 0 (default) is the sensor's; a negative one is
+    refused by name."""
+    from experiments.errors import UserError
+
+    assert float(MissionConfig().params().sigma_r) == pytest.approx(0.01)
+    cfg = MissionConfig(filter_sigma_r=0.0116)
+    cfg.validate()
+    assert float(cfg.params().sigma_r) == pytest.approx(0.0116)
+    assert cfg.sensor().sigma_r == pytest.approx(0.01)
+    with pytest.raises(UserError, match="filter_sigma_r|filter-sigma-r"):
+        MissionConfig(filter_sigma_r=-0.01).validate()
+
+
 def test_with_islands_the_robot_acts_on_the_lead_island_and_reports_the_whole_set():
     """``--islands 2``: the map and pose a mission plans with are island 0's (its particles'
     plain mean occupancy and weighted mean pose, in NumPy from the state), not the whole set's;
