@@ -155,9 +155,9 @@ class MissionConfig:
                                            "(>= 1, against correlated beams)",
                                            number(1.0))
     filter_sigma_r: float = option(0.0, "sigma_r of eq. 3-4 in the filter and the reward "
-                                   "(a.u.); 0: the simulated sensor's. Above it, the spread "
-                                   "of a return about its cell's centre that the filter's "
-                                   "grid adds", number(0.0))
+                                   "(a.u.); 0: the simulated sensor's. A larger one allows "
+                                   "for a return's spread about the centre of the filter's "
+                                   "cell", number(0.0))
     scan_slots: int = option(128, "the filter takes each scan with its real returns first, in "
                              "the fewest multiple of this many slots that holds them (the "
                              "same steps up to rounding, at less work; one compilation per "
