@@ -176,9 +176,9 @@ def _update_maps(poses, logodds, scan: Scan, params: Params, spec: FilterSpec, w
     shape = update_window.block_shape(spec)
     if shape is None:
         ratio, nearest = measurement.ratio_sums(poses, scan, params, spec)  # eq. 3
-        new, loglik = jax.vmap(_weigh_and_update, in_axes=(0, 0, 0, 0, None, None, None))(
-            poses, logodds, ratio, nearest, scan, params, spec)
-        return new, (loglik if weigh else None)
+        return jax.vmap(_weigh_and_update,
+                        in_axes=(0, 0, 0, 0, None, None, None, None, None))(
+            poses, logodds, ratio, nearest, scan, params, spec, None, weigh)
     flat, value, nearest = jax.vmap(measurement.ratio_stencil, in_axes=(0, None, None, None))(
         poses, scan, params, spec)
     block = update_window.place(poses, spec, shape)

@@ -478,11 +478,12 @@ class Mission:
         how often the true pose lies in the particles' 95 % region (:func:`pose_in_region`)."""
         ess, anc, mean, cov = (np.stack([np.asarray(x[i]) for x in self._infos])
                                for i in range(4))
-        true_map = se2_np.between(np.asarray(self.start_pose)[None, :], true_world)
-        inside = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32)))
+        true_map = se2_np.between(np.asarray(self.start_pose)[None, :],
+                                  true_world).astype(np.float32)
+        inside = np.asarray(pose_in_region(mean, cov, true_map))
         # The position alone (chi-square 2): a region that holds the heading but misses the
         # position is a bias the particles share, not a spread too narrow in every direction.
-        inside_xy = np.asarray(pose_in_region(mean, cov, true_map.astype(np.float32), dims=2))
+        inside_xy = np.asarray(pose_in_region(mean, cov, true_map, dims=2))
         # The whole set's weighted mean, the centre of that region; with islands the robot
         # acts on one island's estimate instead (mean_position_error), with one they agree.
         mixture_err, _ = mx.pose_errors(mx.trajectory_to_world(mean, self.start_pose), true_world)

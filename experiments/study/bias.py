@@ -35,7 +35,8 @@ from experiments.io.tum import read_tum
 from experiments.study.compare import mean_interval
 from jaxslam import se2_np
 
-__all__ = ["bias_tables", "load_runs", "main", "move_errors", "start_frame_errors"]
+__all__ = ["bias_tables", "gain_bins", "load_runs", "main", "move_errors",
+           "start_frame_errors", "straight_moves"]
 
 STRAIGHT_TURN = 0.05
 """The largest ``|dphi|`` (rad) of a move counted as straight."""
@@ -59,8 +60,31 @@ def move_errors(true_world, est_world) -> np.ndarray:
     dt = se2_np.between(true_world[:-1], true_world[1:])
     de = se2_np.between(est_world[:-1], est_world[1:])
     out = dt - de
-    out[:, 2] = (out[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+    out[:, 2] = se2_np.wrap_angle(out[:, 2])
     return out
+
+
+def straight_moves(controls, collided, step_length: float) -> np.ndarray:
+    """``(T,)`` bool: the steps whose command was a full-length move turning less than
+    :data:`STRAIGHT_TURN`, and that did not collide."""
+    c = np.asarray(controls, dtype=np.float64)
+    return ((np.abs(c[:, 0] - step_length) < 1e-9) & (np.abs(c[:, 1]) < STRAIGHT_TURN)
+            & ~np.asarray(collided, dtype=bool))
+
+
+def gain_bins(gains, bins=(0.5, 0.8)) -> list[tuple[float, float, np.ndarray]]:
+    """``gains`` split at their ``bins`` quantiles: ``(low edge, high edge, mask)`` per bin.
+
+    Bin k holds the gains in (edge k, edge k + 1], the first also its lower edge; a gain tied
+    with an inner quantile falls in the lower bin, and a bin that ties leave empty is left out.
+    """
+    gains = np.asarray(gains, dtype=np.float64)
+    if gains.size == 0:
+        return []
+    edges = [float(v) for v in np.quantile(gains, [0.0, *bins, 1.0])]
+    which = np.searchsorted(np.asarray(edges[1:-1]), gains, side="left")
+    return [(lo, hi, which == k) for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))
+            if np.any(which == k)]
 
 
 def load_runs(folder) -> list[dict]:
@@ -128,9 +152,7 @@ def bias_tables(runs: list[dict], at=(1, 10, 20, 40, 60, 100), bins=(0.5, 0.8)) 
         start_rows.append(row)
     picked = []
     for r in runs:
-        c = r["controls"]
-        straight = ((np.abs(c[:, 0] - r["step_length"]) < 1e-9)
-                    & (np.abs(c[:, 1]) < STRAIGHT_TURN) & ~r["collided"])
+        straight = straight_moves(r["controls"], r["collided"], r["step_length"])
         err = move_errors(r["true"], r["est"])
         moved = se2_np.between(r["true"][:-1], r["true"][1:])[:, 0]
         picked.append(np.c_[err[straight, :2], r["gain"][straight], moved[straight]])
@@ -144,16 +166,7 @@ def bias_tables(runs: list[dict], at=(1, 10, 20, 40, 60, 100), bins=(0.5, 0.8)) 
         row["left_mean"] = float(s[:, 1].mean()) if len(s) else None
         return row
 
-    move_rows = []
-    if len(moves):
-        # Bin k holds the gains in (edge k, edge k + 1], the first also its lower edge; a gain
-        # tied with an inner quantile falls in the lower bin, and a bin that ties leave empty
-        # is left out.
-        edges = [float(v) for v in np.quantile(moves[:, 2], [0.0, *bins, 1.0])]
-        which = np.searchsorted(np.asarray(edges[1:-1]), moves[:, 2], side="left")
-        for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-            if np.any(which == k):
-                move_rows.append(summary(which == k, lo, hi))
+    move_rows = [summary(sel, lo, hi) for lo, hi, sel in gain_bins(moves[:, 2], bins)]
     return dict(runs=len(runs), start_frame=start_rows, moves=move_rows,
                 moves_all=summary(np.ones(len(moves), bool), None, None) if len(moves)
                 else None)

@@ -39,7 +39,8 @@ import numpy as np
 from jaxslam.spec import FilterSpec
 
 __all__ = ["BASE", "FIELDS", "KEY_STRIDE", "Setting", "TABLE_KEYS", "key_spread", "main",
-           "paired_rows", "parse_setting", "print_key_spread", "print_tables", "run_one"]
+           "paired_rows", "parse_seeds", "parse_setting", "print_key_spread", "print_tables",
+           "run_one"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,14 +139,18 @@ def ideal_coverage(n: int, level: float = 0.95, dims: int = 3) -> float:
     return float(stats.f.cdf(q * (n - dims) / ((n + 1) * dims), dims, n - dims))
 
 
-def _seeds(text: str) -> list[int]:
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` or ``"0,2,3"`` (or both, ``"0-2,5"``) -> the seeds; ``ValueError`` naming
+    ``--seeds`` otherwise."""
     out = []
-    for part in text.split(","):
-        if "-" in part:
-            a, b = part.split("-")
-            out.extend(range(int(a), int(b) + 1))
-        else:
-            out.append(int(part))
+    try:
+        for part in text.split(","):
+            a, sep, b = part.partition("-")
+            out.extend(range(int(a), int(b) + 1) if sep else [int(a)])
+    except ValueError:
+        raise ValueError(f"--seeds must look like 0-4 or 0,2,3, got {text!r}") from None
+    if not out:
+        raise ValueError(f"--seeds names no seed: {text!r}")
     return out
 
 
@@ -318,7 +323,7 @@ def main(argv=None) -> int:
         return 0
     try:
         settings = [parse_setting(s) for s in (args.setting or ["base"])]
-        seeds = _seeds(args.seeds)
+        seeds = parse_seeds(args.seeds)
         if args.keys < 1:
             raise ValueError(f"--keys must be >= 1, got {args.keys}")
     except ValueError as e:

@@ -37,9 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.errors import UserError
-from experiments.study.bias import STRAIGHT_TURN
+from experiments.study.bias import gain_bins, straight_moves
 from experiments.study.compare import mean_interval
-from jaxslam import measurement, se2_np
+from experiments.study.filter_study import parse_seeds
+from jaxslam import measurement, se2, se2_np
 
 __all__ = ["eq4_profile", "group_offsets", "main", "mode_offset", "profile_mission"]
 
@@ -62,15 +63,6 @@ def mode_offset(profile, deltas) -> np.ndarray:
     return np.where(inner, deltas[kk] + shift * (deltas[1] - deltas[0]), deltas[k])
 
 
-def _shifted(prev, move, delta):
-    """``prev (+) move (+) (delta, 0, 0)`` for one pose ``(3,)``."""
-    c, s = jnp.cos(prev[2]), jnp.sin(prev[2])
-    x = prev[0] + c * move[0] - s * move[1]
-    y = prev[1] + s * move[0] + c * move[1]
-    th = prev[2] + move[2]
-    return jnp.stack([x + jnp.cos(th) * delta, y + jnp.sin(th) * delta, th])
-
-
 def eq4_profile(prev_poses, move, logodds, scan, params, spec, deltas):
     """``(S, D)``: eq. 4 of ``scan`` for each particle's map ``logodds`` ``(S, H, W)`` at
     ``prev_poses (+) move (+) (delta, 0, 0)``, ``prev_poses`` ``(S, 3)``, ``move`` ``(3,)``.
@@ -83,10 +75,15 @@ def eq4_profile(prev_poses, move, logodds, scan, params, spec, deltas):
     depth = jnp.zeros(spec.sensor.n_vis_bins, jnp.float32)
 
     def one(prev, lo):
+        moved = se2.compose(prev, move)
         return jax.vmap(lambda d: measurement.log_likelihood(
-            _shifted(prev, move, d), lo, depth, scan, params, spec))(deltas)
+            se2.compose(moved, jnp.stack([d, 0.0, 0.0])), lo, depth, scan, params, spec))(deltas)
 
     return jax.vmap(one)(prev_poses, logodds)
+
+
+# One compiled profile per spec, shared by every mission of a process.
+_PROFILE = jax.jit(eq4_profile, static_argnums=(5,))
 
 
 def profile_mission(config, span: float = 0.03, points: int = 61,
@@ -108,7 +105,6 @@ def profile_mission(config, span: float = 0.03, points: int = 61,
     mission = loop.Mission(config)
     spec = dataclasses.replace(mission.spec, likelihood=likelihood)
     deltas = jnp.linspace(-span, span, points, dtype=jnp.float32)
-    profile = jax.jit(lambda p, m, lo, sc, pa: eq4_profile(p, m, lo, sc, pa, spec, deltas))
     offsets = []
     previous = [np.asarray(mission.robot.pose, dtype=np.float64).copy()]
     filter_step = mission._step  # the mission's compiled step; wrapped, not replaced
@@ -117,7 +113,7 @@ def profile_mission(config, span: float = 0.03, points: int = 61,
         now = np.asarray(mission.robot.pose, dtype=np.float64).copy()
         move = jnp.asarray(se2_np.between(previous[-1], now), jnp.float32)
         previous.append(now)
-        prof = profile(state.poses, move, state.logodds, scan, params)
+        prof = _PROFILE(state.poses, move, state.logodds, scan, params, spec, deltas)
         offsets.append(mode_offset(np.asarray(prof), np.asarray(deltas)))
         return filter_step(key, state, control, scan, params)
 
@@ -132,41 +128,20 @@ def profile_mission(config, span: float = 0.03, points: int = 61,
 def group_offsets(profiles, bins=(0.5, 0.8), step_length: float = 0.1) -> list[dict]:
     """The table of the module docstring over ``profiles`` (dicts of :func:`profile_mission`):
     straight moves by quantile bins of their coverage gain, then the other steps."""
-    rows = []
-    for p in profiles:
-        c, col = np.asarray(p["controls"]), np.asarray(p["collided"], bool)
-        straight = (np.abs(c[:, 0] - step_length) < 1e-9) & (np.abs(c[:, 1]) < STRAIGHT_TURN) & ~col
-        rows.append(np.c_[np.asarray(p["offsets"]).mean(axis=1), np.diff(p["coverage"]),
-                          straight])
-    a = np.concatenate(rows)
-    st = a[:, 2] > 0
-    out = []
-    if st.any():
-        edges = [float(v) for v in np.quantile(a[st, 1], [0.0, *bins, 1.0])]
-        which = np.searchsorted(np.asarray(edges[1:-1]), a[:, 1], side="left")
-        for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-            sel = st & (which == k)
-            if sel.any():
-                mean, low, high = mean_interval(a[sel, 0])
-                out.append(dict(group="straight", gain_low=lo, gain_high=hi, n=int(sel.sum()),
-                                mean=mean, ci_low=low, ci_high=high))
+    offset = np.concatenate([np.asarray(p["offsets"]).mean(axis=1) for p in profiles])
+    gain = np.concatenate([np.diff(p["coverage"]) for p in profiles])
+    st = np.concatenate([straight_moves(p["controls"], p["collided"], step_length)
+                         for p in profiles])
+
+    def row(group, lo, hi, values):
+        mean, low, high = mean_interval(values)
+        return dict(group=group, gain_low=lo, gain_high=hi, n=int(values.size), mean=mean,
+                    ci_low=low, ci_high=high)
+
+    out = [row("straight", lo, hi, offset[st][sel])
+           for lo, hi, sel in gain_bins(gain[st], bins)]
     if (~st).any():
-        mean, low, high = mean_interval(a[~st, 0])
-        out.append(dict(group="other", gain_low=None, gain_high=None, n=int((~st).sum()),
-                        mean=mean, ci_low=low, ci_high=high))
-    return out
-
-
-def _seeds(text: str) -> list[int]:
-    out = []
-    try:
-        for part in text.split(","):
-            a, _, b = part.partition("-")
-            out.extend(range(int(a), int(b) + 1) if b else [int(a)])
-    except ValueError:
-        raise UserError(f"--seeds must look like 0-4 or 0,2,3, got {text!r}") from None
-    if not out:
-        raise UserError(f"--seeds names no seed: {text!r}")
+        out.append(row("other", None, None, offset[~st]))
     return out
 
 
@@ -186,7 +161,7 @@ def main(argv=None) -> int:
     from experiments.mission import MissionConfig
 
     try:
-        seeds = _seeds(args.seeds)
+        seeds = parse_seeds(args.seeds)
         if not args.span > 0:
             raise UserError(f"--span must be > 0, got {args.span}")
         extra = {k: v for k, v in (("islands", args.islands), ("lead_island", args.lead_island),
@@ -211,10 +186,12 @@ def main(argv=None) -> int:
             print(f"  seed {s}: {len(prof['offsets'])} steps", flush=True)
         with np.load(f) as z:
             prof = {k: z[k] for k in z.files}
-        made = str(prof.get("likelihood", "nearest"))  # files of 2026-12-25 before the option
+        made = str(prof["likelihood"]) if "likelihood" in prof else None
         if made != args.likelihood:
-            print(f"error: {f} profiles the {made} eq. 4, not --likelihood {args.likelihood}; "
-                  "use another --out", file=sys.stderr)
+            what = (f"profiles the {made} eq. 4" if made is not None
+                    else "does not record which eq. 4 it profiles")
+            print(f"error: {f} {what}, not --likelihood {args.likelihood}; use another --out",
+                  file=sys.stderr)
             return 2
         profiles.append(prof)
     step = configs[seeds[0]].step_length

@@ -9,6 +9,7 @@ from experiments import metrics as mx
 from experiments.mission import Mission, MissionConfig
 from experiments.sim.scenarios import load_scenario
 from experiments.sim.world import filter_grid_spec
+from jaxslam import se2_np
 
 ROOM = SMALL_ROOM
 
@@ -45,7 +46,8 @@ def test_the_missions_coverage_series_ends_at_its_coverage():
 def test_the_missions_diversity_metrics_are_those_of_its_series():
     cfg = MissionConfig(world=ROOM, start=(0.6, 0.6, 0.0), particles=12, draws=2, eval_steps=2,
                         max_steps=30, decision_figures=0, figures=False, refine_steps=0)
-    result = Mission(cfg).run()
+    mission = Mission(cfg)
+    result = mission.run()
     m, d = result.metrics, result.diversity
     assert len(d["ess"]) == m["steps"] + 1  # the first scan's step too
     assert np.all((d["ess"] >= 1.0 - 1e-4) & (d["ess"] <= cfg.particles + 1e-3))
@@ -55,6 +57,18 @@ def test_the_missions_diversity_metrics_are_those_of_its_series():
     assert m["pose_coverage_95"] == float(np.mean(d["pose_in_95"]))
     assert d["pose_in_95_xy"].shape == d["pose_in_95"].shape
     assert m["pose_coverage_95_xy"] == float(np.mean(d["pose_in_95_xy"]))
+    # The position part against float64 NumPy: the true position's Mahalanobis distance under
+    # each step's recorded 2 x 2 position covariance, against chi-square(2)'s 95 % point.
+    from scipy.stats import chi2
+
+    mean = np.stack([np.asarray(x[2], np.float64) for x in mission._infos])
+    cov = np.stack([np.asarray(x[3], np.float64) for x in mission._infos])[:, :2, :2]
+    true_map = se2_np.between(np.asarray(mission.start_pose)[None, :], result.true_world)
+    dev = true_map[:, :2] - mean[:, :2]
+    m2 = np.einsum("ti,ti->t", dev, np.linalg.solve(cov + 1e-12 * np.eye(2), dev[..., None])[..., 0])
+    want = m2 <= chi2.ppf(0.95, 2)
+    assert 0 < want.sum() < len(want)  # both outcomes occur, so the comparison means something
+    assert np.sum(want != d["pose_in_95_xy"]) <= 1  # float32 against float64 at the boundary
     assert np.all(d["pose_spread"] >= 0.0)
     assert m["mixture_position_error"] == float(np.mean(d["mixture_position_error"]))
     # Two islands (the default): the robot acts on island 0's pose, the region is centred on

@@ -109,6 +109,10 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert "--span must be > 0" in capsys.readouterr().err
     assert lag.main(["--islands", "3", "--out", str(tmp_path)]) == 2
     assert "--islands 3 must divide --particles 40" in capsys.readouterr().err
+    # A profile file that does not say which eq. 4 it holds is refused, not guessed.
+    np.savez(tmp_path / "seed_0.npz", offsets=np.zeros((1, 40)))
+    assert lag.main(["--seeds", "0", "--out", str(tmp_path)]) == 2
+    assert "does not record which eq. 4 it profiles" in capsys.readouterr().err
 
 
 @pytest.mark.slow
