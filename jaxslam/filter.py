@@ -163,7 +163,18 @@ def _weigh_and_update(pose, logodds, ratio, nearest, scan: Scan, params: Params,
         else None
     visible = raycast.cell_visibility(pose[:2], depth, spec.grid, spec.sensor,
                                       slack=spec.update_vis_slack, block=block)
-    return grid_ops.update_logodds(cells, visible, ratio, params), loglik
+    if spec.update_miss_band <= 0.0:
+        return grid_ops.update_logodds(cells, visible, ratio, params), loglik
+    # Within the band round the scan's own returns, eq. 2 only raises cells: a miss there is
+    # the return having fallen in a neighbouring cell, not evidence that the cell is free.
+    ret = raycast.widen_depth(raycast.return_depth(scan.ranges, scan.bearings, scan.mask,
+                                                   pose[2], spec.sensor),
+                              spec.footprint_bins)
+    near = raycast.near_returns(pose[:2], ret, spec.update_miss_band, spec.grid, spec.sensor,
+                                block=block)
+    increment = grid_ops.logodds_increment(ratio, params)
+    increment = jnp.where(near, jnp.maximum(increment, 0.0), increment)
+    return grid_ops.add_increment(cells, visible, increment, params), loglik
 
 
 def _update_maps(poses, logodds, scan: Scan, params: Params, spec: FilterSpec, weigh: bool):

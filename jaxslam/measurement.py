@@ -44,6 +44,7 @@ __all__ = [
     "stack_ratio",
     "log_likelihood",
     "log_likelihood_terms",
+    "likelihood_occupancy",
     "rfs_log_likelihood",
 ]
 
@@ -93,6 +94,19 @@ def likelihood_visibility(dx, dy, depth, params: Params, spec: FilterSpec):
         return dx * dx + dy * dy <= spec.sensor.r_max ** 2
     return raycast.points_visible(dx, dy, depth, spec.grid, spec.sensor,
                                   slack=spec.likelihood_vis_sigmas * params.sigma_r)
+
+
+def likelihood_occupancy(logodds, spec: FilterSpec):
+    """The occupancy ``r`` that eq. 4 scores a return on, from the cells' log-odds (any shape).
+
+    ``spec.likelihood_occupancy == "map"`` (the note): ``r = sigmoid(l)``. ``"not-free"``:
+    ``min(1, r / 0.5)``, 1 for every cell not believed free (``l >= 0``), so that only
+    evidence of free space lowers a return's term.
+    """
+    r = jax.nn.sigmoid(logodds)
+    if spec.likelihood_occupancy == "not-free":
+        return jnp.minimum(1.0, 2.0 * r)
+    return r
 
 
 def _centre(row, col, grid: GridSpec):
@@ -280,7 +294,7 @@ def log_likelihood_terms(pose, logodds, depth, scan: Scan, params: Params, spec:
     inside = grid.contains(rows, cols)
     dx, dy = centre[..., 0] - pose[0], centre[..., 1] - pose[1]
     vis = likelihood_visibility(dx, dy, depth, params, spec)
-    r = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
+    r = likelihood_occupancy(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)], spec)
     d = jnp.where(vis & inside, params.p_d, 0.0)
     lg = log_g(pose, centre, scan.ranges[:, None], scan.bearings[:, None], params)
     lc = log_clutter(scan.ranges, params, spec.sensor)[:, None]

@@ -30,7 +30,7 @@ import numpy as np
 from jaxslam.spec import GridSpec, SensorSpec
 
 __all__ = ["diamond_angle", "bin_directions", "beam_hits", "depth_buffer", "widen_depth",
-           "cell_visibility", "n_ray_samples", "points_visible"]
+           "cell_visibility", "n_ray_samples", "points_visible", "return_depth", "near_returns"]
 
 _BIG = 1e6
 
@@ -241,3 +241,38 @@ def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0)
     b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
                  n_bins - 1)
     return (rng <= sensor.r_max) & (rng <= depth[b] + 0.5 * grid.resolution + slack)
+
+
+def return_depth(ranges, bearings, mask, heading, sensor: SensorSpec):
+    """The scan's own polar depth buffer, ``(n_vis_bins,)``: each bin holds the shortest range
+    of the returns whose end points fall in it (:data:`_BIG` where none does).
+
+    Args:
+        ranges, bearings, mask: the scan's ``(M,)`` arrays (padding masked out).
+        heading: the pose's heading (the bins are map-frame directions from its position).
+        sensor: provides ``n_vis_bins``.
+    """
+    n_bins = sensor.n_vis_bins
+    a = heading + bearings
+    b = jnp.clip(jnp.floor(diamond_angle(jnp.sin(a), jnp.cos(a)) * (n_bins / 4.0))
+                 .astype(jnp.int32), 0, n_bins - 1)
+    return jnp.full((n_bins,), _BIG, jnp.float32).at[b].min(
+        jnp.where(mask, ranges, _BIG).astype(jnp.float32))
+
+
+def near_returns(position, ret_depth, band, grid: GridSpec, sensor: SensorSpec, block=None):
+    """Cells whose centre range lies within ``band`` of their bin's ``ret_depth``
+    (:func:`return_depth`, usually widened by :func:`widen_depth`), ``(H, W)`` bool (or the
+    block's ``(h, w)``, as :func:`cell_visibility`)."""
+    xs, ys = grid.cell_centres()
+    xs, ys = jnp.asarray(xs, dtype=jnp.float32), jnp.asarray(ys, dtype=jnp.float32)
+    if block is not None:
+        xs = jax.lax.dynamic_slice(xs, (block.col,), (block.width,))
+        ys = jax.lax.dynamic_slice(ys, (block.row,), (block.height,))
+    dx = xs[None, :] - position[0]
+    dy = ys[:, None] - position[1]
+    n_bins = sensor.n_vis_bins
+    rng = jnp.sqrt(dx * dx + dy * dy)
+    b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
+                 n_bins - 1)
+    return jnp.abs(rng - ret_depth[b]) <= band

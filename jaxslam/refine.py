@@ -102,7 +102,8 @@ def bilinear_derivatives(logodds, scan: Scan, params: Params, spec: FilterSpec,
         ux, uy = vx * inv_n, vy * inv_n
         inside = grid.contains(rows, cols) & measurement.likelihood_visibility(
             vx, vy, None, params, smooth)
-        occ = jax.nn.sigmoid(logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)])
+        occ = measurement.likelihood_occupancy(
+            logodds[jnp.clip(rows, 0, h - 1), jnp.clip(cols, 0, w - 1)], spec)
         dr = jnp.where(inside, params.p_d, 0.0) * occ
         er = (rho[:, None] - n) / sr
         eb = wrap_angle(scan.bearings[:, None] - (atan2(vy, vx) - pose[2])) / sb

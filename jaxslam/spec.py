@@ -57,6 +57,7 @@ __all__ = [
     "MOTION_MODELS",
     "ISLAND_WEIGHTS",
     "PROPOSALS",
+    "LIKELIHOOD_OCCUPANCY",
 ]
 
 
@@ -242,6 +243,10 @@ MOTION_MODELS = ("note", "odometry")
 PROPOSALS = ("motion", "gmapping", "gmapping-is")
 """How a step draws and weights the particles' poses (:class:`FilterSpec` ``proposal``)."""
 
+LIKELIHOOD_OCCUPANCY = ("map", "not-free")
+"""The occupancy eq. 4 scores a return on (:class:`FilterSpec` ``likelihood_occupancy``),
+default first."""
+
 ISLAND_WEIGHTS = ("equal", "evidence")
 """How the islands share the particle set (:class:`FilterSpec` ``island_weights``), default
 first."""
@@ -263,6 +268,14 @@ class FilterSpec:
             eq. 4; or ``"rfs"``, the normalised Poisson likelihood of
             :func:`jaxslam.measurement.rfs_log_likelihood` (beam-wise first hits, clutter and
             missed-detection factors), which calibration needs and eq. 4 is not.
+        likelihood_occupancy: the occupancy ``r`` eq. 4 scores a return on: ``"map"``
+            (default, the note: the cell's ``r``) or ``"not-free"`` (``min(1, r / 0.5)``:
+            only evidence that a cell is free lowers a return's term, and an unknown cell
+            scores a return as an occupied one does). With ``"map"`` a return that lands on a
+            mapped wall scores ``log 2`` above one on an unknown cell, so on a move that
+            uncovers new map the likelihood prefers the poses that keep the new returns on
+            the mapped ends of the walls, short of the true advance (``docs/decisions.md``).
+            The map update (eq. 2-3) and the planner's reward do not use it.
         update_map: ``True`` (default, SLAM): eq. 2 updates every particle's map. ``False``:
             localisation in a fixed, given map (the initial log-odds), as calibration against
             a known map does; the map update and its visibility casting are skipped.
@@ -286,6 +299,16 @@ class FilterSpec:
             two ``sigma_r`` at the note's values), so the cells of a wall blurred by the range
             noise are all updated. A fixed length, not a multiple of the traced ``sigma_r``,
             so that gradients in ``sigma_r`` meet no visibility jumps.
+        update_miss_band: in the map update (eq. 2), a visible cell whose centre range lies
+            within this far (a.u.) of the range of a return of the scan in its bearing bin
+            (the scan's own depth buffer, :func:`jaxslam.raycast.return_depth`, widened by
+            the beam footprint as the visibility's is) is only raised, never lowered: the
+            beam's return fell in a neighbouring cell of the same wall, which is no evidence
+            that this one is free. 0 (default): the note's eq. 2 everywhere. Where the
+            returns do not lie on the filter's cell centres (a grid off the world's raster,
+            exact returns), the note's update lowers the wall cells nearer the viewer that
+            the beams pass through on the way to their neighbours', which maps walls a little
+            away from every viewer (``docs/decisions.md``).
         refine_steps: a gradient-refined proposal (in the spirit of GMapping's scan-matched
             proposal): after sampling from the motion model, each particle's pose takes this
             many steps up the bilinear eq. 4 against its own prior map before it is weighted.
@@ -384,12 +407,14 @@ class FilterSpec:
     sensor: SensorSpec = SensorSpec()
     n_particles: int = 40
     likelihood: str = "nearest"
+    likelihood_occupancy: str = "map"
     map_estimate: str = "mean"
     gate_cells: int = 0
     opaque_from_scan: str = "endpoint"
     likelihood_vis_sigmas: float | None = None
     beam_footprint_bins: int | None = None
     update_vis_slack: float = 0.02
+    update_miss_band: float = 0.0
     refine_steps: int = 0
     refine_method: str = "newton"
     refine_stride: int = 1
@@ -434,6 +459,14 @@ class FilterSpec:
         if self.likelihood not in ("nearest", "bilinear", "rfs"):
             raise ValueError(f"likelihood must be 'nearest', 'bilinear' or 'rfs', "
                              f"got {self.likelihood!r}")
+        if not (isinstance(self.update_miss_band, (int, float))
+                and math.isfinite(self.update_miss_band) and self.update_miss_band >= 0):
+            raise ValueError(f"update_miss_band must be a finite distance >= 0, "
+                             f"got {self.update_miss_band!r}")
+        if self.likelihood_occupancy not in LIKELIHOOD_OCCUPANCY:
+            raise ValueError(f"likelihood_occupancy must be one of "
+                             f"{', '.join(LIKELIHOOD_OCCUPANCY)}, "
+                             f"got {self.likelihood_occupancy!r}")
         if self.map_estimate not in ("mean", "weighted"):
             raise ValueError(f"map_estimate must be 'mean' or 'weighted', "
                              f"got {self.map_estimate!r}")

@@ -148,8 +148,20 @@ def map_update(logodds, vis, S, p):
     return np.clip(lo, -p["clamp"], p["clamp"])
 
 
-def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p, slack=None):
-    """Eq. 4 with the nearest cell, summed over the returns.
+def eq4_occupancy(logodds, occupancy="map"):
+    """The ``r`` eq. 4 scores a return on: ``sigmoid(l)`` (``"map"``) or ``min(1, 2 sigmoid(l))``
+    (``"not-free"``)."""
+    r = 1.0 / (1.0 + math.exp(-logodds))
+    if occupancy == "not-free":
+        return min(1.0, 2.0 * r)
+    if occupancy != "map":
+        raise ValueError(occupancy)
+    return r
+
+
+def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p, slack=None,
+                   occupancy="map"):
+    """Eq. 4 with the nearest cell, summed over the returns (``occupancy``: eq4_occupancy's).
 
     ``slack=None``: d = P_d for every cell within R_max; otherwise the cell must also be no
     further than its bin's depth + res / 2 + slack.
@@ -172,13 +184,14 @@ def log_likelihood(pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p,
         bb = min(int(math.floor(pseudo_angle(cy, cx) * n_bins / 4)), n_bins - 1)
         visible = rn <= p["r_max"] and (slack is None or rn <= depth[bb] + 0.5 * res + slack)
         d = p["p_d"] if visible else 0.0
-        r = 1.0 / (1.0 + math.exp(-logodds[i, j]))
+        r = eq4_occupancy(logodds[i, j], occupancy)
         g = math.exp(log_gauss2(rho, b, rn, math.atan2(cy, cx) - phi, p["sigma_r"], p["sigma_b"]))
         total += math.log((1 - d * r) * lam_c + d * r * g)
     return total
 
 
-def bilinear_log_likelihood(pose, logodds, ranges, bearings, mask, res, ox, oy, p):
+def bilinear_log_likelihood(pose, logodds, ranges, bearings, mask, res, ox, oy, p,
+                            occupancy="map"):
     """Eq. 4 with the bracket interpolated bilinearly over the four cells around each end
     point (cell centres at integer cell coordinates), no occlusion test, summed over the
     returns: ``sum_z log sum_c w_c ([1 - d r_c] lambda c + d r_c g_c)``."""
@@ -201,7 +214,7 @@ def bilinear_log_likelihood(pose, logodds, ranges, bearings, mask, res, ox, oy, 
             rn = math.hypot(cx, cy)
             inside = 0 <= i < h and 0 <= j < w
             d = p["p_d"] if inside and rn <= p["r_max"] else 0.0
-            r = 1.0 / (1.0 + math.exp(-logodds[i, j])) if inside else 0.0
+            r = eq4_occupancy(logodds[i, j], occupancy) if inside else 0.0
             g = math.exp(log_gauss2(rho, b, rn, math.atan2(cy, cx) - phi, p["sigma_r"],
                                     p["sigma_b"]))
             bracket += wt * ((1 - d * r) * lam_c + d * r * g)
@@ -233,13 +246,36 @@ def move(pose, control, normals, a):
     return np.array([x + d * math.cos(mid), y + d * math.sin(mid), float(wrap(phi + dphi))])
 
 
+def near_returns(pose, ranges, bearings, mask, shape, res, ox, oy, n_bins, footprint, band):
+    """Cells whose centre range is within ``band`` of the shortest return range of their bin
+    (each return binned by its map-frame direction), the bins min-widened over ``footprint``."""
+    ret = np.full(n_bins, np.inf)
+    for rho, b, m in zip(ranges, bearings, mask):
+        if m:
+            a = pose[2] + b
+            k = min(int(math.floor(pseudo_angle(math.sin(a), math.cos(a)) * n_bins / 4)),
+                    n_bins - 1)
+            ret[k] = min(ret[k], rho)
+    ret = widen(ret, footprint)
+    out = np.zeros(shape, bool)
+    for i in range(shape[0]):
+        for j in range(shape[1]):
+            dx = ox + (j + 0.5) * res - pose[0]
+            dy = oy + (i + 0.5) * res - pose[1]
+            k = min(int(math.floor(pseudo_angle(dy, dx) * n_bins / 4)), n_bins - 1)
+            out[i, j] = abs(math.hypot(dx, dy) - ret[k]) <= band
+    return out
+
+
 def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, ox, oy, p,
-                  n_bins, opaque_logodds=0.0, footprint=3, update_slack=0.02, gate=2):
+                  n_bins, opaque_logodds=0.0, footprint=3, update_slack=0.02, gate=2,
+                  miss_band=0.0):
     """Move, S_n, visibility, eq. 4, eq. 2 with the filter's default options.
 
     Opaque: prior log-odds above the threshold or holding a return's end point; the depth
     buffer min-widened over ``footprint`` bins; eq. 4 without the occlusion test; the update
-    in cells up to ``update_slack`` behind the depth.
+    in cells up to ``update_slack`` behind the depth; with ``miss_band > 0`` the cells of
+    :func:`near_returns` keep their prior where eq. 2 would lower them (``S_n < 1``).
     """
     new_pose = move(pose, control, normals, p["motion_noise"])
     S = ratio_sum(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy, p, gate=gate)
@@ -250,7 +286,13 @@ def particle_step(pose, logodds, normals, control, ranges, bearings, mask, res, 
     ll = log_likelihood(new_pose, logodds, depth, ranges, bearings, mask, res, ox, oy, p)
     vis = visibility(new_pose[0], new_pose[1], depth, logodds.shape, res, ox, oy, p["r_max"],
                      slack=update_slack)
-    return new_pose, map_update(logodds, vis, S, p), ll
+    new_map = map_update(logodds, vis, S, p)
+    if miss_band > 0:
+        near = near_returns(new_pose, ranges, bearings, mask, logodds.shape, res, ox, oy,
+                            n_bins, footprint, miss_band)
+        new_map = np.where(near & vis & (S < 1.0), np.clip(logodds, -p["clamp"], p["clamp"]),
+                           new_map)
+    return new_pose, new_map, ll
 
 
 def divergence_per_draw(log_lik, log_w, alpha):

@@ -27,7 +27,7 @@ from experiments.options import (
 )
 from experiments.sim.scenarios import DEFAULT_SCENARIO, SCENARIOS, load_scenario
 from experiments.sim.world import ROBOT_RADIUS_DEFAULT, SensorConfig, World
-from jaxslam.spec import ISLAND_WEIGHTS, PROPOSALS, REFINE_METHODS, FilterSpec
+from jaxslam.spec import ISLAND_WEIGHTS, LIKELIHOOD_OCCUPANCY, PROPOSALS, REFINE_METHODS, FilterSpec
 from planning.planners import PLANNERS
 from planning.reward_settings import PREDICTIONS, STEP_WEIGHTS, RewardSettings
 from planning.settings import PlannerSettings
@@ -158,6 +158,14 @@ class MissionConfig:
                                    "(a.u.); 0: the simulated sensor's. A larger one allows "
                                    "for a return's spread about the centre of the filter's "
                                    "cell", number(0.0))
+    likelihood_occupancy: str = option("map", "the occupancy eq. 4 scores a return on in the "
+                                       "filter: map (the note: the cell's r) or not-free "
+                                       "(min(1, 2 r): an unknown cell scores a return as an "
+                                       "occupied one does, so a move that uncovers new map is "
+                                       "not pulled short)", choices=LIKELIHOOD_OCCUPANCY)
+    update_miss_band: float = option(0.0, "eq. 2 only raises the cells within this far "
+                                     "(a.u.) of a return's range in their bearing bin; 0: "
+                                     "the note's update everywhere", number(0.0))
     scan_slots: int = option(128, "the filter takes each scan with its real returns first, in "
                              "the fewest multiple of this many slots that holds them (the "
                              "same steps up to rounding, at less work; one compilation per "
@@ -276,7 +284,9 @@ class MissionConfig:
                           proposal_starts=parse_starts(self.proposal_starts),
                           proposal_search_stride=int(self.proposal_search_stride),
                           islands=int(self.islands), island_weights=self.island_weights,
-                          lead_island_size=int(self.lead_island))
+                          lead_island_size=int(self.lead_island),
+                          likelihood_occupancy=self.likelihood_occupancy,
+                          update_miss_band=float(self.update_miss_band))
 
     def params(self):
         """The traced parameters: the simulated sensor's, alpha, the weights' temperature."""

@@ -41,6 +41,7 @@ from experiments.study.bias import gain_bins, straight_moves
 from experiments.study.compare import mean_interval
 from experiments.study.filter_study import parse_seeds
 from jaxslam import measurement, se2, se2_np
+from jaxslam.spec import LIKELIHOOD_OCCUPANCY
 
 __all__ = ["eq4_profile", "group_offsets", "main", "mode_offset", "profile_mission"]
 
@@ -120,6 +121,7 @@ def profile_mission(config, span: float = 0.03, points: int = 61,
     mission._step = step
     result = mission.run()
     return dict(offsets=np.stack(offsets), deltas=np.asarray(deltas), likelihood=likelihood,
+                occupancy=spec.likelihood_occupancy,
                 controls=np.asarray(result.controls), collided=np.asarray(result.collided),
                 coverage=np.asarray(result.coverage), true_world=result.true_world,
                 est_world=result.est_world)
@@ -156,6 +158,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, default=None, help="step cap (as jaxslam explore's)")
     p.add_argument("--likelihood", choices=("bilinear", "nearest"), default="bilinear",
                    help="eq. 4's form: bilinear (the missions' proposal and weights) or nearest")
+    p.add_argument("--likelihood-occupancy", choices=LIKELIHOOD_OCCUPANCY, default="map",
+                   help="eq. 4's occupancy in the missions' filter and in the profile (as "
+                        "jaxslam explore's)")
     p.add_argument("--out", required=True, help="folder of the per-seed profiles")
     args = p.parse_args(argv)
     from experiments.mission import MissionConfig
@@ -166,6 +171,7 @@ def main(argv=None) -> int:
             raise UserError(f"--span must be > 0, got {args.span}")
         extra = {k: v for k, v in (("islands", args.islands), ("lead_island", args.lead_island),
                                    ("max_steps", args.max_steps)) if v is not None}
+        extra["likelihood_occupancy"] = args.likelihood_occupancy
         configs = {s: MissionConfig(seed=s, scenario=args.scenario, planner=args.planner,
                                     decision_figures=0, figures=False, **extra) for s in seeds}
         for c in configs.values():
@@ -192,6 +198,12 @@ def main(argv=None) -> int:
                     else "does not record which eq. 4 it profiles")
             print(f"error: {f} {what}, not --likelihood {args.likelihood}; use another --out",
                   file=sys.stderr)
+            return 2
+        # files from before the option was made with the note's occupancy, the only one then
+        occ = str(prof["occupancy"]) if "occupancy" in prof else "map"
+        if occ != args.likelihood_occupancy:
+            print(f"error: {f} profiles missions with --likelihood-occupancy {occ}, not "
+                  f"{args.likelihood_occupancy}; use another --out", file=sys.stderr)
             return 2
         profiles.append(prof)
     step = configs[seeds[0]].step_length

@@ -113,6 +113,11 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     np.savez(tmp_path / "seed_0.npz", offsets=np.zeros((1, 40)))
     assert lag.main(["--seeds", "0", "--out", str(tmp_path)]) == 2
     assert "does not record which eq. 4 it profiles" in capsys.readouterr().err
+    # One made before --likelihood-occupancy existed holds the note's occupancy only.
+    np.savez(tmp_path / "seed_0.npz", offsets=np.zeros((1, 40)), likelihood="bilinear")
+    assert lag.main(["--seeds", "0", "--likelihood-occupancy", "not-free",
+                     "--out", str(tmp_path)]) == 2
+    assert "with --likelihood-occupancy map, not not-free" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -19,7 +19,7 @@ from experiments import cli
 from experiments.io.mapio import load_map
 from experiments.io.tum import read_tum
 from experiments.mission import METRIC_KEYS, TIMING_KEYS, Mission, MissionConfig, run_mission
-from jaxslam.spec import GridSpec, SensorSpec
+from jaxslam.spec import FilterSpec, GridSpec, SensorSpec
 from planning.planners import PLANNERS, BaselineSettings, gains_at_points, make_planner
 
 ROOM = SMALL_ROOM
@@ -412,6 +412,30 @@ def test_filter_sigma_r_reaches_the_filters_params_and_not_the_simulated_sensor(
     assert cfg.sensor().sigma_r == pytest.approx(0.01)
     with pytest.raises(UserError, match="filter_sigma_r|filter-sigma-r"):
         MissionConfig(filter_sigma_r=-0.01).validate()
+
+
+def test_likelihood_occupancy_and_miss_band_reach_the_filter_spec_and_bad_values_are_named():
+    """``--likelihood-occupancy`` and ``--update-miss-band`` set the filter's
+    ``FilterSpec.likelihood_occupancy`` and ``update_miss_band`` (defaults: the note's ``map``
+    and 0); bad values are refused by name, by the config and by the spec."""
+    from experiments.errors import UserError
+
+    grid = GridSpec(20, 20)
+    spec = MissionConfig().filter_spec(grid)
+    assert spec.likelihood_occupancy == "map" and spec.update_miss_band == 0.0
+    cfg = MissionConfig(likelihood_occupancy="not-free", update_miss_band=0.02)
+    cfg.validate()
+    spec = cfg.filter_spec(grid)
+    assert spec.likelihood_occupancy == "not-free" and spec.update_miss_band == 0.02
+    with pytest.raises(UserError, match="likelihood_occupancy|likelihood-occupancy"):
+        MissionConfig(likelihood_occupancy="free").validate()
+    with pytest.raises(UserError, match="update_miss_band|update-miss-band"):
+        MissionConfig(update_miss_band=-0.01).validate()
+    with pytest.raises(ValueError, match="likelihood_occupancy must be one of map, not-free"):
+        FilterSpec(grid=grid, likelihood_occupancy="free")
+    for bad in (-0.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="update_miss_band must be a finite distance"):
+            FilterSpec(grid=grid, update_miss_band=bad)
 
 
 def test_with_islands_the_robot_acts_on_the_lead_island_and_reports_the_whole_set():

@@ -117,8 +117,9 @@ def test_visibility_hides_cells_behind_a_wall():
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-@pytest.mark.parametrize("vis_sigmas", [None, 0.0, 3.0])
-def test_log_likelihood_matches_reference(seed, vis_sigmas):
+@pytest.mark.parametrize("vis_sigmas, occupancy", [(None, "map"), (0.0, "map"), (3.0, "map"),
+                                                   (None, "not-free"), (3.0, "not-free")])
+def test_log_likelihood_matches_reference(seed, vis_sigmas, occupancy):
     rng = np.random.default_rng(seed)
     params = default_params()
     pose = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), rng.uniform(-3, 3)])
@@ -129,9 +130,15 @@ def test_log_likelihood_matches_reference(seed, vis_sigmas):
                                GRID.origin_y, SENSOR.r_max, SENSOR.n_vis_bins)
     slack = None if vis_sigmas is None else vis_sigmas * 0.01
     want = npref.log_likelihood(pose, logodds, depth, *z, GRID.resolution, GRID.origin_x,
-                                GRID.origin_y, ref_params(params), slack=slack)
+                                GRID.origin_y, ref_params(params), slack=slack,
+                                occupancy=occupancy)
+    if occupancy != "map":  # a case the two forms score apart
+        assert abs(want - npref.log_likelihood(pose, logodds, depth, *z, GRID.resolution,
+                                               GRID.origin_x, GRID.origin_y, ref_params(params),
+                                               slack=slack)) > 10 * (1e-4 * abs(want) + 1e-3)
     d32 = jnp.asarray(np.where(np.isfinite(depth), depth, 1e6), jnp.float32)
-    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=4, likelihood_vis_sigmas=vis_sigmas)
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=4, likelihood_vis_sigmas=vis_sigmas,
+                      likelihood_occupancy=occupancy)
     got = float(measurement.log_likelihood(jnp.asarray(pose, jnp.float32),
                                            jnp.asarray(logodds, jnp.float32), d32, as_scan(*z),
                                            params, spec))
@@ -168,23 +175,35 @@ def test_map_update_matches_eq2_in_probability_form():
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-5)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_particle_step_matches_reference(seed):
+@pytest.mark.parametrize("seed, band", [(0, 0.0), (1, 0.0), (0, 0.02), (1, 0.03)])
+def test_particle_step_matches_reference(seed, band):
+    """One particle's step against the float64 reference; with ``update_miss_band`` the cells
+    round the scan's returns are not lowered, and the case has such cells (the note's update
+    lowers them); its prior map is mostly free, so that the beams reach the walls."""
     rng = np.random.default_rng(seed)
     params = default_params()
     pose = np.array([0.01, -0.02, 0.3])
     logodds = np.where(rng.random(GRID.shape) < 0.05, 3.0, 0.0) + rng.normal(0, 0.3, GRID.shape)
+    if band > 0:
+        logodds = -np.abs(logodds)
     control = np.array([0.04, 0.1])
     normals = rng.standard_normal(2)
     z = box_scan(rng, npref.move(pose, control, normals, ref_params(params)["motion_noise"]))
     p_ref, m_ref, ll_ref = npref.particle_step(pose, logodds, normals, control, *z,
                                                GRID.resolution, GRID.origin_x, GRID.origin_y,
                                                ref_params(params), SENSOR.n_vis_bins,
-                                               gate=SPEC.gate_cells)
+                                               gate=SPEC.gate_cells, miss_band=band)
+    if band > 0:
+        _, m_note, _ = npref.particle_step(pose, logodds, normals, control, *z,
+                                           GRID.resolution, GRID.origin_x, GRID.origin_y,
+                                           ref_params(params), SENSOR.n_vis_bins,
+                                           gate=SPEC.gate_cells)
+        assert (m_ref > m_note + 1.0).sum() >= 10  # cells the band keeps from falling
+    spec = dataclasses.replace(SPEC, update_miss_band=band)
     p, m, ll = jax.jit(F.particle_step, static_argnums=(6,))(
         jnp.asarray(pose, jnp.float32), jnp.asarray(logodds, jnp.float32),
         jnp.asarray(normals, jnp.float32), jnp.asarray(control, jnp.float32), as_scan(*z),
-        params, SPEC)
+        params, spec)
     np.testing.assert_allclose(np.asarray(p), p_ref, atol=2e-6)
     assert abs(float(ll) - ll_ref) <= 1e-4 * abs(ll_ref) + 1e-3
     m = np.asarray(m)
@@ -400,24 +419,27 @@ def _scan32(ranges, bearings, mask):
                 jnp.asarray(mask))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_bilinear_likelihood_matches_reference(seed):
+@pytest.mark.parametrize("seed, occupancy", [(0, "map"), (1, "map"), (0, "not-free")])
+def test_bilinear_likelihood_matches_reference(seed, occupancy):
     """Eq. 4 with the bilinear bracket (the smooth objective of the refined and GMapping
     proposals) against the float64 loop of npref.bilinear_log_likelihood."""
     params = default_params()
     pose, logodds, z = _bilinear_case(seed)
     want = npref.bilinear_log_likelihood(pose, logodds, *z, GRID.resolution, GRID.origin_x,
-                                         GRID.origin_y, ref_params(params))
-    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, likelihood="bilinear")
+                                         GRID.origin_y, ref_params(params), occupancy=occupancy)
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, likelihood="bilinear",
+                      likelihood_occupancy=occupancy)
     got = float(measurement.log_likelihood(jnp.asarray(pose, jnp.float32),
                                            jnp.asarray(logodds, jnp.float32), None,
                                            _scan32(*z), params, spec))
     assert abs(got - want) <= 1e-5 * abs(want) + 1e-3
 
 
-@pytest.mark.parametrize("seed, n_returns", [(0, None), (1, None), (2, None), (3, 1), (4, 1),
-                                             (5, 3)])
-def test_bilinear_derivatives_match_float64_finite_differences(seed, n_returns):
+@pytest.mark.parametrize("seed, n_returns, occupancy",
+                         [(0, None, "map"), (1, None, "map"), (2, None, "map"), (3, 1, "map"),
+                          (4, 1, "map"), (5, 3, "map"), (0, None, "not-free"),
+                          (5, 3, "not-free")])
+def test_bilinear_derivatives_match_float64_finite_differences(seed, n_returns, occupancy):
     """refine.bilinear_derivatives (the hand-written gradient and Hessian the proposals' Newton
     steps use) against central finite differences of the float64 reference, and against
     automatic differentiation of the JAX likelihood."""
@@ -429,7 +451,7 @@ def test_bilinear_derivatives_match_float64_finite_differences(seed, n_returns):
 
     def f(q):
         return npref.bilinear_log_likelihood(q, logodds, *z, GRID.resolution, GRID.origin_x,
-                                             GRID.origin_y, rp)
+                                             GRID.origin_y, rp, occupancy=occupancy)
 
     eye = np.eye(3)
     h1, h2 = 1e-6, 1e-5
@@ -438,7 +460,8 @@ def test_bilinear_derivatives_match_float64_finite_differences(seed, n_returns):
     hess_fd = np.array([[(f(pose + h2 * (eye[i] + eye[j])) - f(pose + h2 * (eye[i] - eye[j]))
                           - f(pose - h2 * (eye[i] - eye[j])) + f(pose - h2 * (eye[i] + eye[j])))
                          / (4 * h2 * h2) for j in range(3)] for i in range(3)])
-    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, refine_stride=1)
+    spec = FilterSpec(grid=GRID, sensor=SENSOR, n_particles=1, refine_stride=1,
+                      likelihood_occupancy=occupancy)
     lo32 = jnp.asarray(logodds, jnp.float32)
     scan = _scan32(*z)
     p32 = jnp.asarray(pose, jnp.float32)

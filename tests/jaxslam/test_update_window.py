@@ -46,6 +46,7 @@ SETTINGS = {
         dict(refine_steps=2, refine_stride=2),
     "gmapping proposal, two islands": dict(proposal="gmapping", islands=2),
     "ratio opacity, 3 x 3 stencil": dict(opaque_from_scan="ratio", gate_cells=1),
+    "eq. 2 only raising cells round the returns": dict(update_miss_band=0.02),
 }
 
 
