@@ -232,6 +232,9 @@ def main(argv=None) -> int:
     ap.add_argument("--map-update", nargs="+", choices=("block", "dense"), default=["block"],
                     help="steps 2-5 on a block round each particle (FilterSpec.update_window, "
                          "the default) or on the whole grid; several: one row each")
+    ap.add_argument("--update-miss-band", nargs="+", type=float, default=[0.0], metavar="B",
+                    help="FilterSpec.update_miss_band (a.u.; 0: the note's eq. 2); several: "
+                         "one row each")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.no_retain_memory:
@@ -263,6 +266,11 @@ def main(argv=None) -> int:
             ap.error(f"--layout: {e}")
     specs = [dataclasses.replace(sp, update_window=(u == "block")) for sp in specs
              for u in args.map_update]
+    try:
+        specs = [dataclasses.replace(sp, update_miss_band=b) for sp in specs
+                 for b in args.update_miss_band]
+    except ValueError as e:
+        ap.error(f"--update-miss-band: {e}")
     if any(q < 0 for q in args.scan_slots):
         ap.error("--scan-slots must be >= 0")
     variants = [(sp, q) for sp in specs for q in args.scan_slots]
@@ -344,6 +352,8 @@ def main(argv=None) -> int:
             label += ", block update" if sp.update_window else ", dense update"
         if q or len(args.scan_slots) > 1:
             label += f", scan slots {q}" if q else ", padded scans"
+        if sp.update_miss_band or len(args.update_miss_band) > 1:
+            label += f", miss band {sp.update_miss_band:g}"
         rows.append((f"jaxslam step (jit, {label})", ms, args.repeats))
     rows.append(("NumPy float64 reference", np_ms, args.numpy_repeats))
     print(f"filter step: S={spec.n_particles}, grid {g.height}x{g.width} = {g.n_cells} cells, "

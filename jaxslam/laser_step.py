@@ -82,6 +82,10 @@ class StepSpec:
                              f"{self.visibility!r}")
         if not self.temperature > 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.filter.update_miss_band > 0 and self.visibility == "beams":
+            raise ValueError(f"the filter's update_miss_band ({self.filter.update_miss_band}) "
+                             f"is an option of its own map update (visibility='filter'); the "
+                             f"beams update (visibility='beams') has none")
         if self.fov is not None and not (self.fov[0] < self.fov[1] < self.fov[0] + 2 * math.pi):
             raise ValueError(f"fov must be (lo, hi) with lo < hi < lo + 2 pi, got {self.fov}")
 

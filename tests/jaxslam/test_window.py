@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -330,6 +331,10 @@ def test_specs_are_checked():
         L.StepSpec(ok, fov=(1.0, 0.5))
     with pytest.raises(ValueError, match="visibility"):
         L.StepSpec(ok, visibility="xray")
+    banded = dataclasses.replace(ok, update_miss_band=0.02)
+    with pytest.raises(ValueError, match="update_miss_band .* beams update"):
+        L.StepSpec(banded)
+    L.StepSpec(banded, visibility="filter")  # the filter's own update has the band
 
 
 @pytest.mark.parametrize("gate", [0, 1])
