@@ -220,14 +220,25 @@ def cell_visibility(position, depth, grid: GridSpec, sensor: SensorSpec, slack=0
     Returns:
         ``(H, W)`` bool, or the block's ``(h, w)``.
     """
+    dx, dy = _cell_offsets(position, grid, block)
+    return points_visible(dx, dy, depth, grid, sensor, slack)
+
+
+def _cell_offsets(position, grid: GridSpec, block=None):
+    """Offsets ``(dx, dy)`` of the cell centres from ``position``, ``(1, W)`` and ``(H, 1)``
+    (the block's, with a :class:`jaxslam.update_window.Block`)."""
     xs, ys = grid.cell_centres()
     xs, ys = jnp.asarray(xs, dtype=jnp.float32), jnp.asarray(ys, dtype=jnp.float32)
     if block is not None:
         xs = jax.lax.dynamic_slice(xs, (block.col,), (block.width,))
         ys = jax.lax.dynamic_slice(ys, (block.row,), (block.height,))
-    dx = xs[None, :] - position[0]
-    dy = ys[:, None] - position[1]
-    return points_visible(dx, dy, depth, grid, sensor, slack)
+    return xs[None, :] - position[0], ys[:, None] - position[1]
+
+
+def _bin(dy, dx, n_bins: int):
+    """The diamond-angle bin of the direction ``(dx, dy)``, int32, any shape."""
+    return jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
+                    n_bins - 1)
 
 
 def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0):
@@ -236,10 +247,8 @@ def points_visible(dx, dy, depth, grid: GridSpec, sensor: SensorSpec, slack=0.0)
     A cell is visible when its centre range is within ``R_max`` and at most
     ``depth + res / 2 + slack`` (``slack`` may be a traced array).
     """
-    n_bins = sensor.n_vis_bins
     rng = jnp.sqrt(dx * dx + dy * dy)
-    b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
-                 n_bins - 1)
+    b = _bin(dy, dx, sensor.n_vis_bins)
     return (rng <= sensor.r_max) & (rng <= depth[b] + 0.5 * grid.resolution + slack)
 
 
@@ -254,8 +263,7 @@ def return_depth(ranges, bearings, mask, heading, sensor: SensorSpec):
     """
     n_bins = sensor.n_vis_bins
     a = heading + bearings
-    b = jnp.clip(jnp.floor(diamond_angle(jnp.sin(a), jnp.cos(a)) * (n_bins / 4.0))
-                 .astype(jnp.int32), 0, n_bins - 1)
+    b = _bin(jnp.sin(a), jnp.cos(a), n_bins)
     return jnp.full((n_bins,), _BIG, jnp.float32).at[b].min(
         jnp.where(mask, ranges, _BIG).astype(jnp.float32))
 
@@ -264,15 +272,6 @@ def near_returns(position, ret_depth, band, grid: GridSpec, sensor: SensorSpec, 
     """Cells whose centre range lies within ``band`` of their bin's ``ret_depth``
     (:func:`return_depth`, usually widened by :func:`widen_depth`), ``(H, W)`` bool (or the
     block's ``(h, w)``, as :func:`cell_visibility`)."""
-    xs, ys = grid.cell_centres()
-    xs, ys = jnp.asarray(xs, dtype=jnp.float32), jnp.asarray(ys, dtype=jnp.float32)
-    if block is not None:
-        xs = jax.lax.dynamic_slice(xs, (block.col,), (block.width,))
-        ys = jax.lax.dynamic_slice(ys, (block.row,), (block.height,))
-    dx = xs[None, :] - position[0]
-    dy = ys[:, None] - position[1]
-    n_bins = sensor.n_vis_bins
+    dx, dy = _cell_offsets(position, grid, block)
     rng = jnp.sqrt(dx * dx + dy * dy)
-    b = jnp.clip(jnp.floor(diamond_angle(dy, dx) * (n_bins / 4.0)).astype(jnp.int32), 0,
-                 n_bins - 1)
-    return jnp.abs(rng - ret_depth[b]) <= band
+    return jnp.abs(rng - ret_depth[_bin(dy, dx, sensor.n_vis_bins)]) <= band

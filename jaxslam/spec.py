@@ -272,10 +272,11 @@ class FilterSpec:
             (default, the note: the cell's ``r``) or ``"not-free"`` (``min(1, r / 0.5)``:
             only evidence that a cell is free lowers a return's term, and an unknown cell
             scores a return as an occupied one does). With ``"map"`` a return that lands on a
-            mapped wall scores ``log 2`` above one on an unknown cell, so on a move that
-            uncovers new map the likelihood prefers the poses that keep the new returns on
-            the mapped ends of the walls, short of the true advance (``docs/decisions.md``).
-            The map update (eq. 2-3) and the planner's reward do not use it.
+            mapped wall scores ``log 2`` above one on an unknown cell; ``"not-free"`` tests
+            whether that pulls the estimate short on moves that uncover new map. Measured, it
+            doubles pillar-hall's lag instead (``docs/decisions.md``, "Two remedies for the
+            shared lag"). The weights, the proposals and the planner's eq. 7 reward use it;
+            the map update (eq. 2-3) does not.
         update_map: ``True`` (default, SLAM): eq. 2 updates every particle's map. ``False``:
             localisation in a fixed, given map (the initial log-odds), as calibration against
             a known map does; the map update and its visibility casting are skipped.

@@ -259,7 +259,8 @@ def _step_reward(poses, log_w, logodds, occupancy_flat, thr_flat, opaque_flat, c
 
     Args:
         poses: ``(S, 3)`` predicted poses; log_w ``(S,)``; logodds ``(S, H, W)``;
-        occupancy_flat: ``(S*H*W,)`` ``sigmoid(logodds)``, computed once per reward call;
+        occupancy_flat: ``(S*H*W,)`` eq. 4's occupancy (``sigmoid(logodds)``, or
+            :func:`jaxslam.measurement.likelihood_occupancy`), computed once per reward call;
         thr_flat: ``(S*H*W,)`` occupancy thresholds; opaque_flat: ``(S*H*W,)`` uint8;
         chosen: ``(J,)`` particle of each draw; noise: ScanNoise with leading ``(J,)``;
         tables: for the joint form, :func:`joint_cell_tables` of ``logodds``.
@@ -334,6 +335,8 @@ def reward_from_randomness(rnd: Randomness, state: FilterState, controls, mask, 
     # hypothetical scans' thresholds from it
     occupancy_flat = jax.nn.sigmoid(state.logodds).reshape(-1)
     thr_flat = hypothetical.thresholds_from_occupancy(occupancy_flat)
+    if spec.likelihood_occupancy != "map":  # eq. 4 scores on another occupancy than r
+        occupancy_flat = measurement.likelihood_occupancy(state.logodds, spec).reshape(-1)
     opaque_flat = (state.logodds > params.opaque_logodds).astype(jnp.uint8).reshape(-1)
     steps, weights = eval_schedule(mask, settings)
     s = spec.n_particles

@@ -161,8 +161,8 @@ class MissionConfig:
     likelihood_occupancy: str = option("map", "the occupancy eq. 4 scores a return on in the "
                                        "filter: map (the note: the cell's r) or not-free "
                                        "(min(1, 2 r): an unknown cell scores a return as an "
-                                       "occupied one does, so a move that uncovers new map is "
-                                       "not pulled short)", choices=LIKELIHOOD_OCCUPANCY)
+                                       "occupied one does; measured worse, docs/decisions.md)",
+                                       choices=LIKELIHOOD_OCCUPANCY)
     update_miss_band: float = option(0.0, "eq. 2 only raises the cells within this far "
                                      "(a.u.) of a return's range in their bearing bin; 0: "
                                      "the note's update everywhere", number(0.0))

@@ -278,16 +278,18 @@ def _loop_path(st_, ctrl, mask, normals, rank, params, prediction):
     return path
 
 
-@pytest.mark.parametrize(("vis_sigmas", "temperature", "prediction"),
-                         [(None, 1.0, "open_loop"), (3.0, 1.0, "open_loop"),
-                          (None, 15.0, "open_loop"), (None, 15.0, "one_step")])
-def test_batched_equals_loop(vis_sigmas, temperature, prediction):
+@pytest.mark.parametrize(("vis_sigmas", "temperature", "prediction", "occupancy"),
+                         [(None, 1.0, "open_loop", "map"), (3.0, 1.0, "open_loop", "map"),
+                          (None, 15.0, "open_loop", "map"), (None, 15.0, "one_step", "map"),
+                          (None, 1.0, "open_loop", "not-free")])
+def test_batched_equals_loop(vis_sigmas, temperature, prediction, occupancy):
     """The jitted batch against a Python loop over candidates, steps, draws and particles
     using the library's single-item functions and the same random inputs (eq. 4 with and
     without its occlusion test; tempered by T as the filter's weights are: the posterior is
     ``w_i f_ij^(1/T)``; the particles predicted open loop, or noise-free up to the step and
-    one step's noise there)."""
-    spec = dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas)
+    one step's noise there; eq. 4 on the filter's ``likelihood_occupancy``)."""
+    spec = dataclasses.replace(SPEC, likelihood_vis_sigmas=vis_sigmas,
+                               likelihood_occupancy=occupancy)
     settings = dataclasses.replace(SETTINGS, prediction=prediction)
     st_ = _state(0.03, seed=11, weights=np.array([0.25, 0.1, 0.2, 0.15, 0.1, 0.2]))
     ctrl, mask = _paths([0.0, 0.6, math.pi, -1.0], n_steps=(5, 3, 4, 0))
@@ -339,6 +341,11 @@ def test_batched_equals_loop(vis_sigmas, temperature, prediction):
         np.testing.assert_allclose(draws[k], per_draw, rtol=2e-4, atol=1e-5)
     assert batched[3] == 0.0 and np.all(draws[3] == 0.0)
     np.testing.assert_array_equal(with_draws, batched)
+    if occupancy != "map":  # the option reaches the reward: the note's eq. 4 scores otherwise
+        note = np.asarray(jax.jit(R.reward_from_randomness, static_argnums=(5, 6))(
+            rnd, st_, jnp.asarray(ctrl), jnp.asarray(mask), params,
+            dataclasses.replace(spec, likelihood_occupancy="map"), settings))
+        assert np.max(np.abs(note - batched)) > 1e-3
 
 
 def test_joint_batched_equals_loop():
