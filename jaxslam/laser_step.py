@@ -175,7 +175,7 @@ def core_step(key, state: F.FilterState, inc, scan: Scan, beams: B.Beams, params
     a = lw[idx]
     new_lw = jnp.where(do, a - jax.lax.stop_gradient(a) - math.log(s), lw)
     new_poses = stepped.poses[idx]
-    n_unique = jnp.sum(jnp.zeros((s,), jnp.int32).at[idx].set(1), dtype=jnp.int32)
+    n_unique = resampling.distinct(idx)
     mean, cov = F.pose_moments(jax.lax.stop_gradient(new_poses),
                                jax.lax.stop_gradient(new_lw))
     info = F.StepInfo(ess=ess, resampled=do, log_marginal=log_marginal, log_likelihoods=loglik,

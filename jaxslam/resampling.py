@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["systematic", "effective_sample_size", "normalise", "take_particles"]
+__all__ = ["systematic", "effective_sample_size", "normalise", "take_particles", "distinct"]
 
 
 def normalise(log_weights):
@@ -55,3 +55,9 @@ def take_particles(stack, idx):
         ``(N, ...)``.
     """
     return jax.lax.map(lambda i: jax.lax.dynamic_index_in_dim(stack, i, keepdims=False), idx)
+
+
+def distinct(idx):
+    """How many distinct particles ``idx`` (``(S,)`` int32 ancestor indices into ``S``
+    particles) names, ``()`` int32: the step's ``unique_ancestors``."""
+    return jnp.sum(jnp.zeros(idx.shape, jnp.int32).at[idx].set(1), dtype=jnp.int32)

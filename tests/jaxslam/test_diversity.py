@@ -259,7 +259,7 @@ def _tagged_island_step(spec, inc, key_seed):
     maps = np.broadcast_to(np.arange(s, dtype=np.float32)[:, None, None],
                            (s,) + spec.grid.shape)
     key = jax.random.key_data(jax.random.key(key_seed))
-    state, info = jax.jit(F._reweigh_and_resample_islands, static_argnums=(7,))(
+    state, info = jax.jit(F._reweigh_and_resample, static_argnums=(7,))(
         key, jnp.asarray(prior, jnp.float32), jnp.asarray(poses, jnp.float32),
         jnp.asarray(maps), jnp.asarray(inc, jnp.float32), jnp.asarray(inc, jnp.float32),
         default_params(), spec)
@@ -391,7 +391,7 @@ def test_lead_island_size_is_checked_and_equal_sizes_take_the_equal_path():
             jnp.asarray(rng.normal(size=(8, 3)), jnp.float32),
             jnp.asarray(rng.normal(size=(8,) + grid.shape), jnp.float32),
             jnp.asarray(rng.normal(0.0, 1.0, 8), jnp.float32))
-    out = [F._reweigh_and_resample_islands(*args, args[-1], default_params(), sp)
+    out = [F._reweigh_and_resample(*args, args[-1], default_params(), sp)
            for sp in (spec_eq, spec_lead)]
     for a, b in zip(jax.tree_util.tree_leaves(out[0]), jax.tree_util.tree_leaves(out[1])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -412,7 +412,7 @@ def test_evidence_weighted_islands_against_numpy():
     maps = np.broadcast_to(np.arange(s, dtype=np.float32)[:, None, None], (s,) + grid.shape)
     key = jax.random.key_data(jax.random.key(5))
     params = default_params()
-    step = jax.jit(F._reweigh_and_resample_islands, static_argnums=(7,))
+    step = jax.jit(F._reweigh_and_resample, static_argnums=(7,))
     prior = np.full(s, -math.log(s))
     # islands 0 and 3 fit much better than 1 and 2; within island 0 one particle dominates
     inc = np.array([5.0, 0.0, 0.0, 0.1, 0.0, -0.1, -0.2, 0.0, 0.1, 3.0, 3.1, 2.9])

@@ -269,6 +269,12 @@ def test_systematic_matches_reference_and_is_unbiased():
     assert np.all(np.abs(counts.mean(0) - n * w) < 5 * 0.5 / math.sqrt(trials))
 
 
+def test_distinct_ancestors_hand_counted():
+    assert int(resampling.distinct(jnp.asarray([0, 0, 2, 3, 3, 3], jnp.int32))) == 3
+    assert int(resampling.distinct(jnp.arange(5, dtype=jnp.int32))) == 5
+    assert int(resampling.distinct(jnp.full((4,), 2, jnp.int32))) == 1
+
+
 def test_effective_sample_size_limits():
     s = 40
     assert abs(float(resampling.effective_sample_size(jnp.zeros(s))) - s) < 1e-3
